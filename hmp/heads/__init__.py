@@ -1,0 +1,25 @@
+"""Low-level heads of the mixture, one family per module, all behind ``hmp.heads.base.Head``."""
+from hmp.heads.base import DELTA, Head
+from hmp.heads.categorical import CategoricalHead
+from hmp.heads.discrete_gaussian import DiscreteGaussianHead
+from hmp.heads.gaussian import GaussianHead
+from hmp.heads.kumaraswamy import KumaraswamyHead
+
+HEAD_KINDS = ("gaussian", "kumaraswamy", "categorical", "discrete_gaussian")
+
+__all__ = ["DELTA", "HEAD_KINDS", "Head", "make_head", "CategoricalHead", "DiscreteGaussianHead", "GaussianHead",
+           "KumaraswamyHead"]
+
+
+def make_head(kind: str, action_dim: int, *, sigma_ini: float = 1.0, c_ini: float = 1.0,
+              n_bins: int = 5) -> Head:
+    """Build a head of the named family with the hyperparameters it uses."""
+    if kind == "gaussian":
+        return GaussianHead(action_dim, sigma_ini=sigma_ini)
+    if kind == "kumaraswamy":
+        return KumaraswamyHead(action_dim, c_ini=c_ini)
+    if kind == "categorical":
+        return CategoricalHead(action_dim, n_bins=n_bins)
+    if kind == "discrete_gaussian":
+        return DiscreteGaussianHead(action_dim, n_bins=n_bins, sigma_ini=sigma_ini)
+    raise ValueError(f"unknown head kind {kind!r}; choose from {', '.join(HEAD_KINDS)}")

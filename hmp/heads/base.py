@@ -1,0 +1,92 @@
+"""The interface every low-level head implements, and helpers shared by the discrete heads.
+
+Shape legend: ... any batch dims (states, samples), D action dims, K bins per dimension.
+
+A head is a frozen dataclass holding hyperparameters only. Its *distribution parameters* are a
+dict ``{group name: array}``; each group is one decoupled KL constraint in the M-step
+(paper Eq. 8). Every head scores every action in R^D, because E-step samples, replayed actions
+and Retrace ratios come from the whole mixture (DESIGN-NOTES "supports and densities").
+"""
+from __future__ import annotations
+
+from typing import Protocol
+
+import jax
+import jax.numpy as jnp
+
+Params = dict[str, jax.Array]
+
+# Half-width of the ball that spreads a bin's mass into a pseudo-density (paper Eq. 9).
+DELTA = 0.1
+
+
+class Head(Protocol):
+    action_dim: int
+    groups: tuple[str, ...]
+
+    def raw_size(self) -> int:
+        """Width of the network output this head reads."""
+
+    def params(self, raw: jax.Array) -> Params:
+        """Network output [..., raw_size] -> distribution parameters (the groups)."""
+
+    def sample(self, key: jax.Array, params: Params) -> jax.Array:
+        """One action [..., D] inside [-1, 1]^D."""
+
+    def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
+        """Log-density (pseudo-density for discrete heads) of action [..., D] -> [...]."""
+
+    def mode(self, params: Params) -> jax.Array:
+        """Deterministic action [..., D] that maximises the (pseudo-)density."""
+
+    def kl(self, p: Params, q: Params) -> jax.Array:
+        """KL(p || q) summed over action dims -> [...]."""
+
+
+def scaled_softplus(raw: jax.Array, initial: float, minimum: float = 1e-4) -> jax.Array:
+    """Positive value equal to ``initial`` (+ minimum) at raw = 0, as the reference's Gaussian scale."""
+    return jax.nn.softplus(raw) * (initial / jnp.log(2.0)) + minimum
+
+
+def bin_centres(n_bins: int) -> jax.Array:
+    """[K] bin values spread evenly over [-1, 1] (n_bins = 2 gives bang-bang {-1, 1})."""
+    return jnp.linspace(-1.0, 1.0, n_bins)
+
+
+def nearest_bin(action: jax.Array, n_bins: int) -> jax.Array:
+    """Index [..., D] of the bin centre closest to each action coordinate.
+
+    Inside a ball of radius DELTA this is the ball's bin; outside every ball it maps the action to
+    the nearest ball (paper Sec. 4.3). From 11 bins on the balls overlap; the nearest centre then
+    decides, so every action belongs to exactly one bin and no mass is counted twice.
+    """
+    position = (jnp.clip(action, -1.0, 1.0) + 1.0) / 2.0 * (n_bins - 1)
+    return jnp.clip(jnp.round(position), 0, n_bins - 1).astype(jnp.int32)
+
+
+def pseudo_log_density(log_probs: jax.Array, action: jax.Array) -> jax.Array:
+    """Eq. 9 per dimension, product over dimensions.
+
+    log_probs [..., D, K] bin log-probabilities; action [..., D] -> [...]:
+    sum_d log p_d(nearest bin) - log(2 DELTA).
+    """
+    n_bins = log_probs.shape[-1]
+    index = nearest_bin(action, n_bins)  # [..., D]
+    picked = jnp.take_along_axis(log_probs, index[..., None], axis=-1)[..., 0]  # [..., D]
+    return jnp.sum(picked - jnp.log(2.0 * DELTA), axis=-1)
+
+
+def sample_bins(key: jax.Array, log_probs: jax.Array) -> jax.Array:
+    """Sample a bin per dimension from log_probs [..., D, K] and return its value [..., D]."""
+    index = jax.random.categorical(key, log_probs, axis=-1)
+    return bin_centres(log_probs.shape[-1])[index]
+
+
+def mode_bins(log_probs: jax.Array) -> jax.Array:
+    """Value [..., D] of the most probable bin per dimension."""
+    return bin_centres(log_probs.shape[-1])[jnp.argmax(log_probs, axis=-1)]
+
+
+def categorical_kl(log_p: jax.Array, log_q: jax.Array) -> jax.Array:
+    """Exact KL(p || q) over the last axis: [..., K] -> [...]."""
+    return jnp.sum(jnp.exp(log_p) * (log_p - log_q), axis=-1)

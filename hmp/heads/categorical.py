@@ -1,0 +1,42 @@
+"""Categorical head: independent bins per action dimension (n_bins = 2 is bang-bang)."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+from hmp.heads.base import Params, categorical_kl, mode_bins, pseudo_log_density, sample_bins
+
+
+@dataclasses.dataclass(frozen=True)
+class CategoricalHead:
+    """Logits [..., D, K] over K bin values evenly spread on [-1, 1]; scored by Eq. 9."""
+
+    action_dim: int
+    n_bins: int = 5
+    groups: tuple[str, ...] = ("logits",)
+
+    def __post_init__(self):
+        if not (isinstance(self.n_bins, int) and self.n_bins >= 2):
+            raise ValueError(f"categorical n_bins must be an integer >= 2, got {self.n_bins}")
+
+    def raw_size(self) -> int:
+        return self.action_dim * self.n_bins
+
+    def params(self, raw: jax.Array) -> Params:
+        logits = raw.reshape(raw.shape[:-1] + (self.action_dim, self.n_bins))
+        return {"logits": jax.nn.log_softmax(logits, axis=-1)}
+
+    def sample(self, key: jax.Array, params: Params) -> jax.Array:
+        return sample_bins(key, params["logits"])
+
+    def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
+        return pseudo_log_density(jax.nn.log_softmax(params["logits"], axis=-1), action)
+
+    def mode(self, params: Params) -> jax.Array:
+        return mode_bins(params["logits"])
+
+    def kl(self, p: Params, q: Params) -> jax.Array:
+        log_p = jax.nn.log_softmax(p["logits"], axis=-1)
+        log_q = jax.nn.log_softmax(q["logits"], axis=-1)
+        return categorical_kl(log_p, log_q).sum(axis=-1)

@@ -1,0 +1,52 @@
+"""Diagonal Gaussian head (the MPO policy), sigma_ini sets the initial scale."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from hmp.heads.base import Params, scaled_softplus
+
+_LOG_SQRT_2PI = 0.5 * jnp.log(2.0 * jnp.pi)
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussianHead:
+    """N(mean, scale^2) per action dimension.
+
+    Samples are clipped to [-1, 1], the action the environment executes; replay stores that value
+    and every density is evaluated on it, at acting and at learning time alike. The density of a
+    clipped sample is the Gaussian density at the bound (a pseudo-density for the point mass).
+    """
+
+    action_dim: int
+    sigma_ini: float = 1.0
+    groups: tuple[str, ...] = ("mean", "scale")
+
+    def __post_init__(self):
+        if not self.sigma_ini > 0:
+            raise ValueError(f"gaussian sigma_ini must be > 0, got {self.sigma_ini}")
+
+    def raw_size(self) -> int:
+        return 2 * self.action_dim
+
+    def params(self, raw: jax.Array) -> Params:
+        mean, raw_scale = jnp.split(raw, 2, axis=-1)
+        return {"mean": mean, "scale": scaled_softplus(raw_scale, self.sigma_ini, 1e-6)}
+
+    def sample(self, key: jax.Array, params: Params) -> jax.Array:
+        noise = jax.random.normal(key, params["mean"].shape)
+        return jnp.clip(params["mean"] + params["scale"] * noise, -1.0, 1.0)
+
+    def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
+        z = (action - params["mean"]) / params["scale"]
+        return jnp.sum(-0.5 * z**2 - jnp.log(params["scale"]) - _LOG_SQRT_2PI, axis=-1)
+
+    def mode(self, params: Params) -> jax.Array:
+        return jnp.clip(params["mean"], -1.0, 1.0)
+
+    def kl(self, p: Params, q: Params) -> jax.Array:
+        var_ratio = (p["scale"] / q["scale"]) ** 2
+        mean_term = ((p["mean"] - q["mean"]) / q["scale"]) ** 2
+        return jnp.sum(0.5 * (var_ratio + mean_term - 1.0 - jnp.log(var_ratio)), axis=-1)

@@ -1,0 +1,81 @@
+"""Kumaraswamy head: a Beta-like density on [0, 1], mapped affinely onto [-1, 1].
+
+f(x; a, b) = a b x^(a-1) (1 - x^a)^(b-1), x = (action + 1) / 2. Sampling is an exact inverse-CDF
+transform, which makes the KL easy to estimate well: KL(p || q) = int_0^1 log p(x_u) - log q(x_u) du
+with x_u = F_p^{-1}(u), computed per dimension by Gauss-Legendre quadrature in u (deterministic
+and differentiable; tested against a large Monte-Carlo estimate).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hmp.heads.base import Params, scaled_softplus
+
+# Actions are clipped into the open interval before scoring: the density is 0 or infinite at the
+# ends of [0, 1] when a shape parameter differs from 1, and bang-bang heads produce exactly +-1.
+_EPS = 1e-6
+_NODES, _WEIGHTS = np.polynomial.legendre.leggauss(64)
+_U_NODES = jnp.asarray((_NODES + 1.0) / 2.0, jnp.float32)  # [Q] quadrature points in (0, 1)
+_U_WEIGHTS = jnp.asarray(_WEIGHTS / 2.0, jnp.float32)  # [Q], sum to 1
+
+
+def _log_density_unit(a: jax.Array, b: jax.Array, x: jax.Array) -> jax.Array:
+    """Elementwise log f(x; a, b) for x in (0, 1)."""
+    x = jnp.clip(x, _EPS, 1.0 - _EPS)
+    log_x = jnp.log(x)
+    log_one_minus_xa = jnp.log(-jnp.expm1(a * log_x))
+    return jnp.log(a) + jnp.log(b) + (a - 1.0) * log_x + (b - 1.0) * log_one_minus_xa
+
+
+def _inverse_cdf(a: jax.Array, b: jax.Array, u: jax.Array) -> jax.Array:
+    """x = (1 - (1 - u)^(1/b))^(1/a), in a numerically stable form."""
+    one_minus_t = -jnp.expm1(jnp.log1p(-u) / b)
+    return jnp.clip(jnp.exp(jnp.log(one_minus_t) / a), _EPS, 1.0 - _EPS)
+
+
+@dataclasses.dataclass(frozen=True)
+class KumaraswamyHead:
+    """Both shape parameters start at c_ini (c_ini = 1 is the uniform distribution)."""
+
+    action_dim: int
+    c_ini: float = 1.0
+    groups: tuple[str, ...] = ("a", "b")
+
+    def __post_init__(self):
+        if not self.c_ini > 0:
+            raise ValueError(f"kumaraswamy c_ini must be > 0, got {self.c_ini}")
+
+    def raw_size(self) -> int:
+        return 2 * self.action_dim
+
+    def params(self, raw: jax.Array) -> Params:
+        raw_a, raw_b = jnp.split(raw, 2, axis=-1)
+        return {"a": scaled_softplus(raw_a, self.c_ini, 1e-2), "b": scaled_softplus(raw_b, self.c_ini, 1e-2)}
+
+    def sample(self, key: jax.Array, params: Params) -> jax.Array:
+        u = jax.random.uniform(key, params["a"].shape, minval=_EPS, maxval=1.0 - _EPS)
+        return 2.0 * _inverse_cdf(params["a"], params["b"], u) - 1.0
+
+    def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
+        x = (action + 1.0) / 2.0
+        return jnp.sum(_log_density_unit(params["a"], params["b"], x) - jnp.log(2.0), axis=-1)
+
+    def mode(self, params: Params) -> jax.Array:
+        # The interior mode exists for a > 1 and b > 1; otherwise the density peaks at an end.
+        a, b = params["a"], params["b"]
+        interior = (a > 1.0) & (b > 1.0)
+        safe = jnp.where(interior, (a - 1.0) / jnp.where(interior, a * b - 1.0, 1.0), 0.5**a)
+        candidates = jnp.stack([safe ** (1.0 / a), jnp.full_like(a, _EPS), jnp.full_like(a, 1 - _EPS)])
+        best = jnp.argmax(_log_density_unit(a, b, candidates), axis=0)  # [..., D]
+        x = jnp.take_along_axis(candidates, best[None], axis=0)[0]
+        return 2.0 * x - 1.0
+
+    def kl(self, p: Params, q: Params) -> jax.Array:
+        a_p, b_p = p["a"][..., None], p["b"][..., None]  # [..., D, 1]
+        x = _inverse_cdf(a_p, b_p, _U_NODES)  # [..., D, Q]
+        log_ratio = _log_density_unit(a_p, b_p, x) - _log_density_unit(q["a"][..., None], q["b"][..., None], x)
+        return jnp.sum(log_ratio @ _U_WEIGHTS, axis=-1)

@@ -1,0 +1,54 @@
+"""The mixture pi(a|s) = sum_i piH(i|s) piL(a|s, i) over diverse heads (paper Eq. 1).
+
+Shape legend: ... batch dims, M components, D action dims.
+Mixture parameters are a pytree ``{"selector": log-weights [..., M], "components": (params_i, ...)}``.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from hmp.heads import Head
+
+MixtureParams = dict
+
+
+@dataclasses.dataclass(frozen=True)
+class Mixture:
+    heads: tuple[Head, ...]
+
+    @property
+    def num_components(self) -> int:
+        return len(self.heads)
+
+    def component_log_probs(self, params: MixtureParams, action: jax.Array) -> jax.Array:
+        """log piL(a|s, i) for every component: action [..., D] -> [..., M]."""
+        return jnp.stack([head.log_prob(p, action) for head, p in zip(self.heads, params["components"])], -1)
+
+    def log_prob(self, params: MixtureParams, action: jax.Array) -> jax.Array:
+        """log sum_i piH(i|s) piL(a|s, i), by log-sum-exp: [..., D] -> [...]."""
+        return jax.nn.logsumexp(params["selector"] + self.component_log_probs(params, action), axis=-1)
+
+    def sample(self, key: jax.Array, params: MixtureParams) -> tuple[jax.Array, jax.Array]:
+        """Draw component i ~ piH, then a ~ piL(.|s, i). Returns action [..., D] and i [...]."""
+        key_select, *keys = jax.random.split(key, self.num_components + 1)
+        component = jax.random.categorical(key_select, params["selector"], axis=-1)  # [...]
+        actions = jnp.stack([head.sample(k, p) for head, k, p in zip(self.heads, keys, params["components"])],
+                            axis=-2)  # [..., M, D]
+        action = jnp.take_along_axis(actions, component[..., None, None], axis=-2)[..., 0, :]
+        return action, component
+
+    def mode(self, params: MixtureParams) -> tuple[jax.Array, jax.Array]:
+        """Deterministic action used for evaluation: the mode of the most probable component.
+
+        Returns action [..., D] and the component index [...].
+        """
+        component = jnp.argmax(params["selector"], axis=-1)
+        modes = jnp.stack([head.mode(p) for head, p in zip(self.heads, params["components"])], axis=-2)
+        return jnp.take_along_axis(modes, component[..., None, None], axis=-2)[..., 0, :], component
+
+    def group_names(self) -> list[str]:
+        """Names of the decoupled parameter groups: "selector", then "c{i}.{group}"."""
+        return ["selector"] + [f"c{i}.{g}" for i, head in enumerate(self.heads) for g in head.groups]
