@@ -150,3 +150,111 @@ def preset(name: str) -> AgentConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
     return AgentConfig(components=PRESETS[name])
+
+
+# ----- (de)serialisation and command-line overrides ---------------------------------------------
+
+def to_dict(config) -> dict:
+    """Plain JSON-ready data (tuples become lists)."""
+    import json
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def from_dict(cls, data: dict):
+    """Rebuild a (nested) config dataclass from plain data; unknown keys are an error."""
+    return _coerce(cls, data, cls.__name__)
+
+
+def _coerce(tp, value, where: str):
+    import typing
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a mapping, got {value!r}")
+        hints = typing.get_type_hints(tp)
+        unknown = set(value) - set(hints)
+        if unknown:
+            raise ValueError(f"unknown config key {where}.{sorted(unknown)[0]}")
+        return tp(**{k: _coerce(hints[k], v, f"{where}.{k}") for k, v in value.items()})
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        return tuple(_coerce(args[0], v, f"{where}.{i}") for i, v in enumerate(value))
+    if origin is typing.Union:  # Optional[x]
+        return None if value is None else _coerce(args[0], value, where)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"{where}: unsupported config type {tp}")
+
+
+def _parse_value(text: str):
+    import ast
+    lowered = text.strip().lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered in ("none", "null"):
+        return None
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def apply_overrides(config: RunConfig, overrides: list[str]) -> RunConfig:
+    """Apply ``key=value`` overrides, e.g. ``agent.critic.learning_rate=1e-4`` or
+    ``components.0.sigma_ini=0.5`` (paths not found on the run resolve under ``agent``)."""
+    data = to_dict(config)
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        path = key.strip().split(".")
+        if path[0] not in data:
+            path = ["agent"] + path
+        node = data
+        for part in path[:-1]:
+            if isinstance(node, list) and part.isdigit() and int(part) < len(node):
+                node = node[int(part)]
+            elif isinstance(node, dict) and part in node:
+                node = node[part]
+            else:
+                raise ValueError(f"unknown config key {key.strip()}")
+        last = path[-1]
+        if isinstance(node, list) and last.isdigit() and int(last) < len(node):
+            node[int(last)] = _parse_value(text)
+        elif isinstance(node, dict) and last in node:
+            node[last] = _parse_value(text)
+        else:
+            raise ValueError(f"unknown config key {key.strip()}")
+    return from_dict(RunConfig, data)
+
+
+def parse_mixture(tokens: list[str]) -> tuple[HeadConfig, ...]:
+    """``["gaussian:sigma_ini=0.3", "categorical:n_bins=2,learning_rate=1e-3"]`` -> head configs."""
+    heads = []
+    for token in tokens:
+        kind, _, options = token.partition(":")
+        fields = {"kind": kind}
+        for option in filter(None, options.split(",")):
+            name, sep, text = option.partition("=")
+            if not sep:
+                raise ValueError(f"mixture component {token!r}: options are key=value")
+            fields[name] = _parse_value(text)
+        head = from_dict(HeadConfig, fields)
+        head.validate()
+        heads.append(head)
+    return tuple(heads)

@@ -72,7 +72,8 @@ def pseudo_log_density(log_probs: jax.Array, action: jax.Array) -> jax.Array:
     """
     n_bins = log_probs.shape[-1]
     index = nearest_bin(action, n_bins)  # [..., D]
-    picked = jnp.take_along_axis(log_probs, index[..., None], axis=-1)[..., 0]  # [..., D]
+    # One-hot selection broadcasts parameters over extra leading sample dims of the action.
+    picked = jnp.sum(log_probs * jax.nn.one_hot(index, n_bins), axis=-1)  # [..., D]
     return jnp.sum(picked - jnp.log(2.0 * DELTA), axis=-1)
 
 

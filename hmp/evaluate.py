@@ -1,0 +1,40 @@
+"""Deterministic evaluation episodes: the mode of the most probable component (Mixture.mode)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from hmp.actor import component_usage
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalResult:
+    returns: list[float]
+    usage: list[float]  # fraction of evaluation steps each component acted
+    success: float | None  # mean of the last step's info["success"], where the env reports one
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.returns))
+
+
+def run_episodes(env, greedy, params, episodes: int, num_components: int) -> EvalResult:
+    returns, components, successes = [], [], []
+    for _ in range(episodes):
+        obs, total, done = env.reset(), 0.0, False
+        while not done:
+            action, component = greedy(params, obs)
+            step = env.step(np.asarray(action))
+            total += step.reward
+            components.append(int(component))
+            obs, done = step.obs, step.terminated or step.truncated
+        returns.append(total)
+        if "success" in step.info:
+            successes.append(float(step.info["success"]))
+    return EvalResult(returns, component_usage(components, num_components),
+                      float(np.mean(successes)) if successes else None)

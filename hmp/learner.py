@@ -1,0 +1,178 @@
+"""The learner: one jitted function runs ``updates_per_call`` MPO + Retrace updates under lax.scan.
+
+Shape legend: K updates per call, T sequence length, B sequences per batch, N action samples,
+O observation dims, D action dims, M mixture components.
+
+One update, in order:
+1. Target policy on the next states s'_t, N samples a ~ pi'(.|s'_t), target critic Q'(s'_t, a):
+   these [N, T, B] values serve both the Retrace bootstrap V(s'_t) = mean_N Q' and the E-step,
+   which therefore runs on the states s'_t (one target-critic evaluation per update).
+2. Retrace targets from the replayed rewards, Q'(s_t, a_t), and log pi'(a_t|s_t) - behaviour log mu.
+3. Critic regression on the valid steps; E-step weights and temperature dual; decoupled M-step.
+4. Adam steps (per-component learning rates), duals clamped at >= -18, targets copied every
+   ``target_update_period`` updates.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from hmp import losses
+from hmp.config import AgentConfig
+from hmp.mixture import Mixture
+from hmp.retrace import retrace_targets, valid_mask
+
+_DUAL_FLOOR = -18.0
+
+
+class LearnerState(NamedTuple):
+    policy: dict
+    target_policy: dict
+    critic: dict
+    target_critic: dict
+    duals: dict  # {"temperature", "penalty_temperature", "multipliers": {group: raw}}
+    policy_opt: optax.OptState
+    critic_opt: optax.OptState
+    dual_opt: optax.OptState
+    updates: jax.Array  # int32 scalar, updates done
+    key: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    config: AgentConfig
+    mixture: Mixture
+    policy_net: nn.Module
+    critic_net: nn.Module
+
+    # ----- construction -------------------------------------------------------------------
+    def _policy_optimizer(self, policy_params: dict) -> optax.GradientTransformation:
+        """One Adam per component and one for the selector, each with its own learning rate."""
+        rates = {"selector": self.config.selector.learning_rate}
+        rates |= {f"component_{i}": c.learning_rate for i, c in enumerate(self.config.components)}
+        clip = self.config.learner.grad_clip
+        transforms = {name: optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr)) for name, lr in rates.items()}
+        labels = {"params": {name: name for name in policy_params["params"]}}
+        return optax.multi_transform(transforms, labels)
+
+    def _critic_optimizer(self) -> optax.GradientTransformation:
+        return optax.chain(optax.clip_by_global_norm(self.config.learner.grad_clip),
+                           optax.adam(self.config.critic.learning_rate))
+
+    def _dual_optimizer(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.mpo.dual_learning_rate)
+
+    def kl_bounds(self) -> dict:
+        """epsilon_p for every group; 'per dim' bounds times the action dimension."""
+        mpo, dim = self.config.mpo, self.mixture.heads[0].action_dim
+        per_dim = {"mean": mpo.epsilon_mean, "scale": mpo.epsilon_scale, "logits": mpo.epsilon_logits,
+                   "a": mpo.epsilon_shape, "b": mpo.epsilon_shape}
+        bounds = {"selector": self.config.selector.epsilon}
+        for i, (cfg, head) in enumerate(zip(self.config.components, self.mixture.heads)):
+            for g in head.groups:
+                eps = mpo.epsilon_discrete_scale if (cfg.kind == "discrete_gaussian" and g == "scale") else per_dim[g]
+                bounds[f"c{i}.{g}"] = eps * dim
+        return bounds
+
+    def init(self, key: jax.Array, obs_dim: int) -> LearnerState:
+        key_policy, key_critic, key = jax.random.split(key, 3)
+        obs = jnp.zeros((1, obs_dim))
+        action = jnp.zeros((1, self.mixture.heads[0].action_dim))
+        policy = self.policy_net.init(key_policy, obs)
+        critic = self.critic_net.init(key_critic, obs, action)
+        mpo = self.config.mpo
+        multipliers = {g: jnp.float32(mpo.init_scale_multiplier if g.endswith(".scale") else mpo.init_multiplier)
+                       for g in self.mixture.group_names()}
+        duals = {"temperature": jnp.float32(mpo.init_temperature),
+                 "penalty_temperature": jnp.float32(mpo.init_temperature), "multipliers": multipliers}
+        copy = lambda tree: jax.tree.map(jnp.copy, tree)  # distinct buffers: the state is donated
+        return LearnerState(policy, copy(policy), critic, copy(critic), duals,
+                            self._policy_optimizer(policy).init(policy), self._critic_optimizer().init(critic),
+                            self._dual_optimizer().init(duals), jnp.int32(0), key)
+
+    # ----- one update ---------------------------------------------------------------------
+    def _loss(self, trainable, state: LearnerState, batch: dict, key: jax.Array):
+        """Total loss of (policy, critic, duals) on one batch of sequences [T, B, ...]."""
+        policy, critic, duals = trainable
+        cfg, mpo = self.config, self.config.mpo
+        T, B = batch["reward"].shape
+        mask = valid_mask(batch["end"])  # [T, B]
+
+        # 1. Target policy samples on s'_t, scored by the target critic.
+        target_next = self.policy_net.apply(state.target_policy, batch["next_obs"])  # [T, B] params
+        sample_keys = jax.random.split(key, mpo.num_samples)
+        actions = jax.vmap(lambda k: self.mixture.sample(k, target_next)[0])(sample_keys)  # [N, T, B, D]
+        next_obs_n = jnp.broadcast_to(batch["next_obs"], (mpo.num_samples,) + batch["next_obs"].shape)
+        sampled_q = self.critic_net.apply(state.target_critic, next_obs_n, actions)  # [N, T, B]
+        next_value = sampled_q.mean(axis=0)  # [T, B]
+
+        # 2. Retrace targets.
+        target_here = self.policy_net.apply(state.target_policy, batch["obs"])
+        log_rho = self.mixture.log_prob(target_here, batch["action"]) - batch["behaviour_log_prob"]  # [T, B]
+        target_q = self.critic_net.apply(state.target_critic, batch["obs"], batch["action"])  # [T, B]
+        returns = retrace_targets(batch["reward"], batch["discount"], batch["end"], next_value, target_q, log_rho,
+                                  cfg.critic.discount, cfg.critic.retrace_lambda)
+
+        # 3a. Critic.
+        q = self.critic_net.apply(critic, batch["obs"], batch["action"])  # [T, B]
+        critic_loss = 0.5 * jnp.sum(mask * (q - returns) ** 2) / jnp.sum(mask)
+
+        # 3b. E-step on the T*B states s'_t.
+        flat_mask = mask.reshape(T * B)
+        flat_q = sampled_q.reshape(mpo.num_samples, T * B)
+        weights, temperature_loss = losses.e_step(flat_q, duals["temperature"], mpo.epsilon, flat_mask)
+        flat_actions = actions.reshape(mpo.num_samples, T * B, -1)
+        if mpo.action_penalization:
+            penalty_weights, penalty_loss = losses.action_penalty_weights(
+                flat_actions, duals["penalty_temperature"], mpo.epsilon_penalty, flat_mask)
+            weights, temperature_loss = weights + penalty_weights, temperature_loss + penalty_loss
+
+        # 3c. Decoupled M-step.
+        flatten = lambda tree: jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), tree)
+        online = flatten(self.policy_net.apply(policy, batch["next_obs"]))
+        terms = losses.decoupled_terms(self.mixture, online, flatten(target_next), flat_actions)
+        policy_loss, multiplier_loss, kls = losses.m_step(terms, weights, duals["multipliers"], self.kl_bounds(),
+                                                          flat_mask)
+
+        total = policy_loss + critic_loss + temperature_loss + multiplier_loss
+        metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss, "q_mean": jnp.sum(mask * q) / jnp.sum(mask),
+                   "temperature": losses.positive(duals["temperature"]),
+                   "selector_usage": jnp.exp(target_next["selector"]).mean(axis=(0, 1)),  # [M]
+                   **{f"kl/{k}": v for k, v in kls.items()},
+                   **{f"multiplier/{k}": losses.positive(v) for k, v in duals["multipliers"].items()}}
+        return total, metrics
+
+    def update(self, state: LearnerState, batch: dict) -> tuple[LearnerState, dict]:
+        key, step_key = jax.random.split(state.key)
+        trainable = (state.policy, state.critic, state.duals)
+        grads, metrics = jax.grad(self._loss, has_aux=True)(trainable, state, batch, step_key)
+        policy_grad, critic_grad, dual_grad = grads
+
+        policy_updates, policy_opt = self._policy_optimizer(state.policy).update(policy_grad, state.policy_opt)
+        policy = optax.apply_updates(state.policy, policy_updates)
+        critic_updates, critic_opt = self._critic_optimizer().update(critic_grad, state.critic_opt)
+        critic = optax.apply_updates(state.critic, critic_updates)
+        dual_updates, dual_opt = self._dual_optimizer().update(dual_grad, state.dual_opt)
+        duals = jax.tree.map(lambda x: jnp.maximum(x, _DUAL_FLOOR), optax.apply_updates(state.duals, dual_updates))
+
+        updates = state.updates + 1
+        period = self.config.learner.target_update_period
+        target_policy = optax.periodic_update(policy, state.target_policy, updates, period)
+        target_critic = optax.periodic_update(critic, state.target_critic, updates, period)
+        new_state = LearnerState(policy, target_policy, critic, target_critic, duals,
+                                 policy_opt, critic_opt, dual_opt, updates, key)
+        return new_state, metrics
+
+    def make_step(self):
+        """Jitted ``(state, batches [K, T, B, ...]) -> (state, metrics averaged over K)``."""
+
+        def run(state, batches):
+            state, metrics = jax.lax.scan(self.update, state, batches)
+            return state, jax.tree.map(lambda m: m.mean(axis=0), metrics)
+
+        return jax.jit(run, donate_argnums=0)

@@ -1,0 +1,88 @@
+"""The run folder: resolved config, metrics CSVs, learning-curve plot, parameters.
+
+    config.json      the full resolved RunConfig plus the environment spec
+    metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
+    learning_curve.png
+    params.msgpack   final target policy and critic (what `hmp eval` loads)
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import flax.serialization
+
+from hmp.config import RunConfig, from_dict, to_dict
+
+CONFIG, METRICS, CURVE, PARAMS = "config.json", "metrics.csv", "learning_curve.png", "params.msgpack"
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write to a temporary file beside ``path`` and rename it into place."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_config(run: Path, config: RunConfig, spec) -> None:
+    data = {"run": to_dict(config), "env_spec": dataclasses.asdict(spec)}
+    atomic_write(run / CONFIG, json.dumps(data, indent=2).encode())
+
+
+def read_config(run: Path) -> tuple[RunConfig, dict]:
+    path = Path(run) / CONFIG
+    if not path.is_file():
+        raise ValueError(f"{run} is not a run folder (no {CONFIG})")
+    data = json.loads(path.read_text())
+    return from_dict(RunConfig, data["run"]), data["env_spec"]
+
+
+class MetricsWriter:
+    """Appends rows to a CSV; the header is fixed by the first row written."""
+
+    def __init__(self, path: Path):
+        self.path, self.fields = path, None
+
+    def write(self, row: dict) -> None:
+        new = self.fields is None
+        if new:
+            self.fields = list(row)
+        with open(self.path, "w" if new else "a", newline="") as f:
+            writer = csv.DictWriter(f, self.fields, extrasaction="ignore")
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+
+def save_params(run: Path, policy, critic) -> None:
+    atomic_write(run / PARAMS, flax.serialization.msgpack_serialize(
+        {"policy": flax.serialization.to_state_dict(policy), "critic": flax.serialization.to_state_dict(critic)}))
+
+
+def load_params(run: Path) -> dict:
+    path = Path(run) / PARAMS
+    if not path.is_file():
+        raise ValueError(f"{run} has no saved parameters ({PARAMS})")
+    return flax.serialization.msgpack_restore(path.read_bytes())
+
+
+def plot_curve(run: Path, rows: list[dict], title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    steps = [r["env_steps"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, [r["eval_return"] for r in rows], marker="o")
+    ax.fill_between(steps, [r["eval_return"] - r["eval_return_std"] for r in rows],
+                    [r["eval_return"] + r["eval_return_std"] for r in rows], alpha=0.2)
+    ax.set(xlabel="environment steps", ylabel="evaluation return", title=title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(run / CURVE, dpi=100)
+    plt.close(fig)
