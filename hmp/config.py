@@ -83,7 +83,7 @@ class CriticConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    batch_size: int = 64  # sequences per update
+    batch_size: int = 32  # sequences per update (x T steps x N samples: sized for a 2-core CPU)
     target_update_period: int = 100  # updates between copies of policy and critic to the targets
     grad_clip: float = 40.0
     updates_per_call: int = 8  # updates scanned inside one jitted call

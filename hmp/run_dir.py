@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import os
 from pathlib import Path
@@ -44,20 +45,25 @@ def read_config(run: Path) -> tuple[RunConfig, dict]:
 
 
 class MetricsWriter:
-    """Appends rows to a CSV; the header is fixed by the first row written."""
+    """Writes rows to a CSV. Columns that appear later (training metrics start after the first
+    evaluation) widen the header; the file is then rewritten atomically, empty cells for the past."""
 
     def __init__(self, path: Path):
-        self.path, self.fields = path, None
+        self.path, self.fields, self.rows = path, [], []
 
     def write(self, row: dict) -> None:
-        new = self.fields is None
-        if new:
-            self.fields = list(row)
-        with open(self.path, "w" if new else "a", newline="") as f:
-            writer = csv.DictWriter(f, self.fields, extrasaction="ignore")
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        self.rows.append(row)
+        widened = [k for k in row if k not in self.fields]
+        self.fields += widened
+        if widened or len(self.rows) == 1:
+            buffer = io.StringIO()
+            writer = csv.DictWriter(buffer, self.fields)
+            writer.writeheader()
+            writer.writerows(self.rows)
+            atomic_write(self.path, buffer.getvalue().encode())
+        else:
+            with open(self.path, "a", newline="") as f:
+                csv.DictWriter(f, self.fields).writerow(row)
 
 
 def save_params(run: Path, policy, critic) -> None:

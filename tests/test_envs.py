@@ -1,0 +1,186 @@
+"""Environment families: shapes, action range, episode-end semantics, seeding, registry."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+# The offline Menagerie copy sits next to the repository (also in CI).
+os.environ.setdefault("MENAGERIE_ROOT", str(Path(__file__).resolve().parents[2] / "shared" / "menagerie"))
+
+from hmp.envs import FAMILIES, list_envs, make_env  # noqa: E402
+from hmp.envs.anymal import NOMINAL_HEIGHT, STAND, AnymalEnv  # noqa: E402
+from hmp.envs.gym import GymEnv  # noqa: E402
+
+EXAMPLES = {  # name -> (obs_dim, action_dim, episode_steps)
+    "dmc:cartpole-swingup": (5, 1, 1000),
+    "gym:Hopper-v5": (11, 3, 1000),
+    "metaworld:reach-v3": (39, 4, 500),
+    "anymal:walk": (45, 12, 1000),
+}
+
+
+def run_until_end(env, action, max_steps):
+    for t in range(1, max_steps + 1):
+        step = env.step(action)
+        if step.terminated or step.truncated:
+            return t, step
+    return max_steps, step
+
+
+@pytest.mark.parametrize("name", list(EXAMPLES))
+def test_shapes_dtypes_and_action_range(name):
+    env = make_env(name, seed=0)
+    obs_dim, action_dim, episode_steps = EXAMPLES[name]
+    assert (env.spec.name, env.spec.obs_dim, env.spec.action_dim, env.spec.episode_steps) == \
+        (name, obs_dim, action_dim, episode_steps)
+    obs = env.reset()
+    assert obs.shape == (obs_dim,) and obs.dtype == np.float32
+    rng = np.random.default_rng(0)
+    for action in [-np.ones(action_dim), np.ones(action_dim), *rng.uniform(-1, 1, (5, action_dim))]:
+        step = env.step(action)
+        assert step.obs.shape == (obs_dim,) and step.obs.dtype == np.float32
+        assert np.isfinite(step.obs).all() and np.isfinite(step.reward)
+        assert isinstance(step.terminated, bool) and isinstance(step.truncated, bool)
+    env.close()
+
+
+@pytest.mark.parametrize("name", list(EXAMPLES))
+def test_same_seed_same_first_obs(name):
+    np.testing.assert_array_equal(make_env(name, seed=3).reset(), make_env(name, seed=3).reset())
+
+
+def test_dmc_time_limit_truncates():
+    env = make_env("dmc:cartpole-swingup", seed=0)
+    env.reset()
+    t, step = run_until_end(env, np.zeros(1), 1001)
+    assert (t, step.terminated, step.truncated) == (1000, False, True)
+
+
+def test_gym_actions_rescaled_to_bounds():
+    env = GymEnv("InvertedPendulum-v5", seed=0)  # Box(-3, 3)
+    env.reset()
+    env.step(np.ones(1))
+    assert env._env.unwrapped.data.ctrl[0] == pytest.approx(3.0)
+    env.step(np.zeros(1))
+    assert env._env.unwrapped.data.ctrl[0] == pytest.approx(0.0)
+
+
+def test_gym_hopper_falls_terminated_and_time_limit_truncates():
+    env = make_env("gym:Hopper-v5", seed=0)
+    env.reset()
+    t, step = run_until_end(env, np.ones(3), 200)  # full torque everywhere: it topples
+    assert step.terminated and not step.truncated and t < 200
+    short = GymEnv("Hopper-v5", seed=0, max_episode_steps=5)
+    short.reset()
+    t, step = run_until_end(short, np.zeros(3), 10)
+    assert (t, step.terminated, step.truncated) == (5, False, True)
+    assert "x_velocity" in step.info
+
+
+def test_gym_seeds_differ():
+    assert not np.array_equal(make_env("gym:Hopper-v5", seed=0).reset(), make_env("gym:Hopper-v5", seed=1).reset())
+
+
+def test_metaworld_success_and_500_step_truncation():
+    env = make_env("metaworld:reach-v3", seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for t in range(1, 501):
+        step = env.step(rng.uniform(-1, 1, 4))
+        assert step.info["success"] in (0.0, 1.0)
+        assert not step.terminated and step.truncated == (t == 500)
+
+
+def test_anymal_stands_at_zero_action():
+    env = make_env("anymal:walk", seed=0)
+    env.reset()
+    heights = []
+    for _ in range(100):  # 2 s at 50 Hz
+        step = env.step(np.zeros(12))
+        assert not step.terminated and 0.0 <= step.reward <= 1.0
+        heights.append(env._data.qpos[2])
+    assert np.all(np.abs(np.array(heights) - NOMINAL_HEIGHT) < 0.1)  # dropping in, settling
+    assert np.all(np.abs(np.array(heights[25:]) - NOMINAL_HEIGHT) < 0.02)  # after 0.5 s
+    assert abs(step.info["forward_velocity"]) < 0.05
+    assert step.obs[8] == pytest.approx(-1.0, abs=0.01)  # gravity straight down the base's z
+
+
+def test_anymal_pose_is_left_right_symmetric():
+    env = AnymalEnv("walk", seed=0)
+    data = env._data
+    data.qpos[7:] = STAND
+    mujoco.mj_kinematics(env._model, data)
+    rot = data.xmat[1].reshape(3, 3)
+    feet = (data.geom_xpos[env._feet] - data.qpos[:3]) @ rot  # LF, RF, LH, RH in the base frame
+    np.testing.assert_allclose(feet[0], feet[1] * [1, -1, 1], atol=1e-3)  # left mirrors right
+    np.testing.assert_allclose(feet[0], feet[2] * [-1, 1, 1], atol=1e-3)  # front mirrors hind
+    assert feet[0, 0] > 0 and feet[0, 1] > 0  # LF is front-left: +x forward, +y left
+
+
+def test_anymal_falls_terminated_and_time_limit_truncates():
+    env = make_env("anymal:run", seed=0)
+    env.reset()
+    t, step = run_until_end(env, np.ones(12), 200)  # every joint to its +0.5 rad offset: collapses
+    assert step.terminated and not step.truncated and t < 200
+    short = AnymalEnv("walk", seed=0, episode_steps=20)
+    short.reset()
+    t, step = run_until_end(short, np.zeros(12), 30)
+    assert (t, step.terminated, step.truncated) == (20, False, True)
+
+
+def test_anymal_seeds_differ_and_reward_in_unit_interval():
+    assert not np.array_equal(make_env("anymal:walk", seed=0).reset(), make_env("anymal:walk", seed=1).reset())
+    env = make_env("anymal:walk", seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        step = env.step(rng.uniform(-1, 1, 12))
+        assert 0.0 <= step.reward <= 1.0
+        if step.terminated:
+            env.reset()
+
+
+def test_anymal_needs_menagerie_root(monkeypatch):
+    monkeypatch.delenv("MENAGERIE_ROOT")
+    with pytest.raises(FileNotFoundError, match="MENAGERIE_ROOT"):
+        make_env("anymal:walk")
+    monkeypatch.setenv("MENAGERIE_ROOT", "/nonexistent")
+    with pytest.raises(FileNotFoundError, match="MENAGERIE_ROOT"):
+        make_env("anymal:walk")
+
+
+def test_registry_lists_every_family():
+    assert FAMILIES == ("dmc", "gym", "metaworld", "anymal")
+    names = list_envs()
+    for family in FAMILIES:
+        assert list_envs(family) and set(list_envs(family)) <= set(names)
+    for name in EXAMPLES:
+        assert name in names
+    assert {"gym:HalfCheetah-v5", "gym:Walker2d-v5", "gym:Ant-v5", "gym:Humanoid-v5"} <= set(names)
+    assert all(n.endswith("-v3") for n in list_envs("metaworld"))
+    assert list_envs("anymal") == ["anymal:walk", "anymal:run"]
+
+
+@pytest.mark.parametrize("typo, suggestion", [
+    ("dmc:cartpole-swingupp", "dmc:cartpole-swingup"),
+    ("gym:Hoper-v5", "gym:Hopper-v5"),
+    ("metaworld:reach-v2", "metaworld:reach-v3"),
+    ("anymal:wlak", "anymal:walk"),
+    ("anymall:walk", "anymal:walk"),
+])
+def test_unknown_names_suggest_close_matches(typo, suggestion):
+    with pytest.raises(ValueError, match=suggestion):
+        make_env(typo)
+
+
+def test_families_import_lazily():
+    code = ("import sys; from hmp.envs import make_env; make_env('dmc:cartpole-swingup').reset(); "
+            "print(sorted({'gymnasium', 'metaworld'} & set(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

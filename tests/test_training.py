@@ -1,0 +1,87 @@
+"""End to end: a short training run, the learner fitting its critic, the run folder, `hmp eval`."""
+import csv
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import TINY
+from hmp.cli import main
+from hmp.config import RunConfig, apply_overrides, preset
+from hmp.envs import make_env
+from hmp.learner import Learner
+from hmp.networks import build_networks
+from hmp.replay import SequenceReplay
+
+
+def test_critic_loss_decreases_on_fixed_data():
+    """With the targets frozen, repeated updates fit the Retrace targets: the critic loss falls."""
+    cfg = apply_overrides(RunConfig(agent=preset("hmp-nc")), TINY + ["learner.target_update_period=100000"]).agent
+    env = make_env("dmc:cartpole-swingup", 0, 2)
+    mixture, policy_net, critic_net = build_networks(cfg, env.spec.action_dim)
+    learner = Learner(cfg, mixture, policy_net, critic_net)
+    replay = SequenceReplay(2000, env.spec.obs_dim, env.spec.action_dim, cfg.critic.retrace_steps)
+    rng = np.random.default_rng(0)
+    obs = env.reset()
+    for _ in range(600):
+        action = rng.uniform(-1, 1, env.spec.action_dim)
+        step = env.step(action)
+        replay.add(obs=obs, action=action, reward=step.reward, discount=1.0, end=float(step.truncated),
+                   next_obs=step.obs, behaviour_log_prob=math.log(0.5))
+        obs = env.reset() if step.truncated else step.obs
+    state = learner.init(jax.random.PRNGKey(0), env.spec.obs_dim)
+    step_fn = learner.make_step()
+    batches = replay.sample(rng, cfg.learner.batch_size, cfg.learner.updates_per_call)
+    losses = []
+    for _ in range(60):
+        state, metrics = step_fn(state, batches)
+        losses.append(float(metrics["critic_loss"]))
+    assert all(np.isfinite(losses))
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+
+
+def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["train", "--env", "dmc:cartpole-swingup", "--preset", "hmp-nkcd", "--steps", "3000", "--out", str(run),
+            "--no-progress", "--set", "eval_every=1500", "--set", "eval_episodes=1"]
+    for item in TINY:
+        args += ["--set", item]
+    assert main(args) == 0
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "params.msgpack"):
+        assert (run / name).is_file(), name
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert [int(r["env_steps"]) for r in rows] == [0, 1500, 3000]
+    last = rows[-1]
+    for column in ("eval_return", "critic_loss", "policy_loss", "temperature", "multiplier/selector",
+                   "kl/c1.a", "train_usage_3", "eval_usage_0"):
+        assert np.isfinite(float(last[column])), column
+    assert int(last["updates"]) > 0
+    assert abs(sum(float(last[f"eval_usage_{i}"]) for i in range(4)) - 1.0) < 1e-6
+
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "over 2 episodes" in out and "component 3 (discrete_gaussian)" in out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "--env", "dmc:cartpole-swingupp"], "did you mean dmc:cartpole-swingup"),
+    (["train", "--env", "nosuch:thing"], "unknown environment"),
+    (["train", "--preset", "nope"], "unknown preset"),
+    (["train", "--set", "critic.no_such_field=1"], "unknown config key"),
+    (["train", "--set", "seed=abc"], "expected an integer"),
+    (["train", "--mixture", "categorical:n_bins=1"], "n_bins must be an integer >= 2"),
+    (["train", "--mixture", "gaussian:sigma_ini=0"], "sigma_ini must be > 0"),
+    (["train", "--mixture", "kumaraswamy:c_ini=-1"], "c_ini must be > 0"),
+    (["train", "--mixture", "laplace"], "unknown head kind"),
+    (["train", "--set", "components=[]"], "mixture is empty"),
+    (["eval", "/nonexistent/run"], "not a run folder"),
+])
+def test_bad_input_is_one_line_and_exit_2(args, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(args + (["--out", str(tmp_path / "run")] if args[0] == "train" else [])) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "run").exists() and not (tmp_path / "runs").exists()  # nothing half-written
