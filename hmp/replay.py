@@ -40,8 +40,8 @@ class SequenceReplay:
         return {f: self.data[f][index] for f in FIELDS}
 
     def state(self) -> dict:
-        """Contents for a checkpoint (only the filled part)."""
-        return {"size": self.size, "cursor": self.cursor, **{f: v[: self.size] for f, v in self.data.items()}}
+        """Contents for a checkpoint (copies of the filled part)."""
+        return {"size": self.size, "cursor": self.cursor, **{f: v[: self.size].copy() for f, v in self.data.items()}}
 
     def restore(self, state: dict) -> None:
         self.size, self.cursor = int(state["size"]), int(state["cursor"])

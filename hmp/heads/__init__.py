@@ -12,10 +12,10 @@ __all__ = ["DELTA", "HEAD_KINDS", "Head", "make_head", "CategoricalHead", "Discr
 
 
 def make_head(kind: str, action_dim: int, *, sigma_ini: float = 1.0, c_ini: float = 1.0,
-              n_bins: int = 5) -> Head:
+              n_bins: int = 5, clip_samples: bool = True) -> Head:
     """Build a head of the named family with the hyperparameters it uses."""
     if kind == "gaussian":
-        return GaussianHead(action_dim, sigma_ini=sigma_ini)
+        return GaussianHead(action_dim, sigma_ini=sigma_ini, clip_samples=clip_samples)
     if kind == "kumaraswamy":
         return KumaraswamyHead(action_dim, c_ini=c_ini)
     if kind == "categorical":

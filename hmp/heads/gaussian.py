@@ -18,10 +18,13 @@ class GaussianHead:
     Samples are clipped to [-1, 1], the action the environment executes; replay stores that value
     and every density is evaluated on it, at acting and at learning time alike. The density of a
     clipped sample is the Gaussian density at the bound (a pseudo-density for the point mass).
+    With ``clip_samples=False`` (used with MPO's action penalisation) samples stay unbounded and
+    the environment and critic clip them.
     """
 
     action_dim: int
     sigma_ini: float = 1.0
+    clip_samples: bool = True
     groups: tuple[str, ...] = ("mean", "scale")
 
     def __post_init__(self):
@@ -37,7 +40,8 @@ class GaussianHead:
 
     def sample(self, key: jax.Array, params: Params) -> jax.Array:
         noise = jax.random.normal(key, params["mean"].shape)
-        return jnp.clip(params["mean"] + params["scale"] * noise, -1.0, 1.0)
+        action = params["mean"] + params["scale"] * noise
+        return jnp.clip(action, -1.0, 1.0) if self.clip_samples else action
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
         z = (action - params["mean"]) / params["scale"]

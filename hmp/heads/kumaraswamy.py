@@ -3,7 +3,8 @@
 f(x; a, b) = a b x^(a-1) (1 - x^a)^(b-1), x = (action + 1) / 2. Sampling is an exact inverse-CDF
 transform, which makes the KL easy to estimate well: KL(p || q) = int_0^1 log p(x_u) - log q(x_u) du
 with x_u = F_p^{-1}(u), computed per dimension by Gauss-Legendre quadrature in u (deterministic
-and differentiable; tested against a large Monte-Carlo estimate).
+and differentiable; evaluated in log space so that small shapes stay exact; tested against a
+large Monte-Carlo estimate).
 """
 from __future__ import annotations
 
@@ -29,6 +30,13 @@ def _log_density_unit(a: jax.Array, b: jax.Array, x: jax.Array) -> jax.Array:
     log_x = jnp.log(x)
     log_one_minus_xa = jnp.log(-jnp.expm1(a * log_x))
     return jnp.log(a) + jnp.log(b) + (a - 1.0) * log_x + (b - 1.0) * log_one_minus_xa
+
+
+def _log1mexp(z: jax.Array) -> jax.Array:
+    """log(1 - exp(z)) for z < 0, stable at both ends (double where keeps gradients finite)."""
+    near_zero = z > -0.6931
+    return jnp.where(near_zero, jnp.log(-jnp.expm1(jnp.where(near_zero, z, -1.0))),
+                     jnp.log1p(-jnp.exp(jnp.where(near_zero, -1.0, z))))
 
 
 def _inverse_cdf(a: jax.Array, b: jax.Array, u: jax.Array) -> jax.Array:
@@ -75,7 +83,16 @@ class KumaraswamyHead:
         return 2.0 * x - 1.0
 
     def kl(self, p: Params, q: Params) -> jax.Array:
+        # In log space from u, without clipping, so that small shapes (mass piled at an end) stay
+        # exact: y = log(1 - x^a_p) = log(1 - u) / b_p and log x = log(1 - e^y) / a_p.
         a_p, b_p = p["a"][..., None], p["b"][..., None]  # [..., D, 1]
-        x = _inverse_cdf(a_p, b_p, _U_NODES)  # [..., D, Q]
-        log_ratio = _log_density_unit(a_p, b_p, x) - _log_density_unit(q["a"][..., None], q["b"][..., None], x)
-        return jnp.sum(log_ratio @ _U_WEIGHTS, axis=-1)
+        a_q, b_q = q["a"][..., None], q["b"][..., None]
+        y = jnp.log1p(-_U_NODES) / b_p  # [..., D, Q]
+        log_x = _log1mexp(y) / a_p
+        # log(1 - x^a_q); where e^y underflows, 1 - x^a_q = 1 - (1 - e^y)^(a_q/a_p) ~ (a_q/a_p) e^y.
+        deep = y < -20.0
+        log_one_minus_xq = jnp.where(deep, jnp.log(a_q / a_p) + y,
+                                     _log1mexp(jnp.where(deep, -1.0, a_q * log_x)))
+        log_p = jnp.log(a_p) + jnp.log(b_p) + (a_p - 1.0) * log_x + (b_p - 1.0) * y
+        log_q = jnp.log(a_q) + jnp.log(b_q) + (a_q - 1.0) * log_x + (b_q - 1.0) * log_one_minus_xq
+        return jnp.sum((log_p - log_q) @ _U_WEIGHTS, axis=-1)
