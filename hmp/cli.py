@@ -1,7 +1,9 @@
 """Command line: ``hmp train``, ``hmp eval``, ``hmp envs``, ``hmp presets``.
 
-Bad input (unknown environment, preset or config key, invalid head parameters) prints one line
-on stderr and exits with status 2 before anything is written.
+Bad input (unknown environment, preset or config key, invalid head parameters, an --out folder
+holding another run, a missing or corrupt checkpoint to resume) prints one line on stderr and
+exits with status 2 before anything is written. A NaN or Inf during training exits with status 3,
+a run stopped by SIGINT / SIGTERM with 128 + the signal number, after writing a checkpoint.
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-USAGE_ERROR = 2
+USAGE_ERROR, NON_FINITE = 2, 3
 
 
 class _Parser(argparse.ArgumentParser):
@@ -28,14 +30,18 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     train = sub.add_parser("train", help="train an agent and write a run folder")
-    train.add_argument("--env", default="dmc:cartpole-swingup", help="family:name, see `hmp envs`")
-    train.add_argument("--preset", default="hmp-nkcd", help="mpo, rhpo, hmp-nc, hmp-nkcd (see `hmp presets`)")
+    # No defaults here (RunConfig's apply), so that --resume can tell which flags were given.
+    train.add_argument("--env", help="family:name, see `hmp envs` (default dmc:cartpole-swingup)")
+    train.add_argument("--preset", help="mpo, rhpo, hmp-nc, hmp-nkcd (see `hmp presets`; default hmp-nkcd)")
     train.add_argument("--mixture", nargs="+", metavar="KIND[:key=value,...]",
                        help="compose the mixture instead of the preset's, e.g. gaussian:sigma_ini=0.3 "
                             "categorical:n_bins=2,learning_rate=1e-3")
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--steps", type=int, default=100_000, help="environment steps, action repeat included")
+    train.add_argument("--seed", type=int, help="default 0")
+    train.add_argument("--steps", type=int, help="environment steps, action repeat included (default 100000)")
     train.add_argument("--out", help="run folder (default runs/<env>-<preset>-seed<seed>-<time>)")
+    train.add_argument("--overwrite", action="store_true", help="start again in an --out folder that holds a run")
+    train.add_argument("--resume", metavar="RUN", help="continue the run in folder RUN from its checkpoint, "
+                                                       "with its saved config")
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="override any config field, e.g. --set critic.learning_rate=1e-4 "
                             "--set components.0.sigma_ini=0.5 (see docs/CONFIG.md)")
@@ -56,11 +62,13 @@ def _build_parser() -> argparse.ArgumentParser:
 def _resolve_train_config(args):
     from hmp.config import RunConfig, apply_overrides, parse_mixture, preset
     from hmp.envs import make_env
-    agent = preset(args.preset)
+    given = {k: v for k, v in (("env", args.env), ("preset", args.preset), ("seed", args.seed),
+                                ("steps", args.steps)) if v is not None}
+    agent = preset(given.get("preset", RunConfig.preset))
     if args.mixture:
         agent = dataclasses.replace(agent, components=parse_mixture(args.mixture))
-    config = RunConfig(env=args.env, preset=args.preset if not args.mixture else "custom", seed=args.seed,
-                       steps=args.steps, agent=agent, out=args.out)
+        given["preset"] = "custom"
+    config = RunConfig(**given, agent=agent, out=args.out)
     config = apply_overrides(config, args.overrides)
     config.validate()
     from hmp.networks import build_mixture
@@ -69,17 +77,66 @@ def _resolve_train_config(args):
     return config
 
 
+def _print_config(config) -> int:
+    import json
+    from hmp.config import to_dict
+    print(json.dumps(to_dict(config), indent=2))
+    return 0
+
+
 def _train(args) -> int:
+    if args.resume is not None:
+        return _resume(args)
     config = _resolve_train_config(args)
     if args.print_config:
-        import json
-        from hmp.config import to_dict
-        print(json.dumps(to_dict(config), indent=2))
-        return 0
-    from hmp.train import train
+        return _print_config(config)
+    from hmp import run_dir
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run = Path(config.out or f"runs/{config.env.replace(':', '-')}-{config.preset}-seed{config.seed}-{stamp}")
-    rows = train(config, run, progress=not args.no_progress)
+    if run.exists() and not run.is_dir():
+        raise ValueError(f"--out {run} is a file, not a folder")
+    if run_dir.holds_run(run) and not args.overwrite:
+        raise ValueError(f"{run} already holds a run; continue it with `hmp train --resume {run}` "
+                         "or start it again with --overwrite")
+    return _run_training(config, run, args)
+
+
+def _resume(args) -> int:
+    """Checks, in order: no conflicting flags, the folder, its config, its checkpoint (exit 2 each)."""
+    from hmp import checkpoint, run_dir
+    flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
+             "--steps": args.steps, "--out": args.out, "--set": args.overrides or None,
+             "--overwrite": args.overwrite or None}
+    conflicting = [flag for flag, value in flags.items() if value is not None]
+    if conflicting:
+        raise ValueError(f"--resume continues a run with its saved config; drop {', '.join(conflicting)}")
+    run = Path(args.resume)
+    if not run.is_dir():
+        raise ValueError(f"no run folder at {run}")
+    config, _ = run_dir.read_config(run)
+    saved = checkpoint.load(run)
+    if saved.config != config:
+        raise ValueError(f"{checkpoint.path(run)} was written with another config than {run / run_dir.CONFIG}; "
+                         "refusing to resume")
+    if args.print_config:
+        return _print_config(config)
+    if saved.finished:
+        print(f"{run} already finished ({saved.env_steps} of {config.steps} env steps); nothing to resume")
+        return 0
+    return _run_training(config, run, args, resume=saved)
+
+
+def _run_training(config, run: Path, args, resume=None) -> int:
+    from hmp.checkpoint import Interrupted, NonFiniteError
+    from hmp.train import train
+    try:
+        rows = train(config, run, progress=not args.no_progress, resume=resume)
+    except NonFiniteError as error:
+        print(f"hmp: error: {error}", file=sys.stderr)
+        return NON_FINITE
+    except Interrupted as stop:
+        print(f"hmp: {stop}", file=sys.stderr)
+        return stop.status
     best = max(rows, key=lambda r: r["eval_return"])
     print(f"run folder: {run}")
     print(f"final eval return {rows[-1]['eval_return']:.1f} at {rows[-1]['env_steps']} env steps; "
@@ -139,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     except (_UsageError, ValueError) as error:
         print(f"hmp: error: {error}", file=sys.stderr)
         return USAGE_ERROR
+    except KeyboardInterrupt:  # outside training (which checkpoints first), e.g. while compiling
+        print("hmp: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -119,13 +119,14 @@ class RunConfig:
     action_repeat: int = 2
     eval_every: int = 10_000  # environment steps between evaluations
     eval_episodes: int = 5
+    checkpoint_every: int = 20_000  # environment steps between checkpoints (each at the next episode end)
     agent: AgentConfig = AgentConfig()
     out: Optional[str] = None
 
     def validate(self) -> None:
         self.agent.validate()
-        if self.steps < 1 or self.action_repeat < 1 or self.eval_every < 1 or self.eval_episodes < 1:
-            raise ValueError("steps, action_repeat, eval_every and eval_episodes must be >= 1")
+        if min(self.steps, self.action_repeat, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:
+            raise ValueError("steps, action_repeat, eval_every, eval_episodes and checkpoint_every must be >= 1")
 
 
 def _check_network(what: str, layers, activation: str, learning_rate: float) -> None:

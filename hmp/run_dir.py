@@ -4,6 +4,7 @@
     metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
     learning_curve.png
     params.msgpack   final target policy and critic (what `hmp eval` loads)
+    checkpoint.msgpack  everything needed to continue the run (hmp/checkpoint.py)
 """
 from __future__ import annotations
 
@@ -19,16 +20,41 @@ import flax.serialization
 from hmp.config import RunConfig, from_dict, to_dict
 
 CONFIG, METRICS, CURVE, PARAMS = "config.json", "metrics.csv", "learning_curve.png", "params.msgpack"
+CHECKPOINT = "checkpoint.msgpack"
 
 
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temporary file beside ``path`` and rename it into place."""
+    """Write to a temporary file beside ``path``, fsync it and rename it into place: ``path`` holds
+    either its old or its new contents, whenever the process dies."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if hasattr(os, "O_DIRECTORY"):  # make the rename itself durable (POSIX)
+        fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+RUN_FILES = (CONFIG, METRICS, CURVE, PARAMS, CHECKPOINT)
+
+
+def holds_run(run: Path) -> bool:
+    return any((Path(run) / name).exists() for name in RUN_FILES)
+
+
+def clear(run: Path) -> None:
+    """Remove an earlier run's files, so that none of them is taken for the new run's."""
+    for name in RUN_FILES:
+        (Path(run) / name).unlink(missing_ok=True)
 
 
 def write_config(run: Path, config: RunConfig, spec) -> None:
@@ -40,27 +66,42 @@ def read_config(run: Path) -> tuple[RunConfig, dict]:
     path = Path(run) / CONFIG
     if not path.is_file():
         raise ValueError(f"{run} is not a run folder (no {CONFIG})")
-    data = json.loads(path.read_text())
-    return from_dict(RunConfig, data["run"]), data["env_spec"]
+    try:
+        data = json.loads(path.read_text())
+        return from_dict(RunConfig, data["run"]), data["env_spec"]
+    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        raise ValueError(f"{path} is not a readable run config ({type(error).__name__}: {error})") from None
 
 
 class MetricsWriter:
     """Writes rows to a CSV. Columns that appear later (training metrics start after the first
     evaluation) widen the header; the file is then rewritten atomically, empty cells for the past."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, rows: list[dict] | None = None):
+        """``rows``: those of a resumed run's checkpoint. The file is rewritten to hold exactly them
+        (rows written after that checkpoint are dropped: the resumed run writes them again)."""
         self.path, self.fields, self.rows = path, [], []
+        for row in rows or []:
+            self.rows.append(row)
+            self.fields += [k for k in row if k not in self.fields]
+        if self.rows:
+            self._rewrite()
+        elif rows is not None:
+            path.unlink(missing_ok=True)
+
+    def _rewrite(self) -> None:
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, self.fields)
+        writer.writeheader()
+        writer.writerows(self.rows)
+        atomic_write(self.path, buffer.getvalue().encode())
 
     def write(self, row: dict) -> None:
         self.rows.append(row)
         widened = [k for k in row if k not in self.fields]
         self.fields += widened
         if widened or len(self.rows) == 1:
-            buffer = io.StringIO()
-            writer = csv.DictWriter(buffer, self.fields)
-            writer.writeheader()
-            writer.writerows(self.rows)
-            atomic_write(self.path, buffer.getvalue().encode())
+            self._rewrite()
         else:
             with open(self.path, "a", newline="") as f:
                 csv.DictWriter(f, self.fields).writerow(row)

@@ -118,5 +118,12 @@ class AnymalEnv:
         truncated = not terminated and self._t >= self.spec.episode_steps
         return Step(self._observe(), reward, terminated, truncated, {"forward_velocity": float(lin[0])})
 
+    def get_state(self) -> dict:
+        """The joint-noise generator: ``reset`` rebuilds everything else (mj_resetData)."""
+        return {"rng": self._rng.bit_generator.state}
+
+    def set_state(self, state: dict) -> None:
+        self._rng.bit_generator.state = state["rng"]
+
     def close(self) -> None:
         pass

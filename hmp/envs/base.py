@@ -3,6 +3,10 @@
 Every family (dmc, gym, metaworld, anymal) adapts its simulator to ``Env``: float32 vector
 observations, actions in [-1, 1]^D, and the Gymnasium split of episode ends into *terminated*
 (no bootstrap) and *truncated* (time limit: bootstrap through it).
+
+Checkpoints (hmp/checkpoint.py) are written between episodes, before ``reset``. There every
+family's state is its random generator alone (``reset`` rebuilds the simulation from it), so
+``get_state`` / ``set_state`` capture and restore exactly that, as plain JSON-ready data.
 """
 from __future__ import annotations
 
@@ -38,6 +42,12 @@ class Env(Protocol):
     def step(self, action: np.ndarray) -> Step:
         """Apply action [D] in [-1, 1]."""
 
+    def get_state(self) -> dict:
+        """The random state that decides the next episodes, valid between episodes (before reset)."""
+
+    def set_state(self, state: dict) -> None:
+        """Restore ``get_state()``'s result; the next call is ``reset``."""
+
     def close(self) -> None: ...
 
 
@@ -63,6 +73,12 @@ class ActionRepeat:
             if step.terminated or step.truncated:
                 break
         return dataclasses.replace(step, reward=total)
+
+    def get_state(self) -> dict:
+        return self.env.get_state()
+
+    def set_state(self, state: dict) -> None:
+        self.env.set_state(state)
 
     def close(self) -> None:
         self.env.close()

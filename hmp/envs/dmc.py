@@ -40,5 +40,15 @@ class DMCEnv:
         terminated = bool(last and ts.discount == 0.0)
         return Step(self._flatten(ts.observation), float(ts.reward or 0.0), terminated, bool(last and not terminated), {})
 
+    def get_state(self) -> dict:
+        """The task's ``np.random.RandomState`` (MT19937): ``reset`` resets the physics
+        (mj_resetData) and draws the initial state from it, so between episodes it is all there is."""
+        name, keys, pos, has_gauss, cached_gaussian = self._env.task.random.get_state()
+        return {"random": [name, keys.tolist(), int(pos), int(has_gauss), float(cached_gaussian)]}
+
+    def set_state(self, state: dict) -> None:
+        name, keys, pos, has_gauss, cached_gaussian = state["random"]
+        self._env.task.random.set_state((name, np.asarray(keys, np.uint32), pos, has_gauss, cached_gaussian))
+
     def close(self) -> None:
         self._env.close()

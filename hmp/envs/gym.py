@@ -50,5 +50,21 @@ class GymEnv:
         scalars = {k: float(v) for k, v in info.items() if np.ndim(v) == 0}  # e.g. x_velocity
         return Step(np.asarray(obs, np.float32).ravel(), float(reward), bool(terminated), bool(truncated), scalars)
 
+    def get_state(self) -> dict:
+        """The env's ``np_random`` bit generator (``reset`` resets the MuJoCo data and draws the
+        initial state from it), or, before the first reset, the seed that reset will use."""
+        if self._seed is not None:
+            return {"seed": self._seed}
+        return {"np_random": self._env.unwrapped.np_random.bit_generator.state}
+
+    def set_state(self, state: dict) -> None:
+        if "seed" in state:
+            self._seed = state["seed"]
+            return
+        rng = np.random.default_rng()  # PCG64, the generator Gymnasium seeds
+        rng.bit_generator.state = state["np_random"]
+        self._env.unwrapped.np_random = rng
+        self._seed = None
+
     def close(self) -> None:
         self._env.close()

@@ -40,5 +40,15 @@ class MetaworldEnv:
         return Step(np.asarray(obs, np.float32), float(reward), bool(terminated), bool(truncated),
                     {"success": float(info["success"])})
 
+    def get_state(self) -> dict:
+        """Meta-World's own checkpoint (the task sampler's and the env's random generators) less
+        its task list, which the seed rebuilds: restoring never unpickles data from a file."""
+        _, saved = self._env.get_wrapper_attr("get_checkpoint")()
+        return {k: v for k, v in saved.items() if k != "tasks"}
+
+    def set_state(self, state: dict) -> None:
+        env_id, saved = self._env.get_wrapper_attr("get_checkpoint")()
+        self._env.get_wrapper_attr("load_checkpoint")([(env_id, {**saved, **state})])
+
     def close(self) -> None:
         self._env.close()

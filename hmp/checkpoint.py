@@ -1,0 +1,242 @@
+"""Checkpoints: everything a run needs to continue as if it had never stopped.
+
+``<run>/checkpoint.msgpack`` holds
+    learner   the whole LearnerState: online and target policy and critic, temperature and every
+              KL multiplier, all three optimiser states, the update counter, the learner's JAX key
+    replay    SequenceReplay.state(): the filled part of the buffer, its size and cursor
+    meta      (JSON text) the config, the loop's counters and bookkeeping (env and agent steps,
+              next evaluation and checkpoint, last training return, latest learner metrics, the
+              metrics rows so far, elapsed time), the numpy Generator's state (replay sampling),
+              the actor key, and the training and evaluation environments' random states.
+
+When: only between episodes, just before ``env.reset()``. There an environment's whole state is
+its random generator (``reset`` rebuilds the simulation from it, envs/base.py), so restoring it
+continues the run bit-for-bit: same parameters, same metrics rows (``wall_time_s`` apart). A
+checkpoint is due every ``checkpoint_every`` env steps (at the next episode end), and SIGINT or
+SIGTERM asks for one: the run finishes its episode, writes it and exits with 128 + the signal
+number; a second signal stops at once and keeps the previous checkpoint. The last one, written
+after the final evaluation, is marked finished.
+
+File layout: 8 bytes magic, uint32 format version, uint64 payload length, the payload's SHA-256
+(32 bytes), then the payload, a flax.serialization msgpack map (arrays keep dtype and shape).
+The write is atomic (temp file, fsync, rename, run_dir.atomic_write), so a kill mid-write
+leaves the previous checkpoint. A wrong magic, version, length or checksum is refused with one
+line (CheckpointError, a ValueError: exit status 2 on the command line), never half-loaded.
+
+Why flax.serialization and not orbax: the state is a few small pytrees plus a replay buffer on
+one host, which one msgpack file holds; flax is already a dependency, and a single byte string is
+easy to checksum and to write atomically. Orbax (tensorstore, async multi-host sharded saves)
+brings many dependencies for nothing this run needs. The meta part is JSON inside the msgpack
+because numpy's PCG64 state holds 128-bit integers that msgpack cannot, and JSON keeps floats
+(NaN included) exact.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import signal
+import struct
+import threading
+from pathlib import Path
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hmp import run_dir
+from hmp.config import RunConfig, from_dict, to_dict
+
+FILENAME = run_dir.CHECKPOINT
+FORMAT_VERSION = 1
+_MAGIC = b"HMPCKPT\x00"
+_HEADER = struct.Struct("<8sIQ32s")  # magic, format version, payload length, sha256(payload)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, truncated, corrupt or from another format or run."""
+
+
+class NonFiniteError(RuntimeError):
+    """A NaN or Inf in a loss, a parameter or the environment's output stopped the run."""
+
+
+class Interrupted(Exception):
+    """A signal stopped the run; ``status`` is the exit status, 128 + the signal number."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.status = 128 + signum
+
+
+@dataclasses.dataclass
+class Loop:
+    """The training loop's counters and bookkeeping, all of it saved in a checkpoint."""
+
+    env_steps: int = 0
+    agent_steps: int = 0
+    next_eval: int = 0  # env steps of the next evaluation
+    next_checkpoint: int = 0  # env steps after which the next episode end writes a checkpoint
+    episode_return: float = 0.0  # of the episode under way
+    recent_return: float = float("nan")  # of the last finished training episode
+    train_metrics: dict = dataclasses.field(default_factory=dict)  # the latest learner call's
+    rows: list = dataclasses.field(default_factory=list)  # metrics rows so far
+    elapsed_s: float = 0.0  # wall time of the run before this process
+    saved_at: int | None = None  # env steps of the last checkpoint written (restore: this one's)
+
+
+# ----- the file ----------------------------------------------------------------------------------
+
+def encode(tree: dict) -> bytes:
+    payload = flax.serialization.msgpack_serialize(tree)
+    return _HEADER.pack(_MAGIC, FORMAT_VERSION, len(payload), hashlib.sha256(payload).digest()) + payload
+
+
+def decode(data: bytes, where: str = "checkpoint") -> dict:
+    """The tree ``encode`` wrote, or CheckpointError (one line) for anything else."""
+    if len(data) < _HEADER.size:
+        raise CheckpointError(f"{where} is truncated ({len(data)} bytes); refusing to load it")
+    magic, version, length, digest = _HEADER.unpack_from(data)
+    if magic != _MAGIC:
+        raise CheckpointError(f"{where} is not an hmp checkpoint; refusing to load it")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"{where} has format version {version}; this hmp reads version {FORMAT_VERSION}")
+    payload = data[_HEADER.size:]
+    if len(payload) != length:
+        raise CheckpointError(f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); "
+                              "refusing to load it")
+    if hashlib.sha256(payload).digest() != digest:
+        raise CheckpointError(f"{where} is corrupt (checksum mismatch); refusing to load it")
+    try:
+        return flax.serialization.msgpack_restore(payload)
+    except Exception as error:  # noqa: BLE001 (the checksum matched: a writer bug, still refused)
+        raise CheckpointError(f"{where} cannot be decoded ({type(error).__name__}); refusing to load it") from None
+
+
+def path(run: Path) -> Path:
+    return Path(run) / FILENAME
+
+
+def save(run: Path, tree: dict) -> None:
+    run_dir.atomic_write(path(run), encode(tree))
+
+
+@dataclasses.dataclass(frozen=True)
+class Checkpoint:
+    """A decoded checkpoint (``load``); ``restore`` puts its contents back into a new run's objects."""
+
+    meta: dict
+    learner: dict
+    replay: dict
+    where: str
+
+    @property
+    def config(self) -> RunConfig:
+        return from_dict(RunConfig, self.meta["config"])
+
+    @property
+    def env_steps(self) -> int:
+        return self.meta["loop"]["env_steps"]
+
+    @property
+    def finished(self) -> bool:
+        return self.meta["finished"]
+
+    def restore(self, template, replay, rng: np.random.Generator, env, eval_env):
+        """``(learner state, actor key, Loop)``; ``template`` is a fresh LearnerState of the same
+        config (its structure, shapes and dtypes are checked); replay, rng and envs in place."""
+        try:
+            state = flax.serialization.from_state_dict(template, self.learner)
+        except (KeyError, TypeError, ValueError) as error:
+            raise CheckpointError(f"{self.where} does not fit this config's learner ({error})") from None
+        leaves = jax.tree_util.tree_leaves_with_path(state)
+        for (where, saved), reference in zip(leaves, jax.tree.leaves(template), strict=True):
+            saved = np.asarray(saved)
+            if saved.shape != reference.shape or saved.dtype != reference.dtype:
+                raise CheckpointError(f"{self.where} does not fit this config: learner{jax.tree_util.keystr(where)} "
+                                      f"is {saved.dtype}{list(saved.shape)}, expected "
+                                      f"{reference.dtype}{list(reference.shape)}")
+        state = jax.tree.map(jnp.array, state)  # fresh device buffers (the learner step donates them)
+        size = int(self.replay.get("size", -1))
+        if not 0 <= size <= replay.capacity or "cursor" not in self.replay or any(
+                np.shape(self.replay.get(f)) != (size,) + v.shape[1:] for f, v in replay.data.items()):
+            raise CheckpointError(f"{self.where}: the replay buffer does not fit this config")
+        try:
+            loop = dataclasses.replace(Loop(**self.meta["loop"]), saved_at=self.env_steps)
+            rng.bit_generator.state = self.meta["numpy_rng"]
+            env.set_state(self.meta["env"])
+            eval_env.set_state(self.meta["eval_env"])
+            act_key = jnp.asarray(np.asarray(self.meta["act_key"], np.uint32))
+        except (KeyError, TypeError, ValueError) as error:
+            raise CheckpointError(f"{self.where}: unusable loop or random state ({error!r})") from None
+        replay.restore(self.replay)
+        return state, act_key, loop
+
+
+def load(run: Path) -> Checkpoint:
+    """The run's checkpoint, or CheckpointError with one line saying why not."""
+    file = path(run)
+    if not file.is_file():
+        raise CheckpointError(f"{run} has no checkpoint ({FILENAME}); nothing to resume")
+    tree = decode(file.read_bytes(), str(file))
+    try:
+        checkpoint = Checkpoint(json.loads(tree["meta"]), tree["learner"], tree["replay"], str(file))
+        if not all(isinstance(part, dict) for part in (checkpoint.meta, checkpoint.learner, checkpoint.replay)):
+            raise TypeError("meta, learner and replay must be maps")
+        _ = checkpoint.config, checkpoint.env_steps + 0, checkpoint.finished  # present and valid
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"{file} lacks parts of a checkpoint ({error}); refusing to load it") from None
+    return checkpoint
+
+
+def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator, env, eval_env, loop: Loop,
+            finished: bool = False) -> dict:
+    """The tree ``save`` writes. Refuses (NonFiniteError naming the first bad leaf) to capture a
+    learner state with a NaN or Inf, so that the checkpoint on disk is always a good one."""
+    learner = flax.serialization.to_state_dict(jax.device_get(state))
+    bad = [jax.tree_util.keystr(where) for where, leaf in jax.tree_util.tree_leaves_with_path(learner)
+           if np.issubdtype(np.asarray(leaf).dtype, np.floating) and not np.isfinite(leaf).all()]
+    if bad:
+        raise NonFiniteError(f"learner state {bad[0]} at learner update {int(state.updates)}")
+    meta = {"format": FORMAT_VERSION, "finished": finished, "config": to_dict(config),
+            "loop": dataclasses.asdict(loop), "numpy_rng": rng.bit_generator.state,
+            "act_key": np.asarray(act_key).tolist(), "env": env.get_state(), "eval_env": eval_env.get_state(),
+            "versions": {"jax": jax.__version__, "flax": flax.__version__, "numpy": np.__version__}}
+    return {"meta": json.dumps(meta), "learner": learner, "replay": replay.state()}
+
+
+# ----- stopping on a signal -----------------------------------------------------------------------
+
+class StopOnSignal:
+    """While active, SIGINT and SIGTERM set ``signum`` (the loop then checkpoints at the end of the
+    episode and raises ``interrupted()``); a second signal raises Interrupted at once."""
+
+    def __init__(self, run: Path, loop: Loop):
+        self.run, self.loop, self.signum, self._previous = run, loop, None, {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():  # signal handlers live there only
+            self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+    def _handle(self, signum, frame):
+        name = signal.Signals(signum).name
+        if self.signum is not None:
+            kept = (f"the checkpoint at env step {self.loop.saved_at} is kept: hmp train --resume {self.run}"
+                    if self.loop.saved_at is not None else "no checkpoint was written yet")
+            raise Interrupted(f"stopped by a second {name} before the next checkpoint; {kept}", signum)
+        self.signum = signum
+        # os.write, not print: a handler may run while the main thread is printing (tqdm).
+        os.write(2, f"\nhmp: {name}: finishing this episode to write a checkpoint (send it again to stop "
+                    f"at once)\n".encode())
+
+    def interrupted(self) -> Interrupted:
+        name = signal.Signals(self.signum).name
+        return Interrupted(f"stopped by {name} at env step {self.loop.env_steps}, checkpoint written; "
+                           f"continue with: hmp train --resume {self.run}", self.signum)

@@ -1,0 +1,435 @@
+"""Checkpoints and resuming: bit-exact continuation after SIGTERM or SIGKILL, refused corrupt or
+conflicting input, atomic writes, the non-finite guard, environment random state, round trips.
+
+The training runs are tiny (TINY, the mpo preset, action repeat 8: 125 agent steps per cartpole episode,
+checkpoints at env steps 1000 and 2000, 3000 steps in all) and share one JAX compilation cache
+(this module only), so that only the first run pays for compiling.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+import hmp.train
+from conftest import TINY
+from hmp import checkpoint, run_dir
+from hmp.cli import main
+from hmp.config import RunConfig, apply_overrides, from_dict, preset, to_dict
+from hmp.envs import make_env
+from hmp.replay import FIELDS, SequenceReplay
+
+REPO = Path(__file__).resolve().parents[1]
+SETTINGS = TINY + ["eval_every=1500", "eval_episodes=1", "action_repeat=8", "learner.min_replay=50",
+                   "checkpoint_every=1000"]
+ARGS = ["--env", "dmc:cartpole-swingup", "--preset", "mpo", "--steps", "3000", "--no-progress"]
+for _item in SETTINGS:
+    ARGS += ["--set", _item]
+
+
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    """A persistent JAX compilation cache for this module's runs (and its subprocess), reset after."""
+    from jax.experimental.compilation_cache import compilation_cache
+    folder = tmp_path_factory.mktemp("jax-cache")
+    previous = jax.config.jax_persistent_cache_min_compile_time_secs
+    compilation_cache.set_cache_dir(str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    yield folder
+    compilation_cache.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", None)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
+
+
+@pytest.fixture(scope="module")
+def reference(compile_cache, tmp_path_factory):
+    """Run A: uninterrupted."""
+    run = tmp_path_factory.mktemp("A") / "run"
+    assert main(["train", "--out", str(run)] + ARGS) == 0
+    return run
+
+
+def rows_without_wall_time(run: Path) -> list[dict]:
+    return [{k: v for k, v in row.items() if k != "wall_time_s"} for row in csv.DictReader(open(run / "metrics.csv"))]
+
+
+def leaves(tree) -> list[tuple[str, np.ndarray]]:
+    return [(jax.tree_util.keystr(p), np.asarray(x)) for p, x in jax.tree_util.tree_leaves_with_path(tree)]
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    """Bit-identical: final parameters, metrics rows (wall time apart), and the final checkpoints'
+    whole learner state, replay buffer and random states."""
+    assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
+    assert rows_without_wall_time(a) == rows_without_wall_time(b)
+    ca, cb = checkpoint.load(a), checkpoint.load(b)
+    assert ca.finished and cb.finished
+    for (pa, xa), (pb, xb) in zip(leaves(ca.learner), leaves(cb.learner), strict=True):
+        assert pa == pb and xa.dtype == xb.dtype and xa.tobytes() == xb.tobytes(), pa
+    for f in FIELDS:
+        assert ca.replay[f].tobytes() == cb.replay[f].tobytes(), f
+    for part in ("numpy_rng", "env", "eval_env", "act_key"):
+        assert ca.meta[part] == cb.meta[part], part
+    loop_a, loop_b = (dict(c.meta["loop"], elapsed_s=0, saved_at=0, rows=0) for c in (ca, cb))
+    assert loop_a == loop_b
+
+
+def assert_replay_is_prefix(saved: checkpoint.Checkpoint, final: checkpoint.Checkpoint) -> None:
+    """The replay at the resume point is the uninterrupted run's at that point (nothing is ever
+    overwritten in these short runs, so it is a prefix of the final buffer)."""
+    size = int(saved.replay["size"])
+    assert size == saved.env_steps // 8 and int(final.replay["size"]) > size
+    for f in FIELDS:
+        assert saved.replay[f].tobytes() == final.replay[f][:size].tobytes(), f
+
+
+class SendSignals:
+    """A training environment that sends this process signals after given env.step calls."""
+
+    def __init__(self, env, signals: dict[int, int]):
+        self.env, self.signals, self.calls, self.spec = env, signals, 0, env.spec
+
+    def reset(self):
+        return self.env.reset()
+
+    def step(self, action):
+        self.calls += 1
+        if self.calls in self.signals:
+            os.kill(os.getpid(), self.signals[self.calls])
+        return self.env.step(action)
+
+    def get_state(self):
+        return self.env.get_state()
+
+    def set_state(self, state):
+        self.env.set_state(state)
+
+    def close(self):
+        self.env.close()
+
+
+def wrap_training_env(monkeypatch, wrap):
+    """Wrap the first env train() makes (the training env; the second is the evaluation env)."""
+    made = []
+
+    def make(name, seed=0, action_repeat=1):
+        env = make_env(name, seed, action_repeat)
+        made.append(env)
+        return wrap(env) if len(made) == 1 else env
+
+    monkeypatch.setattr(hmp.train, "make_env", make)
+
+
+# ----- bit-exact resume ---------------------------------------------------------------------------
+
+def test_sigterm_checkpoints_at_episode_end_and_resume_is_bit_exact(reference, tmp_path, monkeypatch, capsys):
+    run = tmp_path / "B"
+    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))  # env step 1200
+    assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGTERM
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"hmp: stopped by SIGTERM at env step 2000, checkpoint written; " \
+                      f"continue with: hmp train --resume {run}"
+    saved = checkpoint.load(run)
+    assert saved.env_steps == 2000 and not saved.finished and not (run / "params.msgpack").exists()
+    monkeypatch.undo()
+
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert_same_run(reference, run)
+    assert_replay_is_prefix(saved, checkpoint.load(reference))
+
+
+def test_sigkill_midway_then_resume_is_bit_exact(reference, compile_cache, tmp_path):
+    """Run C in a subprocess, killed with SIGKILL after its evaluation at env step 1500 (after the
+    checkpoint at 1000): metrics.csv holds a row the checkpoint does not, which resuming drops
+    and writes again."""
+    run = tmp_path / "C"
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(compile_cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    with open(tmp_path / "stderr", "wb") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "hmp.cli", "train", "--out", str(run)] + ARGS,
+                                cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        deadline = time.time() + 100
+        while time.time() < deadline and proc.poll() is None:
+            if (run / "checkpoint.msgpack").exists() and (run / "metrics.csv").exists() and \
+                    len((run / "metrics.csv").read_text().splitlines()) >= 3:  # header + rows at 0, 1500
+                break
+            time.sleep(0.02)
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL, (tmp_path / "stderr").read_text()
+    saved = checkpoint.load(run)
+    assert saved.env_steps in (1000, 2000) and not saved.finished
+    assert not (run / "params.msgpack").exists()
+
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert_same_run(reference, run)
+    assert_replay_is_prefix(saved, checkpoint.load(reference))
+
+
+def test_second_signal_stops_at_once_keeping_the_last_checkpoint(reference, tmp_path, monkeypatch, capsys):
+    run = tmp_path / "D"
+    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {140: signal.SIGINT, 141: signal.SIGINT}))
+    assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGINT
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"hmp: stopped by a second SIGINT before the next checkpoint; the checkpoint at env step " \
+                      f"1000 is kept: hmp train --resume {run}"
+    assert checkpoint.load(run).env_steps == 1000
+
+
+def test_resuming_a_finished_run_says_so(reference, capsys):
+    before = {p.name: p.read_bytes() for p in reference.iterdir()}
+    assert main(["train", "--resume", str(reference)]) == 0
+    assert "already finished (3000 of 3000 env steps)" in capsys.readouterr().out
+    assert {p.name: p.read_bytes() for p in reference.iterdir()} == before
+
+
+# ----- refused input ------------------------------------------------------------------------------
+
+def _damage(run: Path, how: str) -> None:
+    file = run / "checkpoint.msgpack"
+    data = bytearray(file.read_bytes())
+    if how == "missing":
+        file.unlink()
+    elif how == "truncated":
+        file.write_bytes(data[:-1])
+    elif how == "flipped":
+        data[len(data) // 2] ^= 0x01
+        file.write_bytes(bytes(data))
+    elif how == "other-format":
+        data[8] += 1  # the format version
+        file.write_bytes(bytes(data))
+    elif how == "incomplete":  # a valid file (checksum and all) that is not a whole checkpoint
+        checkpoint.save(run, {"meta": "{}", "learner": {}, "replay": {}})
+    elif how == "other-config":
+        cfg = json.loads((run / "config.json").read_text())
+        cfg["run"]["seed"] = 7
+        (run / "config.json").write_text(json.dumps(cfg))
+
+
+@pytest.mark.parametrize("how, message", [
+    ("no-folder", "no run folder at"),
+    ("missing", "has no checkpoint (checkpoint.msgpack); nothing to resume"),
+    ("truncated", "is truncated or padded"),
+    ("flipped", "is corrupt (checksum mismatch); refusing to load it"),
+    ("other-format", "has format version 2; this hmp reads version 1"),
+    ("incomplete", "lacks parts of a checkpoint"),
+    ("other-config", "was written with another config"),
+    ("conflicting-flags", "--resume continues a run with its saved config; drop --steps, --set"),
+])
+def test_resume_refuses_bad_input_with_one_line_and_exit_2(reference, tmp_path, how, message, capsys):
+    run = tmp_path / "copy"
+    if how != "no-folder":
+        run.mkdir()
+        for p in reference.iterdir():
+            (run / p.name).write_bytes(p.read_bytes())
+        _damage(run, how)
+    before = {p.name: p.read_bytes() for p in run.iterdir()} if run.exists() else None
+    extra = ["--steps", "10", "--set", "seed=1"] if how == "conflicting-flags" else []
+    assert main(["train", "--resume", str(run)] + extra) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert ({p.name: p.read_bytes() for p in run.iterdir()} if run.exists() else None) == before
+
+
+def test_out_folder_holding_a_run_is_refused(reference, capsys):
+    before = {p.name: p.read_bytes() for p in reference.iterdir()}
+    assert main(["train", "--out", str(reference)] + ARGS) == 2
+    err = capsys.readouterr().err.strip()
+    assert "already holds a run" in err and "--resume" in err and "--overwrite" in err and len(err.splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in reference.iterdir()} == before
+
+
+# ----- the non-finite guard -----------------------------------------------------------------------
+
+class NaNReward:
+    """The training environment with a NaN reward on one env.step call."""
+
+    def __init__(self, env, at: int):
+        self.env, self.at, self.calls, self.spec = env, at, 0, env.spec
+
+    def reset(self):
+        return self.env.reset()
+
+    def step(self, action):
+        self.calls += 1
+        step = self.env.step(action)
+        return step if self.calls != self.at else type(step)(step.obs, float("nan"), step.terminated,
+                                                            step.truncated, step.info)
+
+    def get_state(self):
+        return self.env.get_state()
+
+    def set_state(self, state):
+        self.env.set_state(state)
+
+    def close(self):
+        self.env.close()
+
+
+def test_nan_reward_stops_with_exit_3_keeping_the_last_checkpoint(reference, tmp_path, monkeypatch, capsys):
+    run = tmp_path / "E"
+    wrap_training_env(monkeypatch, lambda env: NaNReward(env, 140))  # reward of the step from env step 1112
+    assert main(["train", "--out", str(run)] + ARGS) == 3
+    err = capsys.readouterr().err.strip()
+    assert err == f"hmp: error: non-finite reward from the environment (env step 1112); " \
+                  f"the last good checkpoint (env step 1000) is kept in {run}"
+    saved = checkpoint.load(run)
+    assert saved.env_steps == 1000 and np.isfinite(saved.replay["reward"]).all()
+    assert [r["env_steps"] for r in csv.DictReader(open(run / "metrics.csv"))] == ["0"]
+
+
+def test_non_finite_learner_state_is_never_captured(reference):
+    config = checkpoint.load(reference).config
+    from hmp.learner import Learner
+    from hmp.networks import build_networks
+    env = make_env(config.env, 0, config.action_repeat)
+    learner = Learner(config.agent, *build_networks(config.agent, env.spec.action_dim))
+    state = learner.init(jax.random.PRNGKey(0), env.spec.obs_dim)
+    bad = state._replace(duals={**state.duals, "temperature": np.float32(np.inf)})
+    replay = SequenceReplay(10, env.spec.obs_dim, env.spec.action_dim, 3)
+    args = (jax.random.PRNGKey(1), replay, np.random.default_rng(0), env, env, checkpoint.Loop())
+    checkpoint.encode(checkpoint.capture(config, state, *args))  # a good state is captured
+    with pytest.raises(checkpoint.NonFiniteError, match=r"learner state \['duals'\]\['temperature'\]"):
+        checkpoint.capture(config, bad, *args)
+
+
+# ----- atomic writes ------------------------------------------------------------------------------
+
+def test_failed_write_keeps_the_old_file_and_leaves_no_partial_file(tmp_path, monkeypatch):
+    target = tmp_path / "checkpoint.msgpack"
+    run_dir.atomic_write(target, b"old")
+
+    def fail(fd):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "fsync", fail)
+    with pytest.raises(OSError):
+        run_dir.atomic_write(target, b"new" * 1000)
+    assert target.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.msgpack"]
+
+
+def test_kill_during_a_checkpoint_write_leaves_the_previous_checkpoint(tmp_path):
+    """A process killed by SIGKILL after writing the new checkpoint's bytes, before the rename."""
+    code = ("import os, signal, sys, numpy as np\n"
+            "from hmp import checkpoint\n"
+            "checkpoint.save(sys.argv[1], {'meta': 'first', 'x': np.arange(10)})\n"
+            "os.fsync = lambda fd: os.kill(os.getpid(), signal.SIGKILL)\n"
+            "checkpoint.save(sys.argv[1], {'meta': 'second', 'x': np.zeros(10**6)})\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=REPO, capture_output=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()
+    tree = checkpoint.decode((tmp_path / "checkpoint.msgpack").read_bytes())
+    assert tree["meta"] == "first" and tree["x"].tolist() == list(range(10))
+
+
+# ----- environments: the random state between episodes is all there is -------------------------
+
+def _episode(env, actions) -> np.ndarray:
+    out = [env.reset()]
+    for action in actions:
+        step = env.step(action)
+        out.append(np.append(step.obs, [step.reward, step.terminated, step.truncated]))
+        if step.terminated or step.truncated:
+            break
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("name", ["dmc:cartpole-swingup", "gym:Hopper-v5", "metaworld:reach-v3", "anymal:walk"])
+def test_env_state_between_episodes_restores_the_next_episodes_exactly(name):
+    env = make_env(name, seed=3, action_repeat=2)
+    actions = np.random.default_rng(0).uniform(-1, 1, (30, env.spec.action_dim))
+    _episode(env, actions)  # the random stream has moved on from the seed
+    state = json.loads(json.dumps(env.get_state()))  # as the checkpoint stores it
+    expected = [_episode(env, actions), _episode(env, actions)]
+    restored = make_env(name, seed=3, action_repeat=2)
+    restored.set_state(state)
+    for want in expected:
+        assert _episode(restored, actions).tobytes() == want.tobytes()
+
+
+def test_gym_state_before_the_first_reset_is_its_seed():
+    env = make_env("gym:Hopper-v5", seed=5)
+    state = env.get_state()
+    assert state == {"seed": 5}
+    other = make_env("gym:Hopper-v5", seed=9)
+    other.set_state(state)
+    assert other.reset().tobytes() == env.reset().tobytes()
+
+
+# ----- property tests -----------------------------------------------------------------------------
+
+_dtypes = st.sampled_from([np.float32, np.float64, np.int32, np.int64, np.uint32, np.uint8, np.bool_])
+_arrays = _dtypes.flatmap(lambda dt: hnp.arrays(dt, hnp.array_shapes(min_dims=0, max_dims=3, max_side=5)))
+_names = st.text("abcdefgh_0123456789", min_size=1, max_size=8)
+_trees = st.recursive(_arrays, lambda inner: st.dictionaries(_names, inner, min_size=1, max_size=4), max_leaves=12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(tree=st.dictionaries(_names, _trees, min_size=1, max_size=4))
+def test_checkpoint_round_trip_of_random_pytrees(tree):
+    back = checkpoint.decode(checkpoint.encode(tree))
+    assert jax.tree.structure(back) == jax.tree.structure(tree)
+    for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(back), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.data())
+def test_any_flipped_byte_or_truncation_is_refused(data):
+    blob = checkpoint.encode({"meta": "{}", "x": np.arange(20, dtype=np.float32)})
+    if data.draw(st.booleans()):
+        cut = data.draw(st.integers(0, len(blob) - 1))
+        damaged = blob[:cut]
+    else:
+        at, bit = data.draw(st.integers(0, len(blob) - 1)), data.draw(st.integers(0, 7))
+        damaged = blob[:at] + bytes([blob[at] ^ (1 << bit)]) + blob[at + 1:]
+    with pytest.raises(checkpoint.CheckpointError) as error:
+        checkpoint.decode(damaged, "ckpt")
+    assert "\n" not in str(error.value)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(capacity=st.integers(3, 20), adds=st.integers(0, 45), seed=st.integers(0, 2**31))
+def test_replay_state_round_trip(capacity, adds, seed):
+    rng = np.random.default_rng(seed)
+    replay = SequenceReplay(capacity, 3, 2, 3)
+    for _ in range(adds):
+        replay.add(obs=rng.normal(size=3), action=rng.uniform(-1, 1, 2), reward=rng.normal(), discount=1.0,
+                   end=float(rng.uniform() < 0.2), next_obs=rng.normal(size=3), behaviour_log_prob=rng.normal())
+    copy = SequenceReplay(capacity, 3, 2, 3)
+    copy.restore(checkpoint.decode(checkpoint.encode({"replay": replay.state()}))["replay"])
+    assert (copy.size, copy.cursor) == (replay.size, replay.cursor)
+    for f in FIELDS:
+        assert copy.data[f][: copy.size].tobytes() == replay.data[f][: replay.size].tobytes()
+    if replay.can_sample():  # the same draws from the same generator state give the same batches
+        a, b = (r.sample(np.random.default_rng(seed), 4, 2) for r in (replay, copy))
+        assert all(a[f].tobytes() == b[f].tobytes() for f in FIELDS)
+
+
+_overrides = st.fixed_dictionaries({}, optional={
+    "seed": st.integers(0, 2**31), "steps": st.integers(1, 10**7), "checkpoint_every": st.integers(1, 10**6),
+    "critic.learning_rate": st.floats(1e-8, 1.0), "mpo.epsilon": st.floats(1e-6, 1.0),
+    "selector.conditional": st.booleans(), "learner.batch_size": st.integers(1, 512),
+    "critic.layers": st.lists(st.integers(1, 1024), min_size=1, max_size=4),
+    "components.0.sigma_ini": st.floats(1e-4, 10.0), "out": st.none() | st.text("abc/_-", min_size=1, max_size=8)})
+
+
+@settings(max_examples=60, deadline=None)
+@given(name=st.sampled_from(["mpo", "rhpo", "hmp-nc", "hmp-nkcd"]), overrides=_overrides)
+def test_config_round_trip_with_random_overrides(name, overrides):
+    text = lambda v: json.dumps(v) if isinstance(v, (list, str)) or v is None else repr(v)  # noqa: E731
+    items = [f"{k}={text(v)}" for k, v in overrides.items()]
+    config = apply_overrides(RunConfig(preset=name, agent=preset(name)), items)
+    assert from_dict(RunConfig, json.loads(json.dumps(to_dict(config)))) == config  # as config.json stores it
+    assert config.seed == overrides.get("seed", 0)
