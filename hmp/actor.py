@@ -26,11 +26,13 @@ class Actor:
         return jax.jit(act)
 
     def make_greedy(self):
-        """Jitted ``(params, obs [O]) -> (action [D], component)``: the mode of the most probable
-        component, the deterministic action every evaluation uses."""
+        """Jitted ``(params, obs [O]) -> (action [D], component)``: the mixture's expected action,
+        the deterministic action every evaluation uses, and the most probable component (what the
+        evaluation's usage counts)."""
 
         def greedy(params, obs):
-            return self.mixture.mode(self.policy_net.apply(params, obs))
+            dist = self.policy_net.apply(params, obs)
+            return self.mixture.mean(dist), jnp.argmax(dist["selector"], axis=-1)
 
         return jax.jit(greedy)
 

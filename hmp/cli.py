@@ -162,11 +162,11 @@ def _eval(args) -> int:
     greedy = Actor(mixture, policy_net).make_greedy()
     result = run_episodes(env, greedy, jax.tree.map(np.asarray, params), args.episodes, mixture.num_components)
     print(f"{config.env} {config.preset}: return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} episodes "
-          f"(deterministic: mode of the most probable component)")
+          f"(deterministic: the mixture's expected action)")
     if result.success is not None:
         print(f"success rate {result.success:.2f}")
     for i, (head, usage) in enumerate(zip(config.agent.components, result.usage)):
-        print(f"  component {i} ({head.kind}): selected on {100 * usage:.1f}% of steps")
+        print(f"  component {i} ({head.kind}): most probable on {100 * usage:.1f}% of steps")
     return 0
 
 

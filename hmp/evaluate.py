@@ -1,4 +1,4 @@
-"""Deterministic evaluation episodes: the mode of the most probable component (Mixture.mode)."""
+"""Deterministic evaluation episodes: the mixture's expected action (Mixture.mean)."""
 from __future__ import annotations
 
 import dataclasses
@@ -11,7 +11,7 @@ from hmp.actor import component_usage
 @dataclasses.dataclass(frozen=True)
 class EvalResult:
     returns: list[float]
-    usage: list[float]  # fraction of evaluation steps each component acted
+    usage: list[float]  # fraction of evaluation steps each component was the most probable
     success: float | None  # mean of the last step's info["success"], where the env reports one
 
     @property

@@ -41,13 +41,23 @@ class Mixture:
         return action, component
 
     def mode(self, params: MixtureParams) -> tuple[jax.Array, jax.Array]:
-        """Deterministic action used for evaluation: the mode of the most probable component.
+        """The mode of the most probable component (an alternative deterministic action).
 
         Returns action [..., D] and the component index [...].
         """
         component = jnp.argmax(params["selector"], axis=-1)
         modes = jnp.stack([head.mode(p) for head, p in zip(self.heads, params["components"])], axis=-2)
         return jnp.take_along_axis(modes, component[..., None, None], axis=-2)[..., 0, :], component
+
+    def mean(self, params: MixtureParams) -> jax.Array:
+        """The mixture's expected action sum_i piH(i|s) E_i[a]: [..., D].
+
+        This is the deterministic action of every evaluation. With coarse discrete heads in the
+        mixture it keeps their blend of bins (a 5-bin head that alternates 0 and 0.5 acts at 0.25),
+        which the mode of the most probable component throws away.
+        """
+        means = jnp.stack([head.mean(p) for head, p in zip(self.heads, params["components"])], axis=-2)  # [..., M, D]
+        return jnp.sum(jnp.exp(params["selector"])[..., None] * means, axis=-2)
 
     def group_names(self) -> list[str]:
         """Names of the decoupled parameter groups: "selector", then "c{i}.{group}"."""

@@ -201,3 +201,31 @@ def test_mode_is_mode_of_most_probable_component(name):
         chosen |= set(best.tolist())
     assert len(chosen) == mixture.num_components  # every component was the argmax somewhere
 
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_head_and_mixture_means_match_monte_carlo(seed):
+    """Every head's closed-form mean equals the average of many samples; the mixture mean is the
+    selector-weighted sum of the head means (and so the average of mixture samples)."""
+    import jax
+    import jax.numpy as jnp
+    from hmp.heads import make_head
+    from hmp.mixture import Mixture
+    rng = np.random.default_rng(seed)
+    dim = 2
+    heads = tuple(make_head(k, dim, sigma_ini=0.7, c_ini=float(rng.uniform(0.5, 3.0)), n_bins=5)
+                  for k in ("gaussian", "kumaraswamy", "categorical", "discrete_gaussian"))
+    params = {"selector": jax.nn.log_softmax(jnp.asarray(rng.normal(size=(3, 4)), jnp.float32)),
+              "components": tuple(h.params(jnp.asarray(rng.normal(0, 1.0, (3, h.raw_size())), jnp.float32))
+                                  for h in heads)}
+    keys = jax.random.split(jax.random.PRNGKey(seed), 40_000)
+    for head, p in zip(heads, params["components"]):
+        samples = np.asarray(jax.vmap(lambda k: head.sample(k, p))(keys))  # [S, 3, D]
+        stderr = samples.std(0) / np.sqrt(len(keys)) + 1e-6
+        assert np.all(np.abs(np.asarray(head.mean(p)) - samples.mean(0)) < 5 * stderr + 1e-4), type(head).__name__
+    mixture = Mixture(heads)
+    expected = sum(np.exp(np.asarray(params["selector"]))[:, i, None] * np.asarray(h.mean(p))
+                   for i, (h, p) in enumerate(zip(heads, params["components"])))
+    np.testing.assert_allclose(np.asarray(mixture.mean(params)), expected, rtol=1e-5, atol=1e-6)
+    samples = np.asarray(jax.vmap(lambda k: mixture.sample(k, params)[0])(keys))
+    assert np.all(np.abs(expected - samples.mean(0)) < 5 * samples.std(0) / np.sqrt(len(keys)) + 1e-4)

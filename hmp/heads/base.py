@@ -39,6 +39,9 @@ class Head(Protocol):
     def mode(self, params: Params) -> jax.Array:
         """Deterministic action [..., D] that maximises the (pseudo-)density."""
 
+    def mean(self, params: Params) -> jax.Array:
+        """Expected sampled action [..., D] (what the environment executes, on average)."""
+
     def kl(self, p: Params, q: Params) -> jax.Array:
         """KL(p || q) summed over action dims -> [...]."""
 
@@ -81,6 +84,11 @@ def sample_bins(key: jax.Array, log_probs: jax.Array) -> jax.Array:
     """Sample a bin per dimension from log_probs [..., D, K] and return its value [..., D]."""
     index = jax.random.categorical(key, log_probs, axis=-1)
     return bin_centres(log_probs.shape[-1])[index]
+
+
+def mean_bins(log_probs: jax.Array) -> jax.Array:
+    """Expected bin value [..., D] under log_probs [..., D, K]."""
+    return jnp.sum(jnp.exp(log_probs) * bin_centres(log_probs.shape[-1]), axis=-1)
 
 
 def mode_bins(log_probs: jax.Array) -> jax.Array:

@@ -5,7 +5,7 @@ import dataclasses
 
 import jax
 
-from hmp.heads.base import Params, categorical_kl, mode_bins, pseudo_log_density, sample_bins
+from hmp.heads.base import Params, categorical_kl, mean_bins, mode_bins, pseudo_log_density, sample_bins
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +35,9 @@ class CategoricalHead:
 
     def mode(self, params: Params) -> jax.Array:
         return mode_bins(params["logits"])
+
+    def mean(self, params: Params) -> jax.Array:
+        return mean_bins(jax.nn.log_softmax(params["logits"], axis=-1))
 
     def kl(self, p: Params, q: Params) -> jax.Array:
         log_p = jax.nn.log_softmax(p["logits"], axis=-1)

@@ -6,7 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from hmp.heads.base import (Params, bin_centres, categorical_kl, mode_bins, pseudo_log_density,
+from hmp.heads.base import (Params, bin_centres, categorical_kl, mean_bins, mode_bins, pseudo_log_density,
                             sample_bins, scaled_softplus)
 
 
@@ -48,6 +48,9 @@ class DiscreteGaussianHead:
 
     def mode(self, params: Params) -> jax.Array:
         return mode_bins(self.bin_log_probs(params))
+
+    def mean(self, params: Params) -> jax.Array:
+        return mean_bins(self.bin_log_probs(params))
 
     def kl(self, p: Params, q: Params) -> jax.Array:
         return categorical_kl(self.bin_log_probs(p), self.bin_log_probs(q)).sum(axis=-1)

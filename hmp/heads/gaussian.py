@@ -50,6 +50,16 @@ class GaussianHead:
     def mode(self, params: Params) -> jax.Array:
         return jnp.clip(params["mean"], -1.0, 1.0)
 
+    def mean(self, params: Params) -> jax.Array:
+        """E[clip(a, -1, 1)] in closed form; the plain mean when samples are left unclipped."""
+        mean, scale = params["mean"], params["scale"]
+        if not self.clip_samples:
+            return mean
+        lo, hi = (-1.0 - mean) / scale, (1.0 - mean) / scale
+        cdf_lo, cdf_hi = jax.scipy.stats.norm.cdf(lo), jax.scipy.stats.norm.cdf(hi)
+        inside = mean * (cdf_hi - cdf_lo) + scale * (jax.scipy.stats.norm.pdf(lo) - jax.scipy.stats.norm.pdf(hi))
+        return inside - cdf_lo + (1.0 - cdf_hi)
+
     def kl(self, p: Params, q: Params) -> jax.Array:
         var_ratio = (p["scale"] / q["scale"]) ** 2
         mean_term = ((p["mean"] - q["mean"]) / q["scale"]) ** 2

@@ -82,6 +82,13 @@ class KumaraswamyHead:
         x = jnp.take_along_axis(candidates, best[None], axis=0)[0]
         return 2.0 * x - 1.0
 
+    def mean(self, params: Params) -> jax.Array:
+        # E[x] = b B(1 + 1/a, b), mapped onto [-1, 1].
+        a, b = params["a"], params["b"]
+        log_beta = jax.scipy.special.gammaln(1.0 + 1.0 / a) + jax.scipy.special.gammaln(b) \
+            - jax.scipy.special.gammaln(1.0 + 1.0 / a + b)
+        return 2.0 * b * jnp.exp(log_beta) - 1.0
+
     def kl(self, p: Params, q: Params) -> jax.Array:
         # In log space from u, without clipping, so that small shapes (mass piled at an end) stay
         # exact: y = log(1 - x^a_p) = log(1 - u) / b_p and log x = log(1 - e^y) / a_p.
