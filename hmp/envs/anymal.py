@@ -17,10 +17,12 @@ Observation, 45 values, all in the base frame (scales as legged_gym's, to keep t
   [21:33] joint velocities * 0.05         [33:45] previous action
 Joints are ordered LF, RF, LH, RH, each HAA, HFE, KFE (the actuator order).
 
-Reward, in [0, 1], the product of three ``dm_control`` tolerance terms:
+Reward, in [0, 1], the product of three ``dm_control`` tolerance terms and two small penalties:
   move    = 1 at forward speed v_x = target, Gaussian falling to 0.1 at v_x = 0 and 2 * target
   upright = (1 + cos tilt) / 2
   steady  = 1 when sqrt(v_y^2 + yaw_rate^2) = 0, Gaussian falling to 0.5 at 1
+  effort  = 1 - 0.1 * mean_j (torque_j / 80 N m)^2                    (in [0.9, 1])
+  limits  = 1 - 0.1 * share of joints within 5% of an end of their range (in [0.9, 1])
 Targets: walk 0.5 m/s; run 1.0 m/s (ANYmal C's rated top speed, the top of legged_gym's command
 range). An episode *terminates* when the base falls below 0.3 m or tilts past 60 degrees, and
 is *truncated* after 1000 agent steps (20 s).
@@ -44,6 +46,7 @@ CONTROL_DT = 0.02  # 50 Hz policy
 EPISODE_STEPS = 1000
 MIN_HEIGHT, MIN_UPRIGHT = 0.3, 0.5  # fall: base below 0.3 m, or cos(tilt) below cos(60 deg)
 JOINT_NOISE = 0.1  # rad, uniform noise on the initial joint angles
+LIMIT_MARGIN = 0.05  # share of a joint's range counted as "at the limit"
 OBS_DIM = 45
 
 
@@ -71,6 +74,10 @@ class AnymalEnv:
         sphere = mujoco.mjtGeom.mjGEOM_SPHERE
         self._feet = [g for g in range(self._model.ngeom) if self._model.geom_type[g] == sphere]  # 4 feet
         self._target = TARGET_SPEED[task]
+        self._torque_limit = self._model.actuator_forcerange[:, 1].copy()  # [12]
+        low, high = self._model.jnt_range[1:13].T  # the 12 hinge joints (joint 0 is the free base)
+        margin = LIMIT_MARGIN * (high - low)
+        self._soft_low, self._soft_high = low + margin, high - margin
         self._rng = np.random.default_rng(seed)
         self._last_action = np.zeros(12)
         self._t = 0
@@ -113,7 +120,10 @@ class AnymalEnv:
                          sigmoid="gaussian", value_at_margin=0.1)
         steady = tolerance(np.hypot(lin[1], ang[2]), bounds=(0.0, 0.0), margin=1.0,
                            sigmoid="gaussian", value_at_margin=0.5)
-        reward = float(move * (1.0 + upright) / 2.0 * steady)
+        effort = 1.0 - 0.1 * np.mean((self._data.actuator_force / self._torque_limit) ** 2)
+        joints = self._data.qpos[7:]
+        limits = 1.0 - 0.1 * np.mean((joints < self._soft_low) | (joints > self._soft_high))
+        reward = float(move * (1.0 + upright) / 2.0 * steady * effort * limits)
         terminated = bool(self._data.qpos[2] < MIN_HEIGHT or upright < MIN_UPRIGHT)
         truncated = not terminated and self._t >= self.spec.episode_steps
         return Step(self._observe(), reward, terminated, truncated, {"forward_velocity": float(lin[0])})
