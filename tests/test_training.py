@@ -85,3 +85,30 @@ def test_bad_input_is_one_line_and_exit_2(args, message, capsys, tmp_path, monke
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "run").exists() and not (tmp_path / "runs").exists()  # nothing half-written
+
+
+def test_unconditional_selector_ignores_the_state_and_still_learns_its_logits():
+    """selector.conditional=false: free logits, the same weights for every state; the M-step
+    still trains them (they move away from uniform after a few updates on fixed data)."""
+    cfg = apply_overrides(RunConfig(agent=preset("hmp-nc")), TINY + ["selector.conditional=false"]).agent
+    mixture, policy_net, critic_net = build_networks(cfg, 1)
+    learner = Learner(cfg, mixture, policy_net, critic_net)
+    state = learner.init(jax.random.PRNGKey(1), 3)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (7, 3)) * 5.0
+    weights = policy_net.apply(state.policy, obs)["selector"]
+    np.testing.assert_allclose(weights, np.broadcast_to(weights[0], weights.shape), atol=1e-7)
+    assert set(state.policy["params"]["selector"]) == {"logits"}
+
+    rng = np.random.default_rng(0)
+    T, B = cfg.critic.retrace_steps, cfg.learner.batch_size
+    batch = {"obs": rng.normal(size=(1, T, B, 3)), "next_obs": rng.normal(size=(1, T, B, 3)),
+             "action": rng.uniform(-1, 1, (1, T, B, 1)), "reward": rng.uniform(size=(1, T, B)),
+             "discount": np.ones((1, T, B)), "end": np.zeros((1, T, B)),
+             "behaviour_log_prob": np.zeros((1, T, B))}
+    batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), batch)
+    step_fn = learner.make_step()
+    before = np.asarray(state.policy["params"]["selector"]["logits"]).copy()
+    for _ in range(5):
+        state, metrics = step_fn(state, batch)
+    assert np.isfinite(float(metrics["policy_loss"]))
+    assert not np.allclose(np.asarray(state.policy["params"]["selector"]["logits"]), before)
