@@ -71,8 +71,6 @@ def _resolve_train_config(args):
     config = RunConfig(**given, agent=agent, out=args.out)
     config = apply_overrides(config, args.overrides)
     config.validate()
-    from hmp.networks import build_mixture
-    build_mixture(config.agent, 1)  # the heads check their own parameters
     make_env(config.env, config.seed).close()  # unknown names fail here, before any file is written
     return config
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
-from hmp.heads import HEAD_KINDS
+from hmp.heads import make_head
 
 ACTIVATIONS = ("elu", "leaky_relu", "tanh", "relu")
 
@@ -26,15 +26,8 @@ class HeadConfig:
     learning_rate: float = 2e-4  # paper standard 2e-4
 
     def validate(self) -> None:
-        if self.kind not in HEAD_KINDS:
-            raise ValueError(f"unknown head kind {self.kind!r}; choose from {', '.join(HEAD_KINDS)}")
-        if self.kind in ("gaussian", "discrete_gaussian") and not self.sigma_ini > 0:
-            raise ValueError(f"{self.kind} sigma_ini must be > 0, got {self.sigma_ini}")
-        if self.kind == "kumaraswamy" and not self.c_ini > 0:
-            raise ValueError(f"kumaraswamy c_ini must be > 0, got {self.c_ini}")
-        if self.kind in ("categorical", "discrete_gaussian") and not (
-                isinstance(self.n_bins, int) and self.n_bins >= 2):
-            raise ValueError(f"{self.kind} n_bins must be an integer >= 2, got {self.n_bins}")
+        # The heads check their own hyperparameters: building one is the validation.
+        make_head(self.kind, 1, sigma_ini=self.sigma_ini, c_ini=self.c_ini, n_bins=self.n_bins)
         _check_network(f"{self.kind} head", self.layers, self.activation, self.learning_rate)
 
 
