@@ -95,20 +95,14 @@ def assert_replay_is_prefix(saved: checkpoint.Checkpoint, final: checkpoint.Chec
         assert saved.replay[f].tobytes() == final.replay[f][:size].tobytes(), f
 
 
-class SendSignals:
-    """A training environment that sends this process signals after given env.step calls."""
+class WrappedEnv:
+    """A training environment passed through unchanged; subclasses change ``step``."""
 
-    def __init__(self, env, signals: dict[int, int]):
-        self.env, self.signals, self.calls, self.spec = env, signals, 0, env.spec
+    def __init__(self, env):
+        self.env, self.calls, self.spec = env, 0, env.spec
 
     def reset(self):
         return self.env.reset()
-
-    def step(self, action):
-        self.calls += 1
-        if self.calls in self.signals:
-            os.kill(os.getpid(), self.signals[self.calls])
-        return self.env.step(action)
 
     def get_state(self):
         return self.env.get_state()
@@ -118,6 +112,20 @@ class SendSignals:
 
     def close(self):
         self.env.close()
+
+
+class SendSignals(WrappedEnv):
+    """A training environment that sends this process signals after given env.step calls."""
+
+    def __init__(self, env, signals: dict[int, int]):
+        super().__init__(env)
+        self.signals = signals
+
+    def step(self, action):
+        self.calls += 1
+        if self.calls in self.signals:
+            os.kill(os.getpid(), self.signals[self.calls])
+        return self.env.step(action)
 
 
 def wrap_training_env(monkeypatch, wrap):
@@ -252,29 +260,18 @@ def test_out_folder_holding_a_run_is_refused(reference, capsys):
 
 # ----- the non-finite guard -----------------------------------------------------------------------
 
-class NaNReward:
+class NaNReward(WrappedEnv):
     """The training environment with a NaN reward on one env.step call."""
 
     def __init__(self, env, at: int):
-        self.env, self.at, self.calls, self.spec = env, at, 0, env.spec
-
-    def reset(self):
-        return self.env.reset()
+        super().__init__(env)
+        self.at = at
 
     def step(self, action):
         self.calls += 1
         step = self.env.step(action)
         return step if self.calls != self.at else type(step)(step.obs, float("nan"), step.terminated,
                                                             step.truncated, step.info)
-
-    def get_state(self):
-        return self.env.get_state()
-
-    def set_state(self, state):
-        self.env.set_state(state)
-
-    def close(self):
-        self.env.close()
 
 
 def test_nan_reward_stops_with_exit_3_keeping_the_last_checkpoint(reference, tmp_path, monkeypatch, capsys):
