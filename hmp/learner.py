@@ -8,7 +8,8 @@ One update, in order:
    these [N, T, B] values serve both the Retrace bootstrap V(s'_t) = mean_N Q' and the E-step,
    which therefore runs on the states s'_t (one target-critic evaluation per update).
 2. Retrace targets from the replayed rewards, Q'(s_t, a_t), and log pi'(a_t|s_t) - behaviour log mu.
-3. Critic regression on the valid steps; E-step weights and temperature dual; decoupled M-step.
+3. Critic regression on the valid steps; E-step weights and temperature dual; decoupled M-step
+   (or, for ``policy_loss="ddpg"``, the deterministic policy gradient -Q(s, mu(s))).
 4. Adam steps (per-component learning rates), duals clamped at >= -18, targets copied every
    ``target_update_period`` updates.
 """
@@ -124,22 +125,27 @@ class Learner:
         q = self.critic_net.apply(critic, batch["obs"], batch["action"])  # [T, B]
         critic_loss = 0.5 * jnp.sum(mask * (q - returns) ** 2) / jnp.sum(mask)
 
-        # 3b. E-step on the T*B states s'_t.
+        # 3b. Policy improvement on the T*B states s'_t.
         flat_mask = mask.reshape(T * B)
-        flat_q = sampled_q.reshape(mpo.num_samples, T * B)
-        weights, temperature_loss = losses.e_step(flat_q, duals["temperature"], mpo.epsilon, flat_mask)
-        flat_actions = actions.reshape(mpo.num_samples, T * B, -1)
-        if mpo.action_penalization:
-            penalty_weights, penalty_loss = losses.action_penalty_weights(
-                flat_actions, duals["penalty_temperature"], mpo.epsilon_penalty, flat_mask)
-            weights, temperature_loss = weights + penalty_weights, temperature_loss + penalty_loss
-
-        # 3c. Decoupled M-step.
         flatten = lambda tree: jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), tree)
         online = flatten(self.policy_net.apply(policy, batch["next_obs"]))
-        terms = losses.decoupled_terms(self.mixture, online, flatten(target_next), flat_actions)
-        policy_loss, multiplier_loss, kls = losses.m_step(terms, weights, duals["multipliers"], self.kl_bounds(),
-                                                          flat_mask)
+        if cfg.policy_loss == "ddpg":  # deterministic policy gradient; the critic is held fixed here
+            q_actor = self.critic_net.apply(jax.lax.stop_gradient(critic), batch["next_obs"].reshape(T * B, -1),
+                                            self.mixture.mean(online))  # [T*B]
+            policy_loss = -losses.masked_mean(q_actor, flat_mask)
+            temperature_loss = multiplier_loss = 0.0
+            kls = {}
+        else:  # E-step weights on the target's samples, then the decoupled M-step
+            flat_q = sampled_q.reshape(mpo.num_samples, T * B)
+            weights, temperature_loss = losses.e_step(flat_q, duals["temperature"], mpo.epsilon, flat_mask)
+            flat_actions = actions.reshape(mpo.num_samples, T * B, -1)
+            if mpo.action_penalization:
+                penalty_weights, penalty_loss = losses.action_penalty_weights(
+                    flat_actions, duals["penalty_temperature"], mpo.epsilon_penalty, flat_mask)
+                weights, temperature_loss = weights + penalty_weights, temperature_loss + penalty_loss
+            terms = losses.decoupled_terms(self.mixture, online, flatten(target_next), flat_actions)
+            policy_loss, multiplier_loss, kls = losses.m_step(terms, weights, duals["multipliers"], self.kl_bounds(),
+                                                              flat_mask)
 
         total = policy_loss + critic_loss + temperature_loss + multiplier_loss
         metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss, "q_mean": jnp.sum(mask * q) / jnp.sum(mask),
@@ -170,11 +176,15 @@ class Learner:
                                  policy_opt, critic_opt, dual_opt, updates, key)
         return new_state, metrics
 
-    def make_step(self):
-        """Jitted ``(state, batches [K, T, B, ...]) -> (state, metrics averaged over K)``."""
+    def make_step(self, vectorised: bool = False):
+        """Jitted ``(state, batches [K, T, B, ...]) -> (state, metrics averaged over K)``.
+
+        ``vectorised``: the same over a leading seed axis S of the state and batches
+        ([S, K, T, B, ...]), one vmapped call training several seeds at once.
+        """
 
         def run(state, batches):
             state, metrics = jax.lax.scan(self.update, state, batches)
             return state, jax.tree.map(lambda m: m.mean(axis=0), metrics)
 
-        return jax.jit(run, donate_argnums=0)
+        return jax.jit(jax.vmap(run) if vectorised else run, donate_argnums=0)

@@ -1,7 +1,16 @@
 """The training loop: act with the target policy, store transitions, run scanned learner calls,
-evaluate periodically, checkpoint between episodes and write the run folder."""
+evaluate periodically, checkpoint between episodes and write the run folder.
+
+Several seeds train in one process, in lockstep (``train_seeds``): every seed has its own
+environments, replay, numpy generator, keys and run folder, and the learner states of all seeds
+are stacked along a leading seed axis S and updated by one vmapped, jitted call; the actors'
+forward passes are vmapped the same way. A seed therefore sees exactly the sequence of events its
+own run would (same resets, same learner-call steps, same evaluations), so its results match a
+separate run with that seed up to float rounding. One seed is the case S = 1 (``train``).
+"""
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -20,13 +29,13 @@ from hmp.learner import Learner
 from hmp.networks import build_networks
 from hmp.replay import SequenceReplay
 
-__all__ = ["NonFiniteError", "train"]
+__all__ = ["NonFiniteError", "train", "train_seeds"]
 
 
 def _scalar_metrics(metrics: dict) -> dict:
-    """Host copies of learner metrics; vector usage split into one column per component."""
+    """Host copies of one seed's learner metrics; vector usage split into one column per component."""
     out = {}
-    for name, value in jax.device_get(metrics).items():
+    for name, value in metrics.items():
         value = np.asarray(value)
         if value.ndim:
             out |= {f"train_usage_{i}": float(v) for i, v in enumerate(value)}
@@ -35,120 +44,209 @@ def _scalar_metrics(metrics: dict) -> dict:
     return out
 
 
+def seed_slice(tree, i: int):
+    """Seed i's part of a pytree stacked along a leading seed axis."""
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def stack_seeds(trees: list, xp=np):
+    """Stack the seeds' pytrees along a new leading axis (numpy on the host, or jax.numpy)."""
+    return jax.tree.map(lambda *xs: xp.stack(xs), *trees)
+
+
+@dataclasses.dataclass
+class _Seed:
+    """Everything one seed owns besides its slice of the stacked learner state."""
+
+    config: RunConfig
+    run: Path
+    env: object
+    eval_env: object
+    replay: SequenceReplay
+    rng: np.random.Generator  # samples its replay
+    act_key: jax.Array
+    loop: checkpoint.Loop
+    writer: run_dir.MetricsWriter | None = None
+    obs: np.ndarray | None = None  # None between episodes: the next iteration resets the environment
+
+
+def check_group(configs: list[RunConfig]) -> None:
+    """Seeds trained together must differ in their seed alone (one network shape, one schedule)."""
+    if not configs:
+        raise ValueError("no seeds to train")
+    base = dataclasses.replace(configs[0], seed=0, out=None)
+    for config in configs[1:]:
+        if dataclasses.replace(config, seed=0, out=None) != base:
+            raise ValueError("seeds trained together must share one config apart from the seed")
+    seeds = [c.seed for c in configs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct, got {seeds}")
+
+
 def train(config: RunConfig, run: Path, progress: bool = True,
           resume: checkpoint.Checkpoint | None = None) -> list[dict]:
-    """Train as ``config`` says, writing into the folder ``run``; returns the evaluation rows.
+    """Train one seed into the folder ``run``; returns its evaluation rows (see ``train_seeds``)."""
+    return train_seeds([config], [run], progress, None if resume is None else [resume])[0]
 
-    ``resume``: this run's checkpoint (``hmp train --resume``); the run continues from it exactly.
+
+def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = True,
+                resume: list[checkpoint.Checkpoint] | None = None) -> list[list[dict]]:
+    """Train the seeds of ``configs`` together, seed i into the folder ``runs[i]``; returns each
+    seed's evaluation rows.
+
+    ``resume``: each seed's checkpoint (``hmp train --resume``); the run continues from them exactly.
     Raises NonFiniteError for a NaN or Inf, checkpoint.Interrupted after SIGINT or SIGTERM.
     """
-    agent, repeat = config.agent, config.action_repeat
-    env = make_env(config.env, config.seed, repeat)
-    eval_env = make_env(config.env, config.seed + 10_000, repeat)
-    spec = env.spec
-
+    check_group(configs)
+    first = configs[0]
+    agent, repeat, lp = first.agent, first.action_repeat, first.agent.learner
+    # Per seed: the training environment, then the evaluation one (seeded 10_000 apart).
+    envs = [(make_env(c.env, c.seed, repeat), make_env(c.env, c.seed + 10_000, repeat)) for c in configs]
+    spec = envs[0][0].spec
     mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
     learner = Learner(agent, mixture, policy_net, critic_net)
     actor = Actor(mixture, policy_net)
-    learner_step, act, greedy = learner.make_step(), actor.make_act(), actor.make_greedy()
-    key = jax.random.PRNGKey(config.seed)
-    state = learner.init(key, spec.obs_dim)
-    act_key = jax.random.fold_in(key, 1)
-    replay = SequenceReplay(min(agent.learner.replay_capacity, math.ceil(config.steps / repeat)),
-                            spec.obs_dim, spec.action_dim, agent.critic.retrace_steps)
-    rng = np.random.default_rng(config.seed)
-    if resume is None:
-        loop = checkpoint.Loop(next_checkpoint=config.checkpoint_every)
-        run.mkdir(parents=True, exist_ok=True)
-        run_dir.clear(run)
-        run_dir.write_config(run, config, spec)
-        writer = run_dir.MetricsWriter(run / run_dir.METRICS)
-    else:  # everything as it was at the checkpoint (the environments too), before anything is written
-        state, act_key, loop = resume.restore(state, replay, rng, env, eval_env)
-        writer = run_dir.MetricsWriter(run / run_dir.METRICS, loop.rows)
+    learner_step, greedy, act_one = learner.make_step(vectorised=True), actor.make_greedy(), actor.make_act()
+    # [S] params, [S, O] observations, [S] actor keys, the agent step -> [S, D] actions, [S] log-densities
+    act = jax.jit(jax.vmap(lambda params, obs, key, step: act_one(params, obs, jax.random.fold_in(key, step)),
+                           in_axes=(0, 0, 0, None)))
 
-    lp = agent.learner
+    seeds, states = [], []
+    for i, (config, run, (env, eval_env)) in enumerate(zip(configs, runs, envs)):
+        key = jax.random.PRNGKey(config.seed)
+        seed = _Seed(config, Path(run), env, eval_env,
+                     SequenceReplay(min(lp.replay_capacity, math.ceil(config.steps / repeat)),
+                                    spec.obs_dim, spec.action_dim, agent.critic.retrace_steps),
+                     np.random.default_rng(config.seed), jax.random.fold_in(key, 1),
+                     checkpoint.Loop(next_checkpoint=config.checkpoint_every))
+        state = learner.init(key, spec.obs_dim)
+        if resume is None:
+            seed.run.mkdir(parents=True, exist_ok=True)
+            run_dir.clear(seed.run)
+            run_dir.write_config(seed.run, config, spec)
+            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS)
+        else:  # everything as it was at the checkpoint (the environments too), before anything is written
+            state, seed.act_key, seed.loop = resume[i].restore(state, seed.replay, seed.rng, seed.env, seed.eval_env)
+            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, seed.loop.rows)
+        seeds.append(seed)
+        states.append(state)
+    if len({s.loop.env_steps for s in seeds}) != 1:
+        raise checkpoint.CheckpointError("the seeds' checkpoints were written at different env steps; "
+                                         "refusing to resume them together")
+    state = stack_seeds(states, jax.numpy)  # every leaf [S, ...]
+    act_keys = stack_seeds([seed.act_key for seed in seeds], jax.numpy)  # [S, 2]
+    del states
+    loop = seeds[0].loop  # the step counters, equal for all seeds
+    group_run = seeds[0].run if len(seeds) == 1 else seeds[0].run.parent
+
     call_period = lp.steps_per_update * lp.updates_per_call  # agent steps between learner calls
     start = time.time() - loop.elapsed_s
-    bar = tqdm(total=config.steps, initial=loop.env_steps, unit="env step", disable=not progress,
+    bar = tqdm(total=first.steps, initial=loop.env_steps, unit="env step", disable=not progress,
                dynamic_ncols=True)
 
     def evaluate():
-        result = run_episodes(eval_env, greedy, state.target_policy, config.eval_episodes, mixture.num_components)
-        row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
-               **({"eval_success": result.success} if result.success is not None else {}),
-               **{f"eval_usage_{i}": u for i, u in enumerate(result.usage)},
-               "train_return": loop.recent_return, "updates": int(state.updates), "wall_time_s": time.time() - start,
-               **loop.train_metrics}
-        loop.rows.append(row)
-        writer.write(row)
-        run_dir.plot_curve(run, loop.rows, f"{config.preset} on {config.env} (seed {config.seed})")
+        for i, seed in enumerate(seeds):
+            result = run_episodes(seed.eval_env, greedy, seed_slice(state.target_policy, i),
+                                  first.eval_episodes, mixture.num_components)
+            row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
+                   **({"eval_success": result.success} if result.success is not None else {}),
+                   **{f"eval_usage_{c}": u for c, u in enumerate(result.usage)},
+                   "train_return": seed.loop.recent_return, "updates": int(state.updates[i]),
+                   "wall_time_s": time.time() - start, **seed.loop.train_metrics}
+            seed.loop.rows.append(row)
+            seed.writer.write(row)
+            run_dir.plot_curve(seed.run, seed.loop.rows,
+                               f"{seed.config.preset} on {seed.config.env} (seed {seed.config.seed})")
 
-    def save_checkpoint(finished: bool = False):
-        loop.elapsed_s = time.time() - start
-        try:
-            tree = checkpoint.capture(config, state, act_key, replay, rng, env, eval_env, loop, finished)
-        except NonFiniteError as error:  # never a checkpoint of a broken state: the last one stays
-            raise non_finite(str(error)) from None
-        checkpoint.save(run, tree)
-        loop.saved_at = loop.env_steps
+    def save_checkpoints(finished: bool = False):
+        trees = []
+        for i, seed in enumerate(seeds):
+            seed.loop.elapsed_s = time.time() - start
+            try:
+                trees.append(checkpoint.capture(seed.config, seed_slice(state, i), seed.act_key, seed.replay,
+                                                seed.rng, seed.env, seed.eval_env, seed.loop, finished))
+            except NonFiniteError as error:  # never a checkpoint of a broken state: the last ones stay
+                raise non_finite(f"{error}{where(seed)}") from None
+        for seed, tree in zip(seeds, trees):  # all captured first: a NaN in one seed writes none
+            checkpoint.save(seed.run, tree)
+            seed.loop.saved_at = loop.env_steps
+
+    def where(seed: _Seed) -> str:
+        return f" in seed {seed.config.seed}" if len(seeds) > 1 else ""
 
     def non_finite(what: str) -> NonFiniteError:
-        kept = (f"the last good checkpoint (env step {loop.saved_at}) is kept in {run}"
-                if loop.saved_at is not None else f"no checkpoint was written yet; metrics so far are in {run}")
+        kept = (f"the last good checkpoint (env step {loop.saved_at}) is kept in {group_run}"
+                if loop.saved_at is not None else f"no checkpoint was written yet; metrics so far are in {group_run}")
         return NonFiniteError(f"non-finite {what} (env step {loop.env_steps}); {kept}")
 
-    obs = None  # None between episodes: the next iteration resets the environment
-    with checkpoint.StopOnSignal(run, loop) as stop, bar:
+    def sync_counters():  # the other seeds' loops mirror seed 0's step counters
+        for seed in seeds[1:]:
+            seed.loop.env_steps, seed.loop.agent_steps = loop.env_steps, loop.agent_steps
+            seed.loop.next_eval, seed.loop.next_checkpoint = loop.next_eval, loop.next_checkpoint
+
+    with checkpoint.StopOnSignal(group_run, loop) as stop, bar:
         while True:
-            if obs is None:
+            if all(seed.obs is None for seed in seeds):
                 # Between episodes the environments' state is their random generators alone: the one
-                # place where a checkpoint captures the run exactly (hmp/checkpoint.py).
+                # place where a checkpoint captures the run exactly (hmp/checkpoint.py). With several
+                # seeds, the moments when every seed is between episodes (every episode on fixed-length
+                # tasks; rarer where episodes end early).
                 due = loop.env_steps >= loop.next_checkpoint
                 if due:
-                    loop.next_checkpoint = (loop.env_steps // config.checkpoint_every + 1) * config.checkpoint_every
+                    loop.next_checkpoint = (loop.env_steps // first.checkpoint_every + 1) * first.checkpoint_every
+                    sync_counters()
                 if due or stop.signum:
-                    save_checkpoint()
+                    save_checkpoints()
                 if stop.signum:  # SIGINT or SIGTERM came during the episode
                     raise stop.interrupted()
-                obs = env.reset()
-                if not np.isfinite(obs).all():
-                    raise non_finite("observation from the environment's reset")
+            for seed in seeds:
+                if seed.obs is None:
+                    seed.obs = seed.env.reset()
+                    if not np.isfinite(seed.obs).all():
+                        raise non_finite(f"observation from the environment's reset{where(seed)}")
             if loop.env_steps >= loop.next_eval:
                 evaluate()
-                loop.next_eval += config.eval_every
-            if loop.env_steps >= config.steps:
+                loop.next_eval += first.eval_every
+                sync_counters()
+            if loop.env_steps >= first.steps:
                 break
-            action, log_prob, _ = act(state.target_policy, obs, jax.random.fold_in(act_key, loop.agent_steps))
-            action = np.asarray(action)
-            step = env.step(action)
-            if not math.isfinite(step.reward):  # stop before it enters the replay
-                raise non_finite("reward from the environment")
-            if not np.isfinite(step.obs).all():
-                raise non_finite("observation from the environment")
-            replay.add(obs=obs, action=action, reward=step.reward, discount=0.0 if step.terminated else 1.0,
-                       end=float(step.terminated or step.truncated), next_obs=step.obs,
-                       behaviour_log_prob=float(log_prob))
-            loop.episode_return += step.reward
+            observations = np.stack([seed.obs for seed in seeds])  # [S, O]
+            actions, log_probs, _ = jax.device_get(act(state.target_policy, observations, act_keys, loop.agent_steps))
+            for seed, action, log_prob in zip(seeds, actions, log_probs):
+                step = seed.env.step(action)
+                if not math.isfinite(step.reward):  # stop before it enters the replay
+                    raise non_finite(f"reward from the environment{where(seed)}")
+                if not np.isfinite(step.obs).all():
+                    raise non_finite(f"observation from the environment{where(seed)}")
+                seed.replay.add(obs=seed.obs, action=action, reward=step.reward,
+                                discount=0.0 if step.terminated else 1.0, end=float(step.terminated or step.truncated),
+                                next_obs=step.obs, behaviour_log_prob=float(log_prob))
+                seed.loop.episode_return += step.reward
+                if step.terminated or step.truncated:
+                    seed.loop.recent_return, seed.loop.episode_return, seed.obs = seed.loop.episode_return, 0.0, None
+                else:
+                    seed.obs = step.obs
             loop.agent_steps, loop.env_steps = loop.agent_steps + 1, loop.env_steps + repeat
-            if step.terminated or step.truncated:
-                loop.recent_return, loop.episode_return, obs = loop.episode_return, 0.0, None
-            else:
-                obs = step.obs
+            sync_counters()
 
             if loop.agent_steps >= lp.min_replay and loop.agent_steps % call_period == 0:
-                batches = replay.sample(rng, lp.batch_size, lp.updates_per_call)
+                batches = stack_seeds([seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call)
+                                       for seed in seeds])  # {field: [S, K, T, B, ...]}
                 state, metrics = learner_step(state, batches)
-                loop.train_metrics = _scalar_metrics(metrics)
-                bad = [k for k, v in loop.train_metrics.items() if not np.isfinite(v)]
-                if bad:
-                    raise non_finite(f"{', '.join(bad)} at learner update {int(state.updates)}")
+                metrics = jax.device_get(metrics)
+                for i, seed in enumerate(seeds):
+                    seed.loop.train_metrics = _scalar_metrics(seed_slice(metrics, i))
+                    bad = [k for k, v in seed.loop.train_metrics.items() if not np.isfinite(v)]
+                    if bad:
+                        raise non_finite(f"{', '.join(bad)} at learner update {int(state.updates[i])}{where(seed)}")
             bar.update(repeat)
             if loop.agent_steps % 250 == 0:
-                bar.set_postfix(ret=f"{loop.recent_return:.0f}",
-                                sps=f"{loop.env_steps / (time.time() - start):.0f}", refresh=False)
-    run_dir.save_params(run, state.target_policy, state.target_critic)
-    save_checkpoint(finished=True)  # after the parameters: a finished checkpoint means they are there
-    env.close()
-    eval_env.close()
-    return loop.rows
+                returns = "/".join(f"{seed.loop.recent_return:.0f}" for seed in seeds)
+                bar.set_postfix(ret=returns, sps=f"{loop.env_steps / (time.time() - start):.0f}", refresh=False)
+    for i, seed in enumerate(seeds):
+        run_dir.save_params(seed.run, seed_slice(state.target_policy, i), seed_slice(state.target_critic, i))
+    save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
+    for seed in seeds:
+        seed.env.close()
+        seed.eval_env.close()
+    return [seed.loop.rows for seed in seeds]
