@@ -11,6 +11,7 @@ from typing import Optional
 from hmp.heads import make_head
 
 ACTIVATIONS = ("elu", "leaky_relu", "tanh", "relu")
+POLICY_LOSSES = ("mpo", "ddpg")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -18,7 +19,7 @@ class HeadConfig:
     """One low-level component: its distribution family, hyperparameters, network and optimiser."""
 
     kind: str = "gaussian"  # one of HEAD_KINDS
-    sigma_ini: float = 1.0  # gaussian, discrete_gaussian: initial scale
+    sigma_ini: float = 1.0  # gaussian, discrete_gaussian: initial scale; deterministic: exploration noise
     c_ini: float = 1.0  # kumaraswamy: initial value of both shape parameters
     n_bins: int = 5  # categorical, discrete_gaussian: bins per action dimension
     layers: tuple[int, ...] = (200,)  # paper standard [200]
@@ -92,10 +93,17 @@ class AgentConfig:
     mpo: MPOConfig = MPOConfig()
     critic: CriticConfig = CriticConfig()
     learner: LearnerConfig = LearnerConfig()
+    # "mpo": E-step + decoupled M-step (HMP, RHPO, MPO). "ddpg": the deterministic policy gradient
+    # -Q(s, mu(s)) through the one component's mean action, with the same critic and replay.
+    policy_loss: str = "mpo"
 
     def validate(self) -> None:
         if not self.components:
             raise ValueError("the mixture is empty: give at least one component")
+        if self.policy_loss not in POLICY_LOSSES:
+            raise ValueError(f"unknown policy_loss {self.policy_loss!r}; choose from {', '.join(POLICY_LOSSES)}")
+        if self.policy_loss == "ddpg" and len(self.components) != 1:
+            raise ValueError(f"policy_loss ddpg trains one actor, got {len(self.components)} components")
         for head in self.components:
             head.validate()
         self.selector.validate()
@@ -137,13 +145,39 @@ PRESETS: dict[str, tuple[HeadConfig, ...]] = {
     "hmp-nc": (HeadConfig("gaussian", sigma_ini=0.3), HeadConfig("categorical", n_bins=2)),
     "hmp-nkcd": (HeadConfig("gaussian", sigma_ini=1.0), HeadConfig("kumaraswamy", c_ini=1.0),
                  HeadConfig("categorical", n_bins=5), HeadConfig("discrete_gaussian", n_bins=5)),
+    # DDPG: a deterministic actor with N(0, 0.2^2) exploration noise (the usual DDPG/TD3 scale).
+    "ddpg": (HeadConfig("deterministic", sigma_ini=0.2),),
 }
+PRESET_POLICY_LOSS = {"ddpg": "ddpg"}  # presets trained with another policy loss than "mpo"
+
+
+RANDOM_PRESET = "hmp-random"  # k random components (hmp/random_mixture.py), not a fixed PRESETS entry
+_RANDOM_OPTIONS = {"seed": 0, "k": 10}  # defaults: the paper's mixtures have 10 random components
 
 
 def preset(name: str) -> AgentConfig:
+    """A named mixture, or ``hmp-random[:seed=S,k=K]``: K components sampled with seed S."""
+    if name.partition(":")[0] == RANDOM_PRESET:
+        from hmp.random_mixture import sample_components  # imported here: that module imports this one
+        return AgentConfig(components=sample_components(**_random_options(name)))
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
-    return AgentConfig(components=PRESETS[name])
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}, "
+                         f"{RANDOM_PRESET}[:seed=S,k=K]")
+    return AgentConfig(components=PRESETS[name], policy_loss=PRESET_POLICY_LOSS.get(name, "mpo"))
+
+
+def _random_options(name: str) -> dict:
+    """``"hmp-random:seed=3,k=5"`` -> {"seed": 3, "k": 5}; missing keys take their defaults."""
+    _, sep, options = name.partition(":")
+    values, given = dict(_RANDOM_OPTIONS), set()
+    for option in options.split(",") if sep else ():
+        key, eq, text = (part.strip() for part in option.partition("="))
+        if not eq or key not in values or key in given or not text.isdecimal():
+            raise ValueError(f"preset {name!r}: options must be seed=INT,k=INT (each at most once, "
+                             f"integers >= 0), got {option!r}")
+        given.add(key)
+        values[key] = int(text)
+    return values
 
 
 # ----- (de)serialisation and command-line overrides ---------------------------------------------

@@ -18,6 +18,7 @@ HEADS = {
     "categorical": make_head("categorical", DIM, n_bins=5),
     "bang_bang": make_head("categorical", DIM, n_bins=2),
     "discrete_gaussian": make_head("discrete_gaussian", DIM, n_bins=5),
+    "deterministic": make_head("deterministic", DIM, sigma_ini=0.2),
 }
 # Actions every head can meet: exact bounds and bins (bang-bang, categorical), points just inside
 # the bounds (Kumaraswamy samples, clipped Gaussians), the centre, and arbitrary values.

@@ -1,13 +1,14 @@
 """Low-level heads of the mixture, one family per module, all behind ``hmp.heads.base.Head``."""
 from hmp.heads.base import DELTA, Head
 from hmp.heads.categorical import CategoricalHead
+from hmp.heads.deterministic import DeterministicHead
 from hmp.heads.discrete_gaussian import DiscreteGaussianHead
 from hmp.heads.gaussian import GaussianHead
 from hmp.heads.kumaraswamy import KumaraswamyHead
 
-HEAD_KINDS = ("gaussian", "kumaraswamy", "categorical", "discrete_gaussian")
+HEAD_KINDS = ("gaussian", "kumaraswamy", "categorical", "discrete_gaussian", "deterministic")
 
-__all__ = ["DELTA", "HEAD_KINDS", "Head", "make_head", "CategoricalHead", "DiscreteGaussianHead", "GaussianHead",
+__all__ = ["DELTA", "HEAD_KINDS", "Head", "make_head", "CategoricalHead", "DeterministicHead", "DiscreteGaussianHead", "GaussianHead",
            "KumaraswamyHead"]
 
 
@@ -22,4 +23,6 @@ def make_head(kind: str, action_dim: int, *, sigma_ini: float = 1.0, c_ini: floa
         return CategoricalHead(action_dim, n_bins=n_bins)
     if kind == "discrete_gaussian":
         return DiscreteGaussianHead(action_dim, n_bins=n_bins, sigma_ini=sigma_ini)
+    if kind == "deterministic":
+        return DeterministicHead(action_dim, sigma_ini=sigma_ini)
     raise ValueError(f"unknown head kind {kind!r}; choose from {', '.join(HEAD_KINDS)}")
