@@ -1,0 +1,376 @@
+"""``hmp sweep``: an experiment's grid of trials (tasks x variants; a trial trains all its seeds in
+one process, ``hmp train --seeds``) run into one sweep folder, locally or on a Ray cluster.
+
+    SWEEP_DIR/sweep.json                       experiment, tasks, seeds, steps, overrides
+    SWEEP_DIR/<task>/<variant>/                one trial (``Trial.relative_dir``)
+        trial_config.json                      its RunConfig (``hmp train --config``)
+        seed_<s>/                              one run folder per seed
+        train.log                              stdout and stderr of its processes, appended
+    SWEEP_DIR/ray/                             Ray Tune's storage (``--ray-address`` only)
+
+Re-running the same command resumes the sweep; a sweep.json written by another command is
+refused. Each trial's state is read from its seeds' checkpoints (the seeds train in lockstep and
+checkpoint together): finished when every seed's is marked finished (skipped), resumable when
+every seed has one (``hmp train --resume TRIAL_DIR``), new otherwise (started afresh with
+``--overwrite``: before its first checkpoint a trial has nothing to keep).
+
+Locally at most ``--parallel`` trial processes run at once (default half the cores; OpenMP / BLAS
+pools share the cores out, XLA's are left alone), each in its own session, so a Ctrl-C reaches the
+sweep alone: it forwards the signal once to every trial (each finishes its
+episode and writes a checkpoint), waits for them and exits 130 (143 on SIGTERM), printing the
+command that continues. A second signal is forwarded again (trials stop at once, keeping their
+previous checkpoint).
+
+With ``--ray-address`` each unfinished trial is one Ray Tune trial, ``{"cpu": --cpus-per-trial}``,
+running the same command in a subprocess; Tune's results go to SWEEP_DIR/ray/<experiment>/.
+Resuming relies on hmp's checkpoints, not on Tune's: every invocation builds a new Tuner over the
+trials not finished yet (``Tuner.restore`` would only replay the trial list that the checkpoints
+already encode). A Ctrl-C stops the trials as locally (``run_ray``): they checkpoint, and the
+sweep exits 130. The sweep folder must be one that every node of the cluster sees.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import shlex
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # hmp.experiments imports JAX: only where a sweep runs, not for `hmp --help`
+    from hmp.experiments import Trial
+
+SWEEP_FILE, TRIAL_CONFIG, LOG = "sweep.json", "trial_config.json", "train.log"
+NEW, RESUME, FINISHED = "new", "resume", "finished"
+FAILED = 1
+_POLL_S = 0.2
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """What a sweep runs; sweep.json holds it."""
+
+    experiment: str
+    tasks: tuple[str, ...]
+    seeds: tuple[int, ...]
+    steps: int
+    overrides: tuple[str, ...] = ()
+    variants: tuple[str, ...] = ()  # a subset of the experiment's variants; empty: all of them
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def command(self, out: Path, options: tuple[str, ...] = ()) -> str:
+        """The ``hmp sweep`` command line that runs (or continues) this sweep into ``out``, with
+        the runner's ``options`` (--parallel, --ray-address, ...)."""
+        sets = [word for item in self.overrides for word in ("--set", item)]
+        return shlex.join(["hmp", "sweep", self.experiment, "--tasks", *self.tasks, "--seeds",
+                           ",".join(map(str, self.seeds)), "--steps", str(self.steps), "--out", str(out), *sets,
+                           *(["--variants", *self.variants] if self.variants else []), *options])
+
+
+def check_sweep_file(out: Path, spec: Spec) -> None:
+    """Write ``out/sweep.json``, or check that the one there is this sweep's (ValueError if not)."""
+    from hmp import run_dir
+    path = out / SWEEP_FILE
+    if not path.exists():
+        out.mkdir(parents=True, exist_ok=True)
+        run_dir.atomic_write(path, json.dumps(spec.to_dict(), indent=2).encode())
+        return
+    try:
+        saved = json.loads(path.read_text())
+        if not isinstance(saved, dict):
+            raise ValueError("not a JSON object")
+    except (ValueError, UnicodeDecodeError) as error:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{path} is not a readable sweep file ({error}); give another --out folder") from None
+    given = spec.to_dict()
+    differing = sorted(key for key in set(saved) | set(given) if saved.get(key) != given.get(key))
+    if differing:
+        key = differing[0]
+        raise ValueError(f"{out} holds another sweep ({key}: {saved.get(key)!r} there, {given.get(key)!r} given); "
+                         "give another --out folder, or delete it to start again")
+
+
+def trial_state(folder: Path, seeds: tuple[int, ...]) -> str:
+    """FINISHED, RESUME or NEW, from the checkpoints of the trial's seed folders."""
+    from hmp import checkpoint
+    runs = [folder / f"seed_{s}" for s in seeds]
+    if not all(checkpoint.path(run).is_file() for run in runs):  # the seeds checkpoint together
+        return NEW
+
+    def finished(run: Path) -> bool:
+        try:
+            return checkpoint.load(run).finished
+        except checkpoint.CheckpointError:  # `hmp train --resume` says why, in the trial's log
+            return False
+
+    return FINISHED if all(finished(run) for run in runs) else RESUME
+
+
+def train_command(trial: Trial, folder: Path, state: str) -> list[str]:
+    """The ``hmp train`` process for a NEW or RESUME trial in ``folder`` (an absolute path)."""
+    train = [sys.executable, "-m", "hmp.cli", "train"]
+    if state == RESUME:
+        return train + ["--resume", str(folder), "--no-progress"]
+    seeds = ",".join(map(str, trial.seeds))
+    return train + ["--config", str(folder / TRIAL_CONFIG), "--seeds", seeds, "--out", str(folder),
+                    "--overwrite", "--no-progress"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One trial of a sweep, its folder (absolute), its state and the process that runs it."""
+
+    trial: Trial
+    folder: Path
+    state: str
+
+    @property
+    def name(self) -> str:
+        return self.trial.relative_dir
+
+    @property
+    def log(self) -> Path:
+        return self.folder / LOG
+
+    @property
+    def command(self) -> list[str]:
+        return train_command(self.trial, self.folder, self.state)
+
+    def prepare(self) -> None:
+        """Create the folder; write a NEW trial's config (what its command reads)."""
+        from hmp import config, run_dir
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if self.state == NEW:
+            run_dir.atomic_write(self.folder / TRIAL_CONFIG,
+                                 json.dumps(config.to_dict(self.trial.config), indent=2).encode())
+
+
+def plan(spec: Spec, out: Path) -> list[Job]:
+    """The sweep's jobs, each with its trial's state on disk; bad trials or tasks raise ValueError."""
+    from hmp import experiments
+    from hmp.envs import make_env
+    trials = experiments.get(spec.experiment).trials(spec.tasks, spec.seeds, spec.steps, spec.overrides,
+                                                     spec.variants or None)
+    for task in spec.tasks:
+        make_env(task, 0).close()  # unknown names fail here, before any file is written
+    out = out.resolve()
+    return [Job(trial, out / trial.relative_dir, trial_state(out / trial.relative_dir, tuple(trial.seeds)))
+            for trial in trials]
+
+
+# ----- trial processes ---------------------------------------------------------------------------
+
+def launch(command: list[str], log: Path, threads: int) -> subprocess.Popen:
+    """Start a trial's process in its own session (signals reach it through the sweep alone),
+    appending a header line and then its stdout and stderr to ``log``."""
+    with open(log, "a") as f:
+        f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(command)}\n")
+        f.flush()
+        return subprocess.Popen(command, stdout=f, stderr=subprocess.STDOUT, env=child_env(threads),
+                                start_new_session=True)
+
+
+def child_env(threads: int) -> dict:
+    """The environment of a trial process: unbuffered output, BLAS / OpenMP pools of ``threads``
+    unless set already (XLA's own thread pool is left alone)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        env.setdefault(var, str(threads))
+    return env
+
+
+class _Signals:
+    """While active, SIGINT and SIGTERM are appended to ``received`` and passed to ``then`` instead
+    of raising KeyboardInterrupt (main thread only)."""
+
+    def __init__(self, then=lambda signum: None):
+        self.received, self._then, self._previous = [], then, {}
+
+    def _handle(self, signum, frame):
+        self.received.append(signum)
+        self._then(signum)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+
+# ----- local ---------------------------------------------------------------------------------------
+
+def run_local(jobs: list[Job], parallel: int) -> tuple[dict[str, int], int | None]:
+    """Run the jobs, at most ``parallel`` at once; returns each started job's exit status and the
+    signal that interrupted the sweep (None if none did)."""
+    pending, running, status, forwarded = list(jobs), {}, {}, 0
+    threads = max(1, (os.cpu_count() or 1) // parallel)
+    with _Signals() as signals:
+        while pending or running:
+            while pending and len(running) < parallel and not signals.received:
+                job = pending.pop(0)
+                job.prepare()
+                running[job] = (launch(job.command, job.log, threads), time.monotonic())
+                print(f"start  {job.name} ({job.state}, seeds {','.join(map(str, job.trial.seeds))}); "
+                      f"log {job.log}", flush=True)
+            for signum in signals.received[forwarded:]:
+                for process, _ in running.values():
+                    process.send_signal(signum)
+                forwarded += 1
+            for job, (process, started) in list(running.items()):
+                if process.poll() is not None:
+                    status[job.name] = process.returncode
+                    del running[job]
+                    print(f"finish {job.name}: exit {process.returncode} after {time.monotonic() - started:.0f} s",
+                          flush=True)
+            if signals.received and not running:
+                break
+            time.sleep(_POLL_S)
+    return status, (signals.received[0] if signals.received else None)
+
+
+# ----- Ray Tune -----------------------------------------------------------------------------------
+
+def _ray_trial(config: dict, jobs: list[dict], threads: int, stop_file: str) -> None:
+    """One Tune trial: run job ``config["job"]``'s command, its output to its log, and report its
+    exit status; once ``stop_file`` exists, SIGTERM the process (it checkpoints) or do not start it.
+    SIGTERM, not SIGINT: Ray blocks SIGINT in the trial's thread, and the process inherits the mask."""
+    from ray import tune
+    job = jobs[config["job"]]
+    if os.path.exists(stop_file):
+        tune.report({"exit_code": None})
+        return
+    process = launch(job["command"], Path(job["log"]), threads)
+    while process.poll() is None:
+        if os.path.exists(stop_file):
+            process.send_signal(signal.SIGTERM)
+            process.wait()
+        time.sleep(_POLL_S)
+    tune.report({"exit_code": process.returncode})
+
+
+def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int | None, storage: Path,
+            name: str) -> tuple[dict[str, int], int | None]:
+    """Run the jobs as Ray Tune trials; returns each finished job's exit status and the signal that
+    interrupted the sweep (None if none did).
+
+    A first SIGINT or SIGTERM creates ``storage/stop``, which the trials watch (the sweep folder is
+    shared by the cluster's nodes: they write the trials' folders): each sends SIGTERM to its
+    process, which checkpoints, and trials not started yet do not start. Tune's own Ctrl-C handler
+    is off: ending the workers would kill their processes before they checkpoint. A second signal
+    stops at once (KeyboardInterrupt; the trials keep their previous checkpoints)."""
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        raise ValueError("Ray is not installed: pip install 'hmp[ray]'") from None
+    for job in jobs:
+        job.prepare()
+    stop_file = storage / "stop"
+    storage.mkdir(parents=True, exist_ok=True)
+    stop_file.unlink(missing_ok=True)
+    records = [{"log": str(job.log), "command": job.command} for job in jobs]
+    trainable = tune.with_parameters(_ray_trial, jobs=records, threads=max(1, int(cpus_per_trial)),
+                                     stop_file=str(stop_file))
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"  # _Signals below handles SIGINT
+
+    def stop(signum):
+        if len(signals.received) > 1:
+            raise KeyboardInterrupt
+        stop_file.touch()
+
+    ray.init(address=address, log_to_driver=False)
+    try:
+        with _Signals(then=stop) as signals:
+            tuner = tune.Tuner(tune.with_resources(trainable, {"cpu": cpus_per_trial}),
+                               param_space={"job": tune.grid_search(list(range(len(jobs))))},
+                               tune_config=tune.TuneConfig(max_concurrent_trials=parallel),
+                               run_config=tune.RunConfig(storage_path=str(storage), name=name, verbose=0))
+            results = list(tuner.fit())
+    finally:
+        ray.shutdown()
+    status = {}
+    for result in results:
+        job = jobs[result.config["job"]]
+        code = FAILED if result.error else result.metrics["exit_code"]
+        if code is not None:
+            status[job.name] = code
+            print(f"finish {job.name}: exit {code}", flush=True)
+    return status, (signals.received[0] if signals.received else None)
+
+
+# ----- command line -------------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("experiment", help="experiment name (hmp/experiments.py)")
+    parser.add_argument("--tasks", nargs="+", required=True, metavar="TASK", help="e.g. dmc:cartpole-swingup")
+    parser.add_argument("--seeds", required=True, help="e.g. 0-2 or 0,3,5 (trained together in each trial)")
+    parser.add_argument("--steps", type=int, required=True, help="environment steps per run")
+    parser.add_argument("--out", help="sweep folder (default sweeps/<experiment>); an existing one is resumed")
+    parser.add_argument("--parallel", type=int, help="trials at once (default: half the CPU cores locally, "
+                                                     "as resources allow on Ray)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config field in every trial (as in hmp train)")
+    parser.add_argument("--variants", nargs="+", default=[], metavar="VARIANT",
+                        help="run only these of the experiment's variants (see `hmp experiments`)")
+    parser.add_argument("--ray-address", metavar="ADDR", help="run on Ray Tune: 'local' starts a cluster here, "
+                                                              "'auto' or host:port joins one")
+    parser.add_argument("--cpus-per-trial", type=float, help="CPUs Ray reserves per trial (default 1)")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    if args.parallel is not None and args.parallel < 1:
+        raise ValueError(f"--parallel must be >= 1, got {args.parallel}")
+    if args.cpus_per_trial is not None and (args.ray_address is None or not args.cpus_per_trial > 0):
+        raise ValueError("--cpus-per-trial needs --ray-address and a value > 0")
+    from hmp.cli import parse_seeds
+    spec = Spec(args.experiment, tuple(args.tasks), tuple(parse_seeds(args.seeds)), args.steps, tuple(args.overrides),
+                tuple(args.variants))
+    out = Path(args.out or f"sweeps/{spec.experiment}")
+    jobs = plan(spec, out)
+    check_sweep_file(out, spec)
+    todo = [job for job in jobs if job.state != FINISHED]
+    print(f"sweep {spec.experiment} in {out}: {len(jobs)} trials, {len(jobs) - len(todo)} finished, "
+          f"{sum(job.state == RESUME for job in todo)} to resume, {sum(job.state == NEW for job in todo)} to start",
+          flush=True)
+    if not todo:
+        status, stopped = {}, None
+    elif args.ray_address is None:
+        status, stopped = run_local(todo, args.parallel or max(1, (os.cpu_count() or 1) // 2))
+    else:
+        status, stopped = run_ray(todo, args.ray_address, args.cpus_per_trial or 1.0, args.parallel,
+                                  out.resolve() / "ray", spec.experiment)
+    if stopped is not None:
+        print(f"sweep interrupted by {signal.Signals(stopped).name}; the trials under way wrote checkpoints; "
+              f"continue with: {spec.command(out, _runner_options(args))}", flush=True)
+        return 128 + stopped
+    return summarise(todo, status, spec, out)
+
+
+def _runner_options(args: argparse.Namespace) -> tuple[str, ...]:
+    given = (("--parallel", args.parallel), ("--ray-address", args.ray_address),
+             ("--cpus-per-trial", args.cpus_per_trial))
+    return tuple(word for flag, value in given if value is not None for word in (flag, str(value)))
+
+
+def summarise(jobs: list[Job], status: dict[str, int], spec: Spec, out: Path) -> int:
+    """Print how the sweep ended; the exit status: FAILED if a trial failed, else 0."""
+    failed = [job for job in jobs if status[job.name] != 0]
+    if failed:
+        print(f"{len(failed)} of {len(jobs)} trials failed (re-run the command to retry them):", file=sys.stderr)
+        for job in failed:
+            print(f"  {job.name}: exit {status[job.name]}, log {job.log}", file=sys.stderr)
+        return FAILED
+    print(f"sweep {spec.experiment} finished: every trial is done in {out}", flush=True)
+    return 0
