@@ -1,0 +1,95 @@
+"""One deterministic evaluation episode seen from inside the mixture (the paper's Figure 2).
+
+Each agent step records the selector probabilities piH(i|s), every component's mean action
+E_i[a|s], the executed action (the mixture mean sum_i piH(i|s) E_i[a|s], what every evaluation
+acts with, from ``Actor.make_greedy``), the most probable component and the reward. The figure
+stacks the selector probabilities over time above one panel per action dimension, where the
+executed action is coloured by the most probable component.
+
+Shape legend: T agent steps, M components, D action dims, O observation dims.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hmp import run_dir
+from hmp.actor import Actor
+from hmp.analysis.plotting import component_colors, plt, save
+from hmp.analysis.runs import component_labels
+from hmp.envs import make_env
+from hmp.networks import build_networks
+
+EVAL_SEED = 12345  # the environment seed of `hmp eval`
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    labels: tuple[str, ...]  # [M] "0 gaussian", ...
+    obs: np.ndarray  # [T, O] the state each action was chosen in
+    probs: np.ndarray  # [T, M] selector probabilities
+    component_means: np.ndarray  # [T, M, D] each component's mean action
+    action: np.ndarray  # [T, D] executed action, the mixture mean
+    top: np.ndarray  # [T] int, the most probable component
+    reward: np.ndarray  # [T] per agent step (summed over the action repeat)
+
+
+def record_episodes(run, episodes: int = 1, seed: int = EVAL_SEED, max_steps: int | None = None) -> list[Episode]:
+    """Roll out ``episodes`` deterministic episodes of the run folder's saved policy, one
+    environment seeded with ``seed``; ``max_steps`` cuts each after that many agent steps."""
+    if episodes < 1 or (max_steps is not None and max_steps < 1):
+        raise ValueError(f"episodes and max_steps must be >= 1, got {episodes} and {max_steps}")
+    config, _ = run_dir.read_config(run)
+    params = jax.tree.map(np.asarray, run_dir.load_params(run)["policy"])
+    env = make_env(config.env, seed, config.action_repeat)
+    mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
+    greedy = Actor(mixture, policy_net).make_greedy()
+
+    @jax.jit
+    def inspect(params, obs):
+        dist = policy_net.apply(params, obs)
+        means = jnp.stack([head.mean(p) for head, p in zip(mixture.heads, dist["components"])])
+        return jnp.exp(dist["selector"]), means
+
+    labels = tuple(component_labels(config))
+    try:
+        return [_episode(env, greedy, inspect, params, labels, max_steps) for _ in range(episodes)]
+    finally:
+        env.close()
+
+
+def _episode(env, greedy, inspect, params, labels, max_steps) -> Episode:
+    obs, done, steps = env.reset(), False, []
+    while not done and (max_steps is None or len(steps) < max_steps):
+        action, top = greedy(params, obs)
+        probs, means = inspect(params, obs)
+        step = env.step(np.asarray(action))
+        steps.append((obs, probs, means, action, top, step.reward))
+        obs, done = step.obs, step.terminated or step.truncated
+    obs, probs, means, action, top, reward = (np.stack([np.asarray(x) for x in column]) for column in zip(*steps))
+    return Episode(labels, obs, probs, means, action, top.astype(np.int64), reward.astype(np.float64))
+
+
+def plot_episode(episode: Episode, path: Path, title: str) -> Path:
+    """Selector probabilities (stacked) over time on top; below, per action dimension, each
+    component's mean action (thin lines) and the executed action (dots in the colour of the most
+    probable component)."""
+    M, D = episode.probs.shape[1], episode.action.shape[1]
+    colors = np.array(component_colors(M))
+    t = np.arange(len(episode.action))
+    fig, axes = plt.subplots(1 + D, 1, figsize=(8, 2.5 + 1.3 * D), sharex=True, squeeze=False)
+    axes = axes[:, 0]
+    axes[0].stackplot(t, episode.probs.T, labels=episode.labels, colors=colors)
+    axes[0].set(ylabel="piH(i|s)", ylim=(0, 1), title=f"{title}: return {episode.reward.sum():.1f}")
+    axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
+    for d, ax in enumerate(axes[1:]):
+        for i in range(M):
+            ax.plot(t, episode.component_means[:, i, d], color=colors[i], lw=0.7, alpha=0.5)
+        ax.scatter(t, episode.action[:, d], c=colors[episode.top], s=4)
+        ax.set(ylabel=f"a[{d}]", ylim=(-1.05, 1.05))
+    axes[-1].set_xlabel("agent step")
+    return save(fig, path)

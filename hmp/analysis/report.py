@@ -1,0 +1,171 @@
+"""The report of a sweep, of one variant's seeds or of one run: figures, results.md, results.json.
+
+``write_report(folder)`` writes into ``folder/report/``:
+
+    curves_<task>.png             learning curves, mean +- std over seeds, one line per variant
+    usage_<task>_<variant>.png    selector usage over training (variants with > 1 component)
+    episode_<task>_<variant>.png  one deterministic episode (paper Figure 2)
+    tsne_<task>_<variant>.png     t-SNE of the states of a few such episodes
+    results.md                    per task a table of the variants' final returns, then the
+                                  aggregate over tasks (IQM, median, mean with 95% CIs)
+    results.json                  the same numbers
+
+Episodes are drawn for every variant with more than one component, or for the one named; each
+uses the variant's lowest seed that saved its parameters (params.msgpack appears when a run
+finishes). A mixture variant none of whose runs has finished is listed as such.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+REPORT, MARKDOWN, JSON = "report", "results.md", "results.json"
+
+
+def write_report(folder, out_folder=None, episode_variant: str | None = None, tsne: bool = True, *,
+                 last_k: int = 1, tsne_episodes: int = 3, max_steps: int | None = None,
+                 reps: int = 10_000) -> Path:
+    """Write the report (module docstring) and return the path of results.md.
+
+    ``last_k``: final return = mean of the last k evaluations (scores.py); ``max_steps`` cuts
+    the episodes after that many agent steps; ``reps``: bootstrap replications.
+    """
+    # Imported here, not at the top: they load JAX, pandas, matplotlib, scikit-learn and rliable,
+    # and the command line builds its parser from add_arguments for every command.
+    from hmp.analysis.aggregate import aggregate
+    from hmp.analysis.curves import plot_curves
+    from hmp.analysis.runs import by_variant, find_runs, read_metrics
+    from hmp.analysis.scores import final_returns, known_maxima, normalize
+    from hmp.analysis.usage import plot_usage
+
+    runs = find_runs(folder)
+    episode_runs = _episode_runs(by_variant(runs), episode_variant)  # bad names fail before anything is written
+    metrics = read_metrics(runs)
+    scores, basis = normalize(final_returns(metrics, last_k), known_maxima(runs))
+    out = Path(out_folder) if out_folder is not None else Path(folder) / REPORT
+    out.mkdir(parents=True, exist_ok=True)
+    results = {
+        "folder": str(folder), "last_k": last_k, "bootstrap_reps": reps,
+        "tasks": {task: {"normalization": basis[task], "variants": summary}
+                  for task, summary in _task_summaries(metrics, scores).items()},
+        "aggregate": aggregate(scores, reps).to_dict(orient="index"),
+        "figures": {"curves": {task: p.name for task, p in plot_curves(metrics, out).items()},
+                    "usage": [{"task": task, "variant": variant, "png": p.name}
+                              for (task, variant), p in plot_usage(metrics, runs, out).items()],
+                    "episodes": _episode_figures(episode_runs, Path(folder), out, tsne, tsne_episodes, max_steps)},
+    }
+    (out / JSON).write_text(json.dumps(results, indent=2))
+    (out / MARKDOWN).write_text(_markdown(results))
+    return out / MARKDOWN
+
+
+def _task_summaries(metrics, scores) -> dict[str, dict[str, dict]]:
+    """task -> variant -> final return mean and std over seeds, the best point of the
+    mean-over-seeds curve, the seeds, their final returns, scores and env steps."""
+    from hmp.analysis.curves import curve_stats
+    curves = curve_stats(metrics).groupby(["task", "variant"])
+    summaries: dict[str, dict[str, dict]] = {}
+    for (task, variant), rows in scores.groupby(["task", "variant"]):
+        curve = curves.get_group((task, variant))
+        best = curve.loc[curve["mean"].idxmax()]
+        summaries.setdefault(task, {})[variant] = {
+            "final_mean": float(rows["final_return"].mean()), "final_std": float(rows["final_return"].std(ddof=0)),
+            "best_mean": float(best["mean"]), "best_steps": int(best["env_steps"]),
+            "score_mean": float(rows["score"].mean()), "seeds": [int(s) for s in rows["seed"]],
+            "final_returns": [float(r) for r in rows["final_return"]],
+            "env_steps": [int(s) for s in rows["env_steps"]]}
+    return summaries
+
+
+def _episode_runs(groups, variant: str | None) -> dict:
+    """(task, variant) -> the run to draw episodes of, None where no run has finished; see the
+    module docstring. ValueError for an unknown ``variant`` or one without a finished run."""
+    from hmp import run_dir
+    names = sorted({name for _, name in groups})
+    if variant is not None and variant not in names:
+        raise ValueError(f"no variant {variant!r} here; variants: {', '.join(names)}")
+    chosen = {}
+    for (task, name), group in groups.items():
+        if name == variant if variant is not None else len(group[0].labels) > 1:
+            finished = [run for run in group if (run.path / run_dir.PARAMS).is_file()]
+            if not finished and variant is not None:
+                raise ValueError(f"no run of {name} on {task} has saved parameters ({run_dir.PARAMS})")
+            chosen[task, name] = finished[0] if finished else None
+    return chosen
+
+
+def _episode_figures(episode_runs: dict, folder: Path, out: Path, tsne: bool, tsne_episodes: int,
+                     max_steps) -> list[dict]:
+    """Figure 2 (and t-SNE) of each chosen run."""
+    from hmp.analysis.embedding import plot_embedding
+    from hmp.analysis.episode import plot_episode, record_episodes
+    from hmp.analysis.runs import slug
+
+    figures = []
+    for (task, name), run in episode_runs.items():
+        entry = {"task": task, "variant": name, "run": None if run is None else str(run.path.relative_to(folder))}
+        if run is not None:
+            episodes = record_episodes(run.path, tsne_episodes if tsne else 1, max_steps=max_steps)
+            title, stem = f"{name} on {task}, seed {run.seed}", f"{slug(task)}_{slug(name)}"
+            entry |= {"return": float(episodes[0].reward.sum()), "steps": len(episodes[0].reward),
+                      "png": plot_episode(episodes[0], out / f"episode_{stem}.png", title).name}
+            if tsne:
+                entry["tsne_png"] = plot_embedding(episodes, out / f"tsne_{stem}.png", title).name
+        figures.append(entry)
+    return figures
+
+
+def _steps(steps: list[int]) -> str:
+    return str(steps[0]) if min(steps) == max(steps) else f"{min(steps)}–{max(steps)}"
+
+
+def _markdown(results: dict) -> str:
+    k = results["last_k"]
+    final = "final evaluation" if k == 1 else f"mean of the last {k} evaluations"
+    lines = [f"# Results: {results['folder']}", "",
+             f"Final return: the {final} of each run; mean ± std over seeds (numpy std, ddof=0). Best: the "
+             "highest point of the mean-over-seeds learning curve. Score: the final return normalised per task "
+             "(line under each task's heading).", ""]
+    figures = results["figures"]
+    for task, entry in results["tasks"].items():
+        lines += [f"## {task}", "", f"Score normalisation: {entry['normalization']}.", "",
+                  "| variant | final return (mean ± std) | best | seeds | steps | score |", "|---" * 6 + "|"]
+        for variant, v in entry["variants"].items():
+            lines.append(f"| {variant} | {v['final_mean']:.1f} ± {v['final_std']:.1f} | {v['best_mean']:.1f} at "
+                         f"{v['best_steps']} | {len(v['seeds'])} | {_steps(v['env_steps'])} | {v['score_mean']:.3f} |")
+        lines += ["", f"![learning curves]({figures['curves'][task]})", ""]
+        for f in (f for f in figures["usage"] if f["task"] == task):
+            lines += [f"![usage {f['variant']}]({f['png']})", ""]
+        for f in (f for f in figures["episodes"] if f["task"] == task):
+            if f["run"] is None:
+                lines += [f"{f['variant']}: no finished run (no saved parameters), no episode figure.", ""]
+                continue
+            lines += [f"Episode of {f['run']} ({f['steps']} agent steps, return {f['return']:.1f}):", "",
+                      f"![episode {f['variant']}]({f['png']})", ""]
+            if "tsne_png" in f:
+                lines += [f"![t-SNE {f['variant']}]({f['tsne_png']})", ""]
+    lines += ["## Aggregate over tasks", "",
+              f"Normalised scores; IQM over all runs, median and mean of the per-task means; 95% stratified-bootstrap "
+              f"confidence intervals (rliable, {results['bootstrap_reps']} replications).", "",
+              "| variant | tasks | runs | IQM [95% CI] | median [95% CI] | mean [95% CI] |", "|---" * 6 + "|"]
+    for variant, a in results["aggregate"].items():
+        cells = [f"{a[s]:.3f} [{a[s + '_low']:.3f}, {a[s + '_high']:.3f}]" for s in ("iqm", "median", "mean")]
+        lines.append(f"| {variant} | {a['tasks']} | {a['runs']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def add_arguments(parser) -> None:
+    """The arguments of ``hmp report``."""
+    parser.add_argument("folder", help="a sweep folder (TASK/VARIANT/seed_S/), a folder of seed_* runs, or one run")
+    parser.add_argument("--out", help=f"report folder (default FOLDER/{REPORT})")
+    parser.add_argument("--episode-variant", metavar="NAME",
+                        help="draw the episode figures for this variant only (default: every mixture variant)")
+    parser.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figures")
+    parser.add_argument("--last-k", type=int, default=1,
+                        help="final return = mean of the last K evaluations of a run (default 1)")
+
+
+def main(args) -> int:
+    """``hmp report``: write the report and print the path of results.md."""
+    print(write_report(args.folder, args.out, args.episode_variant, tsne=not args.no_tsne, last_k=args.last_k))
+    return 0

@@ -1,0 +1,101 @@
+"""Find run folders and read their metrics into one tidy table.
+
+A sweep is ``SWEEP/<task_slug>/<variant>/seed_<s>/`` with a run folder (hmp/run_dir.py) per
+seed. Also accepted: a single run folder, or any folder holding run folders at any depth. A run's
+task and seed come from its config.json; its variant is the name of the folder above
+``seed_<s>``, or the config's preset where the run folder is not named ``seed_<s>``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import re
+from pathlib import Path
+
+import pandas as pd
+
+from hmp import run_dir
+from hmp.config import RunConfig
+
+KEYS = ["task", "variant", "seed"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    path: Path
+    task: str  # the environment name, e.g. "dmc:cartpole-swingup"
+    variant: str
+    seed: int
+    config: RunConfig
+    env_spec: dict  # EnvSpec as a dict: name, obs_dim, action_dim, episode_steps
+
+    @property
+    def labels(self) -> list[str]:
+        return component_labels(self.config)
+
+
+def component_labels(config: RunConfig) -> list[str]:
+    """One label per component, index and kind: ["0 gaussian", "1 categorical"]."""
+    return [f"{i} {head.kind}" for i, head in enumerate(config.agent.components)]
+
+
+def slug(name: str) -> str:
+    """A task or variant name as a file name part: "dmc:cartpole-swingup" -> "dmc-cartpole-swingup"."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "-", name)
+
+
+def find_runs(folder) -> list[Run]:
+    """Every run folder at or under ``folder``, sorted by task, variant and seed.
+
+    Raises ValueError for a folder with no runs, two runs of one task, variant and seed, or runs
+    of one task and variant with different agent configs.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"no folder at {folder}")
+    configs = [folder / run_dir.CONFIG] if (folder / run_dir.CONFIG).is_file() else sorted(folder.rglob(run_dir.CONFIG))
+    if not configs:
+        raise ValueError(f"{folder} holds no run folders (no {run_dir.CONFIG} at any depth)")
+    runs = []
+    for path in configs:
+        config, spec = run_dir.read_config(path.parent)
+        seeded = re.fullmatch(r"seed_\d+", path.parent.name)
+        variant = path.parent.parent.name if seeded else config.preset
+        runs.append(Run(path.parent, config.env, variant, config.seed, config, spec))
+    runs.sort(key=lambda r: (r.task, r.variant, r.seed))
+    for a, b in zip(runs, runs[1:]):
+        if (a.task, a.variant) != (b.task, b.variant):
+            continue
+        if a.seed == b.seed:
+            raise ValueError(f"{a.path} and {b.path} are both seed {a.seed} of {a.variant} on {a.task}")
+        if a.config.agent != b.config.agent:
+            raise ValueError(f"{a.path} and {b.path} are both variant {a.variant} on {a.task} "
+                             "but have different agent configs")
+    return runs
+
+
+def by_variant(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
+    """(task, variant) -> its runs in seed order, in task and variant order."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.task, run.variant), []).append(run)
+    return groups
+
+
+def read_metrics(runs: list[Run]) -> pd.DataFrame:
+    """All runs' metrics.csv rows in one frame: task, variant, seed, then every metrics column
+    (env_steps, eval_return, eval_return_std, eval_usage_i, train_usage_i, ...; a column a run
+    lacks, e.g. a fourth component's usage, is NaN there)."""
+    frames = []
+    for run in runs:
+        path = run.path / run_dir.METRICS
+        if not path.is_file():
+            raise ValueError(f"{run.path} has no {run_dir.METRICS}")
+        try:
+            rows = pd.read_csv(path)
+        except (pd.errors.EmptyDataError, pd.errors.ParserError) as error:
+            raise ValueError(f"{path} is not a readable CSV ({error})") from None
+        if rows.empty or not {"env_steps", "eval_return"} <= set(rows.columns):
+            raise ValueError(f"{path} has no evaluation rows (env_steps, eval_return)")
+        frames.append(rows.assign(task=run.task, variant=run.variant, seed=run.seed))
+    frame = pd.concat(frames, ignore_index=True)
+    return frame[KEYS + [c for c in frame.columns if c not in KEYS]]

@@ -1,0 +1,46 @@
+"""Selector usage over training, per component, mean over seeds.
+
+Two measures from metrics.csv: ``eval_usage_i``, the share of evaluation steps on which
+component i was the most probable, and ``train_usage_i``, the mean selector probability of
+component i in the learner's batch (absent before learning starts).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from hmp.analysis.plotting import component_colors, plt, save
+from hmp.analysis.runs import Run, by_variant, slug
+
+MEASURES = {"eval_usage": "most probable in evaluation", "train_usage": "mean selector probability (training)"}
+
+
+def mean_usage(metrics: pd.DataFrame, task: str, variant: str, measure: str, components: int) -> pd.DataFrame:
+    """[env_steps x components]: ``<measure>_i`` averaged over seeds; steps with no value dropped."""
+    rows = metrics[(metrics["task"] == task) & (metrics["variant"] == variant)]
+    columns = [f"{measure}_{i}" for i in range(components)]
+    missing = [c for c in columns if c not in rows.columns]
+    if missing:
+        raise ValueError(f"{variant} on {task}: metrics have no {missing[0]} column")
+    return rows.groupby("env_steps", sort=True)[columns].mean().dropna(how="all")
+
+
+def plot_usage(metrics: pd.DataFrame, runs: list[Run], out: Path) -> dict[tuple[str, str], Path]:
+    """One PNG per task and variant with more than one component, ``usage_<task>_<variant>.png``:
+    stacked usage per measure, components labelled by index and kind. Returns (task, variant) -> path."""
+    paths = {}
+    for (task, variant), group in by_variant(runs).items():
+        labels = group[0].labels
+        if len(labels) < 2:
+            continue
+        fig, axes = plt.subplots(len(MEASURES), 1, figsize=(8, 5), sharex=True)
+        for ax, (measure, title) in zip(axes, MEASURES.items()):
+            usage = mean_usage(metrics, task, variant, measure, len(labels))
+            ax.stackplot(usage.index, usage.to_numpy().T, labels=labels, colors=component_colors(len(labels)))
+            ax.set(ylabel="share", ylim=(0, 1), title=title)
+        axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
+        axes[-1].set_xlabel("environment steps")
+        fig.suptitle(f"{variant} on {task}: selector usage, mean over seeds")
+        paths[task, variant] = save(fig, out / f"usage_{slug(task)}_{slug(variant)}.png")
+    return paths

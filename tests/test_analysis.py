@@ -1,0 +1,276 @@
+"""hmp.analysis on a synthetic sweep: known metrics, tiny real networks, short real episodes.
+
+The sweep: two Control Suite tasks x two variants ("mix": gaussian + categorical, "single": one
+gaussian) x seeds 0-2, three evaluations each (env steps 0, 1000, 2000) with random returns kept
+in RETURNS, so every table number can be recomputed with numpy here.
+"""
+import argparse
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.stats import trim_mean
+
+from hmp import run_dir
+from hmp.analysis.aggregate import aggregate
+from hmp.analysis.curves import curve_stats, plot_curves
+from hmp.analysis.episode import EVAL_SEED, record_episodes
+from hmp.analysis.report import add_arguments, main, write_report
+from hmp.analysis.runs import find_runs, read_metrics
+from hmp.analysis.scores import final_returns, known_maxima, normalize
+from hmp.analysis.usage import mean_usage
+from hmp.config import AgentConfig, CriticConfig, HeadConfig, RunConfig, SelectorConfig
+from hmp.envs import EnvSpec, make_env
+from hmp.networks import build_networks
+
+TASKS = ("dmc:cartpole-swingup", "dmc:cartpole-balance")
+SPEC = dict(obs_dim=5, action_dim=1, episode_steps=1000)  # both cartpole tasks
+VARIANTS = {"mix": (HeadConfig("gaussian", sigma_ini=0.3, layers=(8,)),
+                    HeadConfig("categorical", n_bins=2, layers=(8,))),
+            "single": (HeadConfig("gaussian", layers=(8,)),)}
+SEEDS, STEPS = (0, 1, 2), (0, 1000, 2000)
+_rng = np.random.default_rng(0)
+RETURNS = {(t, v): _rng.uniform(0, 1000, (len(SEEDS), len(STEPS))) for t in TASKS for v in VARIANTS}  # [seed, eval]
+USAGE = {(t, v): _rng.dirichlet(np.ones(len(VARIANTS[v])), (len(SEEDS), len(STEPS))) for t in TASKS for v in VARIANTS}
+
+
+def _agent(variant: str) -> AgentConfig:
+    return AgentConfig(components=VARIANTS[variant], selector=SelectorConfig(layers=(8,)),
+                       critic=CriticConfig(layers=(8,)))
+
+
+def _write_run(run, task: str, variant: str, seed: int, params: tuple) -> None:
+    """A finished run folder: config, metrics rows as train.py writes them, ``params``."""
+    run.mkdir(parents=True)
+    config = RunConfig(env=task, preset="custom", seed=seed, steps=STEPS[-1], eval_every=1000, agent=_agent(variant))
+    run_dir.write_config(run, config, EnvSpec(task, **SPEC))
+    writer = run_dir.MetricsWriter(run / run_dir.METRICS)
+    usage = USAGE[task, variant][seed]
+    for k, steps in enumerate(STEPS):
+        row = {"env_steps": steps, "eval_return": RETURNS[task, variant][seed, k], "eval_return_std": 1.0}
+        row |= {f"eval_usage_{i}": u for i, u in enumerate(usage[k])}
+        if k > 0:  # the learner's metrics start after the first evaluation
+            row |= {f"train_usage_{i}": u / 2 + 0.25 for i, u in enumerate(usage[k])}
+        writer.write(row)
+    run_dir.save_params(run, *params)
+
+
+def _params(variant: str, seed: int) -> tuple:
+    """Initial policy and critic parameters; the policy's perturbed, so that the selector depends
+    on the state."""
+    _, policy_net, critic_net = build_networks(_agent(variant), SPEC["action_dim"])
+    key_policy, key_critic, key_noise = jax.random.split(jax.random.PRNGKey(seed), 3)
+    policy = policy_net.init(key_policy, jnp.zeros((1, SPEC["obs_dim"])))
+    leaves, tree = jax.tree.flatten(policy)
+    keys = jax.random.split(key_noise, len(leaves))
+    policy = jax.tree.unflatten(tree, [x + 0.5 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    critic = critic_net.init(key_critic, jnp.zeros((1, SPEC["obs_dim"])), jnp.zeros((1, SPEC["action_dim"])))
+    return policy, critic
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep")
+    params = {(variant, seed): _params(variant, seed) for variant in VARIANTS for seed in SEEDS}  # shared by the tasks
+    for task in TASKS:
+        for variant in VARIANTS:
+            for seed in SEEDS:
+                _write_run(root / task.replace(":", "-") / variant / f"seed_{seed}", task, variant, seed,
+                           params[variant, seed])
+    return root
+
+
+def test_find_runs_reads_task_variant_seed(sweep, tmp_path):
+    runs = find_runs(sweep)
+    assert [(r.task, r.variant, r.seed) for r in runs] == sorted(
+        (t, v, s) for t in TASKS for v in VARIANTS for s in SEEDS)
+    assert runs[0].labels == ["0 gaussian", "1 categorical"]
+    one_variant = find_runs(sweep / "dmc-cartpole-swingup" / "single")  # a folder of seed_* folders
+    assert {(r.task, r.variant) for r in one_variant} == {("dmc:cartpole-swingup", "single")}
+    one_run = find_runs(sweep / "dmc-cartpole-swingup" / "single" / "seed_1")
+    assert [(r.variant, r.seed) for r in one_run] == [("single", 1)]
+    shutil.copytree(sweep / "dmc-cartpole-swingup" / "single" / "seed_1", tmp_path / "my-run")
+    assert [(r.variant, r.seed) for r in find_runs(tmp_path / "my-run")] == [("custom", 1)]  # not seed_*: the preset
+
+
+def test_bad_folders_are_value_errors(tmp_path, sweep):
+    with pytest.raises(ValueError, match="holds no run folders"):
+        find_runs(tmp_path)
+    with pytest.raises(ValueError, match="no folder"):
+        find_runs(tmp_path / "missing")
+    with pytest.raises(ValueError, match="holds no run folders"):
+        write_report(tmp_path)
+    run = tmp_path / "x" / "seed_0"
+    run.mkdir(parents=True)
+    run_dir.write_config(run, RunConfig(env=TASKS[0], agent=_agent("single")), EnvSpec(TASKS[0], **SPEC))
+    with pytest.raises(ValueError, match="has no metrics.csv"):
+        read_metrics(find_runs(tmp_path))
+    (run / run_dir.METRICS).write_text("")
+    with pytest.raises(ValueError, match="metrics.csv is not a readable CSV"):
+        read_metrics(find_runs(tmp_path))
+    twin = tmp_path / "x" / "seed_9"  # another folder, but the same seed in its config
+    twin.mkdir()
+    run_dir.write_config(twin, RunConfig(env=TASKS[0], agent=_agent("single")), EnvSpec(TASKS[0], **SPEC))
+    with pytest.raises(ValueError, match="are both seed 0"):
+        find_runs(tmp_path)
+    with pytest.raises(ValueError, match="no variant 'nope'"):
+        write_report(sweep, tmp_path / "report", episode_variant="nope", reps=10)
+
+
+def test_unfinished_runs_get_no_episode_figure(sweep, tmp_path):
+    unfinished = tmp_path / "mix"
+    shutil.copytree(sweep / "dmc-cartpole-balance" / "mix", unfinished)
+    for params in unfinished.glob("seed_*/params.msgpack"):
+        params.unlink()
+    with pytest.raises(ValueError, match="no run of mix on dmc:cartpole-balance has saved parameters"):
+        write_report(unfinished, episode_variant="mix", reps=10)
+    assert not (unfinished / "report").exists()  # refused before anything is written
+    markdown = write_report(unfinished, reps=10).read_text()
+    assert "mix: no finished run (no saved parameters), no episode figure." in markdown
+    assert not list((unfinished / "report").glob("episode_*"))
+
+
+def test_curves_are_numpy_mean_and_std_over_seeds(sweep, tmp_path):
+    metrics = read_metrics(find_runs(sweep))
+    stats = curve_stats(metrics)
+    for (task, variant), returns in RETURNS.items():
+        rows = stats[(stats["task"] == task) & (stats["variant"] == variant)]
+        assert rows["env_steps"].tolist() == list(STEPS)
+        np.testing.assert_allclose(rows["mean"], returns.mean(axis=0))
+        np.testing.assert_allclose(rows["std"], returns.std(axis=0))
+        assert (rows["seeds"] == len(SEEDS)).all()
+    paths = plot_curves(metrics, tmp_path)
+    assert sorted(paths) == sorted(TASKS) and all(p.stat().st_size > 0 for p in paths.values())
+
+
+def test_usage_is_the_mean_over_seeds(sweep):
+    metrics = read_metrics(find_runs(sweep))
+    task = TASKS[1]
+    evaluation = mean_usage(metrics, task, "mix", "eval_usage", 2)
+    np.testing.assert_allclose(evaluation.to_numpy(), USAGE[task, "mix"].mean(axis=0))
+    training = mean_usage(metrics, task, "mix", "train_usage", 2)  # no learner metrics at step 0
+    assert training.index.tolist() == list(STEPS[1:])
+    np.testing.assert_allclose(training.to_numpy(), USAGE[task, "mix"][:, 1:].mean(axis=0) / 2 + 0.25)
+
+
+def test_final_returns_and_normalisation(sweep):
+    runs = find_runs(sweep)
+    metrics = read_metrics(runs)
+    final = final_returns(metrics).set_index(["task", "variant", "seed"])
+    last2 = final_returns(metrics, last_k=2).set_index(["task", "variant", "seed"])
+    for (task, variant), returns in RETURNS.items():
+        np.testing.assert_allclose(final.loc[(task, variant), "final_return"], returns[:, -1])
+        np.testing.assert_allclose(last2.loc[(task, variant), "final_return"], returns[:, -2:].mean(axis=1))
+        assert (final.loc[(task, variant), "env_steps"] == STEPS[-1]).all()
+    assert known_maxima(runs) == {task: 1000.0 for task in TASKS}  # dmc: episode length x reward <= 1
+    scores, basis = normalize(final.reset_index(), known_maxima(runs))
+    np.testing.assert_allclose(scores["score"], scores["final_return"] / 1000)
+    # Without a known maximum the best variant's mean final return scores 1.
+    frame = pd.DataFrame({"task": "gym:Hopper-v5", "variant": ["a", "a", "b", "b"], "seed": [0, 1, 0, 1],
+                          "final_return": [100.0, 300.0, 50.0, 70.0]})
+    scores, basis = normalize(frame, {"gym:Hopper-v5": None})
+    np.testing.assert_allclose(scores["score"], [0.5, 1.5, 0.25, 0.35])
+    assert basis["gym:Hopper-v5"] == "best variant a (200.0)"
+    with pytest.raises(ValueError, match="cannot normalise gym:Hopper-v5"):
+        normalize(frame.assign(final_return=-frame["final_return"]), {"gym:Hopper-v5": None})
+
+
+def test_aggregate_iqm_median_mean_against_numpy():
+    rng = np.random.default_rng(1)
+    tasks = {"t0": rng.uniform(size=5), "t1": rng.uniform(size=3), "t2": rng.uniform(size=4)}  # unequal seeds
+    rows = [{"task": t, "variant": "v", "seed": s, "score": x} for t, xs in tasks.items() for s, x in enumerate(xs)]
+    rows += [{"task": t, "variant": "flat", "seed": s, "score": 0.5} for t in tasks for s in range(2)]
+    table = aggregate(pd.DataFrame(rows), reps=500)
+    pooled = np.concatenate(list(tasks.values()))
+    v = table.loc["v"]
+    assert v["iqm"] == pytest.approx(trim_mean(pooled, 0.25))
+    assert v["median"] == pytest.approx(np.median([x.mean() for x in tasks.values()]))
+    assert v["mean"] == pytest.approx(np.mean([x.mean() for x in tasks.values()]))
+    assert (v["tasks"], v["runs"]) == (3, 12)
+    for name in ("iqm", "median", "mean"):
+        assert v[f"{name}_low"] < v[name] < v[f"{name}_high"]
+        assert table.loc["flat", [f"{name}_low", name, f"{name}_high"]].tolist() == pytest.approx([0.5] * 3)
+    # IQM by hand: of 8 scores the middle 4 (the lowest and highest 2 cut) are 2, 3, 4, 5.
+    by_hand = pd.DataFrame({"task": ["a"] * 4 + ["b"] * 4, "variant": "h", "seed": [0, 1, 2, 3] * 2,
+                            "score": [7.0, 0.0, 5.0, 2.0, 1.0, 6.0, 3.0, 4.0]})
+    assert aggregate(by_hand, reps=50).loc["h", "iqm"] == pytest.approx(3.5)
+
+
+def test_episode_arrays_are_the_mixture_on_the_visited_states(sweep):
+    run = sweep / "dmc-cartpole-swingup" / "mix" / "seed_0"
+    T = 20
+    first, second = record_episodes(run, episodes=2, max_steps=T)
+    M, D, O = 2, SPEC["action_dim"], SPEC["obs_dim"]
+    assert first.labels == ("0 gaussian", "1 categorical")
+    assert (first.obs.shape, first.probs.shape, first.component_means.shape) == ((T, O), (T, M), (T, M, D))
+    assert (first.action.shape, first.top.shape, first.reward.shape) == ((T, D), (T,), (T,))
+    np.testing.assert_allclose(first.probs.sum(axis=1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(first.action, np.einsum("tm,tmd->td", first.probs, first.component_means), atol=1e-5)
+    np.testing.assert_array_equal(first.top, first.probs.argmax(axis=1))
+    assert first.probs.std(axis=0).max() > 1e-3  # the perturbed selector depends on the state
+    assert not np.array_equal(first.obs, second.obs)  # the second episode starts from another reset
+    # The selector probabilities are the saved policy's on the recorded states (batched here) ...
+    config, _ = run_dir.read_config(run)
+    _, policy_net, _ = build_networks(config.agent, D)
+    dist = policy_net.apply(run_dir.load_params(run)["policy"], first.obs)
+    np.testing.assert_allclose(first.probs, np.exp(dist["selector"]), atol=1e-5)
+    # ... and replaying the recorded actions from the same seed revisits those states and rewards.
+    env = make_env(config.env, EVAL_SEED, config.action_repeat)
+    np.testing.assert_array_equal(env.reset(), first.obs[0])
+    for t in range(T):
+        step = env.step(first.action[t])
+        assert step.reward == pytest.approx(first.reward[t])
+        if t + 1 < T:
+            np.testing.assert_allclose(step.obs, first.obs[t + 1], atol=1e-6)
+    env.close()
+
+
+def test_write_report_files_and_numbers(sweep):
+    path = write_report(sweep, max_steps=15, tsne_episodes=2, reps=200)
+    out = sweep / "report"
+    assert path == out / "results.md"
+    slugs = [t.replace(":", "-") for t in TASKS]
+    expected = [f"curves_{s}.png" for s in slugs] + [f"{kind}_{s}_mix.png" for s in slugs
+                                                     for kind in ("usage", "episode", "tsne")]
+    assert sorted(p.name for p in out.iterdir()) == sorted(expected + ["results.md", "results.json"])
+    assert all(p.stat().st_size > 0 for p in out.iterdir())
+    results = json.loads((out / "results.json").read_text())
+    markdown = path.read_text()
+    for (task, variant), returns in RETURNS.items():
+        entry = results["tasks"][task]["variants"][variant]
+        final, curve = returns[:, -1], returns.mean(axis=0)
+        assert entry["final_mean"] == pytest.approx(final.mean())
+        assert entry["final_std"] == pytest.approx(final.std())
+        assert (entry["best_mean"], entry["best_steps"]) == (pytest.approx(curve.max()), STEPS[curve.argmax()])
+        assert entry["seeds"] == list(SEEDS) and entry["final_returns"] == pytest.approx(final.tolist())
+        assert (f"| {variant} | {final.mean():.1f} ± {final.std():.1f} | {curve.max():.1f} at "
+                f"{STEPS[curve.argmax()]} | 3 | {STEPS[-1]} | {final.mean() / 1000:.3f} |") in markdown
+    for variant in VARIANTS:
+        scores = np.concatenate([RETURNS[t, variant][:, -1] for t in TASKS]) / 1000
+        assert results["aggregate"][variant]["iqm"] == pytest.approx(trim_mean(scores, 0.25))
+        assert results["aggregate"][variant]["runs"] == len(TASKS) * len(SEEDS)
+    episodes = results["figures"]["episodes"]
+    assert [(e["task"], e["variant"], e["steps"]) for e in episodes] == [(t, "mix", 15) for t in sorted(TASKS)]
+    assert all(f"({e['png']})" in markdown and f"({e['tsne_png']})" in markdown for e in episodes)
+
+
+def test_cli_reports_one_task_with_the_named_variant(sweep, tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    out = tmp_path / "one-task"
+    args = parser.parse_args([str(sweep / "dmc-cartpole-swingup"), "--out", str(out),
+                              "--episode-variant", "single", "--no-tsne", "--last-k", "2"])
+    assert main(args) == 0
+    assert capsys.readouterr().out.strip() == str(out / "results.md")
+    names = {p.name for p in out.iterdir()}
+    assert {"episode_dmc-cartpole-swingup_single.png", "usage_dmc-cartpole-swingup_mix.png"} <= names
+    assert not any(name.startswith("tsne") or name.endswith("_mix.png") and name.startswith("episode")
+                   for name in names)
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["tasks"]) == ["dmc:cartpole-swingup"]
+    entry = results["tasks"]["dmc:cartpole-swingup"]["variants"]["mix"]
+    assert entry["final_mean"] == pytest.approx(RETURNS["dmc:cartpole-swingup", "mix"][:, -2:].mean())
