@@ -1,14 +1,18 @@
 """Learner and training throughput, next to the machine's float32 matmul ceiling.
 
     python benchmarks/learner_speed.py [--presets mpo hmp-nkcd] [--env dmc:cartpole-swingup] [--json out.json]
+                                       [--seeds 1 4 8] [--seeds-preset hmp-nkcd]
 
-Prints a table and writes JSON: learner updates/s per preset at the default sizes, the update's
+Prints tables and writes JSON: learner updates/s per preset at the default sizes, the update's
 achieved GFLOP/s (XLA's FLOP count of the compiled update / measured time), a 2048x2048 float32
 matmul's GFLOP/s measured in the same run, and end-to-end environment steps/s while training.
+Then the cost of S seeds vectorised in one process (hmp train --seeds) against one seed: the
+vmapped learner call and end-to-end training, each as time for S seeds / time for one.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import tempfile
@@ -24,7 +28,7 @@ from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import build_networks
 from hmp.replay import SequenceReplay
-from hmp.train import train
+from hmp.train import stack_seeds, train, train_seeds
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 20) -> float:
@@ -37,7 +41,8 @@ def matmul_gflops(n: int = 2048, repeats: int = 20) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def learner_speed(name: str, env_name: str, calls: int) -> dict:
+def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None) -> dict:
+    """Learner updates/s; ``seeds``: the vectorised call over that many stacked seed states."""
     spec = make_env(env_name).spec
     agent = preset(name)
     mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
@@ -49,11 +54,16 @@ def learner_speed(name: str, env_name: str, calls: int) -> dict:
         replay.add(obs=rng.normal(size=spec.obs_dim), action=rng.uniform(-1, 1, spec.action_dim),
                    reward=rng.uniform(), discount=1.0, end=float(rng.uniform() < 0.01),
                    next_obs=rng.normal(size=spec.obs_dim), behaviour_log_prob=0.0)
-    state = learner.init(jax.random.PRNGKey(0), spec.obs_dim)
-    batches = jax.tree.map(jnp.asarray, replay.sample(rng, lp.batch_size, lp.updates_per_call))
-    step = learner.make_step()
+    if seeds is None:
+        state = learner.init(jax.random.PRNGKey(0), spec.obs_dim)
+        batches = jax.tree.map(jnp.asarray, replay.sample(rng, lp.batch_size, lp.updates_per_call))
+    else:
+        state = stack_seeds([learner.init(jax.random.PRNGKey(s), spec.obs_dim) for s in range(seeds)], jnp)
+        batches = jax.tree.map(jnp.asarray, stack_seeds(
+            [replay.sample(rng, lp.batch_size, lp.updates_per_call) for _ in range(seeds)]))
+    step = learner.make_step(vectorised=seeds is not None)
     flops = step.lower(state, batches).compile().cost_analysis()
-    # XLA counts the body of the scanned loop once: this is the cost of one update.
+    # XLA counts the body of the scanned loop once: this is the cost of one update (of all seeds).
     flops = (flops[0] if isinstance(flops, list) else flops).get("flops", float("nan"))
     state, _ = step(state, batches)
     jax.block_until_ready(state)
@@ -62,20 +72,37 @@ def learner_speed(name: str, env_name: str, calls: int) -> dict:
         state, metrics = step(state, batches)
     jax.block_until_ready(metrics)
     seconds = (time.perf_counter() - start) / (calls * lp.updates_per_call)
-    return {"preset": name, "updates_per_s": 1 / seconds, "ms_per_update": 1e3 * seconds,
+    return {"preset": name, "seeds": seeds, "updates_per_s": 1 / seconds, "ms_per_update": 1e3 * seconds,
             "gflop_per_update": flops / 1e9, "gflops": flops / seconds / 1e9,
             "batch": lp.batch_size, "sequence": T, "samples": agent.mpo.num_samples}
 
 
-def training_speed(name: str, env_name: str, steps: int) -> float:
-    cfg = apply_overrides(RunConfig(env=env_name, preset=name, steps=steps, eval_every=10 * steps, eval_episodes=1,
-                                    agent=preset(name)), ["learner.min_replay=500"])
+def training_speed(name: str, env_name: str, steps: int, seeds: int = 1) -> float:
+    """End-to-end env steps/s of each seed, ``seeds`` of them trained together (train_seeds)."""
+    base = apply_overrides(RunConfig(env=env_name, preset=name, steps=steps, eval_every=10 * steps, eval_episodes=1,
+                                     agent=preset(name)), ["learner.min_replay=500"])
+    configs = [dataclasses.replace(base, seed=s) for s in range(seeds)]
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        rows = train(cfg, Path(tmp), progress=False)
+        results = train_seeds(configs, [Path(tmp) / f"seed_{s}" for s in range(seeds)], progress=False)
         total = time.perf_counter() - start
-    eval_time = rows[0]["wall_time_s"]  # the step-0 evaluation and compilation happen before acting
+    eval_time = results[0][0]["wall_time_s"]  # the step-0 evaluations and compilation happen before acting
     return steps / (total - eval_time)
+
+
+def seeds_cost(name: str, env_name: str, calls: int, counts: list[int], train_steps: int) -> list[dict]:
+    """Time for S vectorised seeds / time for one seed (the same vectorised path with S = 1)."""
+    rows = []
+    for count in counts:
+        row = learner_speed(name, env_name, calls, seeds=count)
+        row["train_env_steps_per_s"] = training_speed(name, env_name, train_steps, count) if train_steps else None
+        rows.append(row)
+    one = next(r for r in rows if r["seeds"] == 1)
+    for r in rows:
+        r["learner_cost_vs_one_seed"] = one["updates_per_s"] / r["updates_per_s"]
+        r["train_cost_vs_one_seed"] = (one["train_env_steps_per_s"] / r["train_env_steps_per_s"]
+                                       if train_steps else None)
+    return rows
 
 
 def main() -> None:
@@ -85,6 +112,10 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=10)
     parser.add_argument("--train-steps", type=int, default=6000, help="env steps of the end-to-end measurement")
     parser.add_argument("--json", default="benchmarks/results/learner_speed.json")
+    parser.add_argument("--seeds", nargs="*", type=int, default=[1, 4, 8],
+                        help="seed counts for the vectorised-seeds cost (1 is always added); none: skip")
+    parser.add_argument("--seeds-preset", default="hmp-nkcd")
+    parser.add_argument("--seeds-train-steps", type=int, default=2000, help="env steps of each end-to-end run")
     args = parser.parse_args()
 
     ceiling = matmul_gflops()
@@ -101,9 +132,21 @@ def main() -> None:
         e2e = f"{r['train_env_steps_per_s']:.0f}" if r["train_env_steps_per_s"] else "-"
         print(f"{r['preset']:10} {r['updates_per_s']:10.1f} {r['ms_per_update']:10.1f} {r['gflop_per_update']:10.2f} "
               f"{r['gflops']:8.1f} {100 * r['gflops'] / ceiling:8.1f}% {e2e:>18}")
+    seed_rows = []
+    if args.seeds:
+        counts = sorted(set(args.seeds) | {1})
+        seed_rows = seeds_cost(args.seeds_preset, args.env, args.calls, counts, args.seeds_train_steps)
+        print(f"\nvectorised seeds ({args.seeds_preset}): cost of S seeds in one process / one seed "
+              f"(S separate runs would cost S)")
+        print(f"{'seeds':>5} {'updates/s':>10} {'learner cost':>13} {'train env steps/s/seed':>23} {'train cost':>11}")
+        for r in seed_rows:
+            e2e = f"{r['train_env_steps_per_s']:.0f}" if r["train_env_steps_per_s"] else "-"
+            cost = f"{r['train_cost_vs_one_seed']:.2f}x" if r["train_cost_vs_one_seed"] else "-"
+            print(f"{r['seeds']:5d} {r['updates_per_s']:10.1f} {r['learner_cost_vs_one_seed']:12.2f}x {e2e:>23} {cost:>11}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"env": args.env, "matmul_gflops": ceiling, "presets": rows}, indent=2))
+    out.write_text(json.dumps({"env": args.env, "machine": platform.node(), "matmul_gflops": ceiling,
+                               "presets": rows, "vectorised_seeds": seed_rows}, indent=2))
     print(f"wrote {out}")
 
 

@@ -1,4 +1,5 @@
-"""Command line: ``hmp train``, ``hmp eval``, ``hmp envs``, ``hmp presets``.
+"""Command line: ``hmp train``, ``hmp eval``, ``hmp sweep``, ``hmp report``, ``hmp envs``, ``hmp presets``,
+``hmp experiments``.
 
 Bad input (unknown environment, preset or config key, invalid head parameters, an --out folder
 holding another run, a missing or corrupt checkpoint to resume) prints one line on stderr and
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
 import time
 from pathlib import Path
@@ -32,16 +34,22 @@ def _build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train an agent and write a run folder")
     # No defaults here (RunConfig's apply), so that --resume can tell which flags were given.
     train.add_argument("--env", help="family:name, see `hmp envs` (default dmc:cartpole-swingup)")
-    train.add_argument("--preset", help="mpo, rhpo, hmp-nc, hmp-nkcd (see `hmp presets`; default hmp-nkcd)")
+    train.add_argument("--preset", help="mpo, rhpo, hmp-nc, hmp-nkcd, ddpg, hmp-random[:seed=S,k=K] "
+                                        "(see `hmp presets`; default hmp-nkcd)")
     train.add_argument("--mixture", nargs="+", metavar="KIND[:key=value,...]",
                        help="compose the mixture instead of the preset's, e.g. gaussian:sigma_ini=0.3 "
                             "categorical:n_bins=2,learning_rate=1e-3")
+    train.add_argument("--config", metavar="FILE", help="start from this config (JSON: a config.json of a run, "
+                                                        "or the output of --print-config); the other flags apply on top")
     train.add_argument("--seed", type=int, help="default 0")
+    train.add_argument("--seeds", metavar="SPEC", help="several seeds in one process, vectorised, e.g. 0-4 or 0,3,7; "
+                                                       "writes one run folder per seed, <out>/seed_<s>")
     train.add_argument("--steps", type=int, help="environment steps, action repeat included (default 100000)")
-    train.add_argument("--out", help="run folder (default runs/<env>-<preset>-seed<seed>-<time>)")
+    train.add_argument("--out", help="run folder (default runs/<env>-<preset>-seed<seed>-<time>); with --seeds "
+                                     "the folder of the seed_<s> run folders")
     train.add_argument("--overwrite", action="store_true", help="start again in an --out folder that holds a run")
     train.add_argument("--resume", metavar="RUN", help="continue the run in folder RUN from its checkpoint, "
-                                                       "with its saved config")
+                                                       "with its saved config (a --seeds folder: all its seeds)")
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="override any config field, e.g. --set critic.learning_rate=1e-4 "
                             "--set components.0.sigma_ini=0.5 (see docs/CONFIG.md)")
@@ -53,26 +61,66 @@ def _build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=10)
     ev.add_argument("--seed", type=int, default=12345)
 
+    from hmp import sweep
+    from hmp.analysis import report
+    sweep.add_arguments(sub.add_parser("sweep", help="run a named experiment's grid into one sweep folder "
+                                                     "(locally or on a Ray cluster; re-run to resume)"))
+    report.add_arguments(sub.add_parser("report", help="figures and result tables of a sweep or run folder"))
+
     envs = sub.add_parser("envs", help="list environment names")
     envs.add_argument("family", nargs="?", help="only this family")
     sub.add_parser("presets", help="list presets and their components")
+    sub.add_parser("experiments", help="list the named experiments `hmp sweep` runs")
     return parser
+
+
+def parse_seeds(spec: str) -> list[int]:
+    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine: ``"0-2,9"``."""
+    seeds = []
+    for part in spec.split(","):
+        low, dash, high = part.strip().partition("-")
+        try:
+            seeds += list(range(int(low), int(high) + 1)) if dash else [int(low)]
+        except ValueError:
+            raise ValueError(f"--seeds {spec!r}: expected ranges and numbers like 0-4 or 0,3,7") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds {spec!r}: expected distinct non-negative seeds, at least one")
+    return seeds
+
+
+def _read_config_file(file: str):
+    import json
+    from hmp.config import RunConfig, from_dict
+    try:
+        data = json.loads(Path(file).read_text())
+    except OSError as error:
+        raise ValueError(f"--config {file}: {error.strerror}") from None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--config {file} is not JSON ({error})") from None
+    if isinstance(data, dict) and "run" in data and "env_spec" in data:  # a run folder's config.json
+        data = data["run"]
+    return from_dict(RunConfig, data)
 
 
 def _resolve_train_config(args):
     from hmp.config import RunConfig, apply_overrides, parse_mixture, preset
     from hmp.envs import make_env
-    given = {k: v for k, v in (("env", args.env), ("preset", args.preset), ("seed", args.seed),
-                                ("steps", args.steps)) if v is not None}
-    agent = preset(given.get("preset", RunConfig.preset))
+    if args.seed is not None and args.seeds is not None:
+        raise ValueError("give --seed or --seeds, not both")
+    config = _read_config_file(args.config) if args.config else RunConfig()
+    given = {k: v for k, v in (("env", args.env), ("seed", args.seed), ("steps", args.steps),
+                                ("out", args.out)) if v is not None}
+    if args.preset is not None or not args.config:
+        given["preset"] = args.preset or RunConfig.preset
+        given["agent"] = preset(given["preset"])
     if args.mixture:
-        agent = dataclasses.replace(agent, components=parse_mixture(args.mixture))
+        given["agent"] = dataclasses.replace(given.get("agent", config.agent), components=parse_mixture(args.mixture))
         given["preset"] = "custom"
-    config = RunConfig(**given, agent=agent, out=args.out)
-    config = apply_overrides(config, args.overrides)
+    config = apply_overrides(dataclasses.replace(config, **given), args.overrides)
     config.validate()
     make_env(config.env, config.seed).close()  # unknown names fail here, before any file is written
-    return config
+    seeds = parse_seeds(args.seeds) if args.seeds is not None else None
+    return config, seeds
 
 
 def _print_config(config) -> int:
@@ -85,60 +133,86 @@ def _print_config(config) -> int:
 def _train(args) -> int:
     if args.resume is not None:
         return _resume(args)
-    config = _resolve_train_config(args)
+    config, seeds = _resolve_train_config(args)
     if args.print_config:
         return _print_config(config)
     from hmp import run_dir
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    run = Path(config.out or f"runs/{config.env.replace(':', '-')}-{config.preset}-seed{config.seed}-{stamp}")
-    if run.exists() and not run.is_dir():
-        raise ValueError(f"--out {run} is a file, not a folder")
-    if run_dir.holds_run(run) and not args.overwrite:
-        raise ValueError(f"{run} already holds a run; continue it with `hmp train --resume {run}` "
-                         "or start it again with --overwrite")
-    return _run_training(config, run, args)
+    env_slug = re.sub(r"[^A-Za-z0-9._-]", "-", config.env)
+    preset_slug = re.sub(r"[^A-Za-z0-9._-]", "-", config.preset)
+    if seeds is None:
+        configs = [config]
+        runs = [Path(config.out or f"runs/{env_slug}-{preset_slug}-seed{config.seed}-{stamp}")]
+    else:
+        group = Path(config.out or f"runs/{env_slug}-{preset_slug}-seeds{args.seeds}-{stamp}")
+        configs = [dataclasses.replace(config, seed=s, out=str(group / f"seed_{s}")) for s in seeds]
+        runs = [group / f"seed_{s}" for s in seeds]
+    for run in runs:
+        if run.exists() and not run.is_dir():
+            raise ValueError(f"--out {run} is a file, not a folder")
+        if run_dir.holds_run(run) and not args.overwrite:
+            where = run if seeds is None else run.parent
+            raise ValueError(f"{run} already holds a run; continue it with `hmp train --resume {where}` "
+                             "or start it again with --overwrite")
+    return _run_training(configs, runs, args)
+
+
+def seed_folders(folder: Path) -> list[Path]:
+    """The seed_<s> run folders of a --seeds folder, by seed."""
+    found = [p for p in Path(folder).glob("seed_*") if p.is_dir() and p.name[5:].isdigit()]
+    return sorted(found, key=lambda p: int(p.name[5:]))
 
 
 def _resume(args) -> int:
-    """Checks, in order: no conflicting flags, the folder, its config, its checkpoint (exit 2 each)."""
+    """Checks, in order: no conflicting flags, the folder, its configs, their checkpoints (exit 2 each)."""
     from hmp import checkpoint, run_dir
     flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
-             "--steps": args.steps, "--out": args.out, "--set": args.overrides or None,
-             "--overwrite": args.overwrite or None}
+             "--seeds": args.seeds, "--config": args.config, "--steps": args.steps, "--out": args.out,
+             "--set": args.overrides or None, "--overwrite": args.overwrite or None}
     conflicting = [flag for flag, value in flags.items() if value is not None]
     if conflicting:
         raise ValueError(f"--resume continues a run with its saved config; drop {', '.join(conflicting)}")
-    run = Path(args.resume)
-    if not run.is_dir():
-        raise ValueError(f"no run folder at {run}")
-    config, _ = run_dir.read_config(run)
-    saved = checkpoint.load(run)
-    if saved.config != config:
-        raise ValueError(f"{checkpoint.path(run)} was written with another config than {run / run_dir.CONFIG}; "
-                         "refusing to resume")
+    folder = Path(args.resume)
+    if not folder.is_dir():
+        raise ValueError(f"no run folder at {folder}")
+    runs = [folder] if (folder / run_dir.CONFIG).exists() or not seed_folders(folder) else seed_folders(folder)
+    configs, saved = [], []
+    for run in runs:
+        config, _ = run_dir.read_config(run)
+        checkpoint_ = checkpoint.load(run)
+        if checkpoint_.config != config:
+            raise ValueError(f"{checkpoint.path(run)} was written with another config than "
+                             f"{run / run_dir.CONFIG}; refusing to resume")
+        configs.append(config)
+        saved.append(checkpoint_)
     if args.print_config:
-        return _print_config(config)
-    if saved.finished:
-        print(f"{run} already finished ({saved.env_steps} of {config.steps} env steps); nothing to resume")
+        return _print_config(configs[0])
+    if all(s.finished for s in saved):
+        print(f"{folder} already finished ({saved[0].env_steps} of {configs[0].steps} env steps); nothing to resume")
         return 0
-    return _run_training(config, run, args, resume=saved)
+    if any(s.finished for s in saved) or len({s.env_steps for s in saved}) != 1:
+        raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume them one by one "
+                         f"with `hmp train --resume {runs[0]}`")
+    return _run_training(configs, runs, args, resume=saved)
 
 
-def _run_training(config, run: Path, args, resume=None) -> int:
+def _run_training(configs, runs: list[Path], args, resume=None) -> int:
     from hmp.checkpoint import Interrupted, NonFiniteError
-    from hmp.train import train
+    from hmp.train import check_group, train_seeds
+    check_group(configs)
     try:
-        rows = train(config, run, progress=not args.no_progress, resume=resume)
+        results = train_seeds(configs, runs, progress=not args.no_progress, resume=resume)
     except NonFiniteError as error:
         print(f"hmp: error: {error}", file=sys.stderr)
         return NON_FINITE
     except Interrupted as stop:
         print(f"hmp: {stop}", file=sys.stderr)
         return stop.status
-    best = max(rows, key=lambda r: r["eval_return"])
-    print(f"run folder: {run}")
-    print(f"final eval return {rows[-1]['eval_return']:.1f} at {rows[-1]['env_steps']} env steps; "
-          f"best {best['eval_return']:.1f} at {best['env_steps']}; wall {rows[-1]['wall_time_s']:.0f} s")
+    for config, run, rows in zip(configs, runs, results):
+        best = max(rows, key=lambda r: r["eval_return"])
+        print(f"run folder: {run}")
+        print(f"  seed {config.seed}: final eval return {rows[-1]['eval_return']:.1f} at {rows[-1]['env_steps']} "
+              f"env steps; best {best['eval_return']:.1f} at {best['env_steps']}; wall {rows[-1]['wall_time_s']:.0f} s")
     return 0
 
 
@@ -177,17 +251,36 @@ def _envs(args) -> int:
 
 
 def _presets(args) -> int:
-    from hmp.config import PRESETS
+    from hmp.config import PRESET_POLICY_LOSS, PRESETS, RANDOM_PRESET
+    shown = {"gaussian": "sigma_ini", "deterministic": "sigma_ini", "kumaraswamy": "c_ini"}
     for name, heads in PRESETS.items():
-        parts = [f"{h.kind}(sigma_ini={h.sigma_ini})" if h.kind == "gaussian" else
-                 f"{h.kind}(c_ini={h.c_ini})" if h.kind == "kumaraswamy" else f"{h.kind}(n_bins={h.n_bins})"
-                 for h in heads]
-        print(f"{name:10} {' + '.join(parts)}")
+        parts = [f"{h.kind}({shown.get(h.kind, 'n_bins')}={getattr(h, shown.get(h.kind, 'n_bins'))})" for h in heads]
+        loss = PRESET_POLICY_LOSS.get(name, "mpo")
+        print(f"{name:10} {' + '.join(parts)}" + ("" if loss == "mpo" else f"  [policy loss {loss}]"))
+    print(f"{RANDOM_PRESET:10} K random components (kind, initial scale, bins, layers, activation) sampled with "
+          f"seed S: {RANDOM_PRESET}:seed=S,k=K (default seed=0,k=10)")
     return 0
 
 
+def _experiments(args) -> int:
+    from hmp import experiments
+    print(experiments.describe())
+    return 0
+
+
+def _report(args) -> int:
+    from hmp.analysis import report
+    return report.main(args)
+
+
+def _sweep(args) -> int:
+    from hmp import sweep
+    return sweep.main(args)
+
+
 def main(argv: list[str] | None = None) -> int:
-    commands = {"train": _train, "eval": _eval, "envs": _envs, "presets": _presets}
+    commands = {"train": _train, "eval": _eval, "sweep": _sweep, "report": _report, "envs": _envs,
+                "presets": _presets, "experiments": _experiments}
     try:
         args = _build_parser().parse_args(argv)
         return commands[args.command](args)
