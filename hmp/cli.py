@@ -60,6 +60,8 @@ def _build_parser() -> argparse.ArgumentParser:
     ev.add_argument("run", help="run folder written by `hmp train`")
     ev.add_argument("--episodes", type=int, default=10)
     ev.add_argument("--seed", type=int, default=12345)
+    ev.add_argument("--zero-action", action="store_true", help="act with the zero action instead of the policy "
+                                                                "(a baseline: ANYmal's standing pose)")
 
     from hmp import sweep
     from hmp.analysis import report
@@ -232,11 +234,18 @@ def _eval(args) -> int:
     env = make_env(config.env, args.seed, config.action_repeat)
     mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
     greedy = Actor(mixture, policy_net).make_greedy()
+    if args.zero_action:
+        greedy = lambda params, obs: (np.zeros(env.spec.action_dim, np.float32), 0)  # noqa: E731
     result = run_episodes(env, greedy, jax.tree.map(np.asarray, params), args.episodes, mixture.num_components)
+    acting = "the zero action" if args.zero_action else "deterministic: the mixture's expected action"
     print(f"{config.env} {config.preset}: return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} episodes "
-          f"(deterministic: the mixture's expected action)")
+          f"({acting})")
     if result.success is not None:
         print(f"success rate {result.success:.2f}")
+    if result.forward_velocity is not None:
+        print(f"mean forward velocity {result.forward_velocity:.3f} m/s")
+    if args.zero_action:
+        return 0
     for i, (head, usage) in enumerate(zip(config.agent.components, result.usage)):
         print(f"  component {i} ({head.kind}): most probable on {100 * usage:.1f}% of steps")
     return 0

@@ -13,6 +13,7 @@ class EvalResult:
     returns: list[float]
     usage: list[float]  # fraction of evaluation steps each component was the most probable
     success: float | None  # mean of the last step's info["success"], where the env reports one
+    forward_velocity: float | None = None  # mean over steps of info["forward_velocity"] (anymal)
 
     @property
     def mean(self) -> float:
@@ -24,7 +25,8 @@ class EvalResult:
 
 
 def run_episodes(env, greedy, params, episodes: int, num_components: int) -> EvalResult:
-    returns, components, successes = [], [], []
+    """``episodes`` episodes acting with ``greedy(params, obs) -> (action, component)``."""
+    returns, components, successes, velocities = [], [], [], []
     for _ in range(episodes):
         obs, total, done = env.reset(), 0.0, False
         while not done:
@@ -32,9 +34,12 @@ def run_episodes(env, greedy, params, episodes: int, num_components: int) -> Eva
             step = env.step(np.asarray(action))
             total += step.reward
             components.append(int(component))
+            if "forward_velocity" in step.info:
+                velocities.append(step.info["forward_velocity"])
             obs, done = step.obs, step.terminated or step.truncated
         returns.append(total)
         if "success" in step.info:
             successes.append(float(step.info["success"]))
     return EvalResult(returns, component_usage(components, num_components),
-                      float(np.mean(successes)) if successes else None)
+                      float(np.mean(successes)) if successes else None,
+                      float(np.mean(velocities)) if velocities else None)

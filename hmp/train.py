@@ -150,6 +150,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                                   first.eval_episodes, mixture.num_components)
             row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
                    **({"eval_success": result.success} if result.success is not None else {}),
+                   **({"eval_forward_velocity": result.forward_velocity}
+                      if result.forward_velocity is not None else {}),
                    **{f"eval_usage_{c}": u for c, u in enumerate(result.usage)},
                    "train_return": seed.loop.recent_return, "updates": int(state.updates[i]),
                    "wall_time_s": time.time() - start, **seed.loop.train_metrics}

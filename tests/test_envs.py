@@ -184,3 +184,19 @@ def test_families_import_lazily():
             "print(sorted({'gymnasium', 'metaworld'} & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_evaluation_reports_anymal_forward_velocity():
+    """run_episodes' forward velocity is the mean over steps of what the env reports (here at the
+    standing pose, which barely moves)."""
+    from hmp.evaluate import run_episodes
+    zero = lambda params, obs: (np.zeros(12, np.float32), 0)  # noqa: E731
+    result = run_episodes(make_env("anymal:walk", seed=4), zero, None, 1, 1)
+    env, velocities, done = make_env("anymal:walk", seed=4), [], False
+    env.reset()
+    while not done:
+        step = env.step(np.zeros(12, np.float32))
+        velocities.append(step.info["forward_velocity"])
+        done = step.terminated or step.truncated
+    assert result.forward_velocity == pytest.approx(np.mean(velocities)) and abs(result.forward_velocity) < 0.05
+    assert result.success is None
