@@ -200,3 +200,26 @@ def test_evaluation_reports_anymal_forward_velocity():
         done = step.terminated or step.truncated
     assert result.forward_velocity == pytest.approx(np.mean(velocities)) and abs(result.forward_velocity) < 0.05
     assert result.success is None
+
+
+def test_evaluation_success_counts_a_flag_set_at_any_step():
+    """Meta-World's rule: an episode succeeds if info["success"] was 1 at any step, also when the
+    flag is 0 again at the end; the rate is over episodes."""
+    from hmp.envs.base import Step
+    from hmp.evaluate import run_episodes
+
+    class Flags:  # episode 1 succeeds at its 3rd step only, episode 2 never
+        def __init__(self):
+            self.episode, self.t = 0, 0
+
+        def reset(self):
+            self.episode, self.t = self.episode + 1, 0
+            return np.zeros(2, np.float32)
+
+        def step(self, action):
+            self.t += 1
+            flag = float(self.episode == 1 and self.t == 3)
+            return Step(np.zeros(2, np.float32), 1.0, False, self.t == 5, {"success": flag})
+
+    result = run_episodes(Flags(), lambda params, obs: (np.zeros(1), 0), None, 2, 1)
+    assert result.success == 0.5 and result.returns == [5.0, 5.0]
