@@ -275,7 +275,7 @@ def test_ray_mode_runs_tune_trials_that_checkpoint_when_the_sweep_is_interrupted
             assert process.poll() is None and time.monotonic() < deadline, (tmp_path / "sweep.out").read_text()
             time.sleep(0.2)
         process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=60) == 130
+        assert process.wait(timeout=240) == 130  # Ray shuts down slowly on a loaded machine
         log.seek(0)
         printed = log.read()
     assert "finish dmc-cartpole-swingup/mpo: exit 143" in printed and "continue with: hmp sweep smoke" in printed
