@@ -200,8 +200,7 @@ def _resume(args) -> int:
 
 def _run_training(configs, runs: list[Path], args, resume=None) -> int:
     from hmp.checkpoint import Interrupted, NonFiniteError
-    from hmp.train import check_group, train_seeds
-    check_group(configs)
+    from hmp.train import train_seeds
     try:
         results = train_seeds(configs, runs, progress=not args.no_progress, resume=resume)
     except NonFiniteError as error:
