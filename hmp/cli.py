@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import re
 import sys
 import time
 from pathlib import Path
@@ -140,8 +139,7 @@ def _train(args) -> int:
         return _print_config(config)
     from hmp import run_dir
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    env_slug = re.sub(r"[^A-Za-z0-9._-]", "-", config.env)
-    preset_slug = re.sub(r"[^A-Za-z0-9._-]", "-", config.preset)
+    env_slug, preset_slug = run_dir.slug(config.env), run_dir.slug(config.preset)
     if seeds is None:
         configs = [config]
         runs = [Path(config.out or f"runs/{env_slug}-{preset_slug}-seed{config.seed}-{stamp}")]

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import re
 from typing import Callable, Mapping, Optional, Sequence, Union
 
 from hmp.config import (PRESETS, AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, RunConfig,
                         SelectorConfig, apply_overrides, preset)
+from hmp.run_dir import slug
 
 Variant = Union[AgentConfig, Callable[[], AgentConfig]]
 _TRIAL_FIELDS = ("env", "preset", "seed", "steps", "out")  # set by trials(), so not overridable
@@ -36,7 +36,7 @@ class Trial:
     @property
     def relative_dir(self) -> str:
         """``<task>/<variant>`` with every character outside [A-Za-z0-9._-] made a '-'."""
-        return f"{_slug(self.task)}/{_slug(self.variant)}"
+        return f"{slug(self.task)}/{slug(self.variant)}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,10 +87,6 @@ def _check_distinct(what: str, items: tuple) -> None:
         raise ValueError(f"give at least one of the {what}")
     if len(set(items)) < len(items):
         raise ValueError(f"{what} repeat: {', '.join(map(str, items))}")
-
-
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]", "-", text)
 
 
 # ----- building blocks --------------------------------------------------------------------------

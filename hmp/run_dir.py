@@ -13,6 +13,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 from pathlib import Path
 
 import flax.serialization
@@ -21,6 +22,11 @@ from hmp.config import RunConfig, from_dict, to_dict
 
 CONFIG, METRICS, CURVE, PARAMS = "config.json", "metrics.csv", "learning_curve.png", "params.msgpack"
 CHECKPOINT = "checkpoint.msgpack"
+
+
+def slug(name: str) -> str:
+    """A name as a file or folder name part: "dmc:cartpole-swingup" -> "dmc-cartpole-swingup"."""
+    return re.sub(r"[^A-Za-z0-9._-]", "-", name)
 
 
 def atomic_write(path: Path, data: bytes) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 import pandas as pd
 
 from hmp.analysis.plotting import plt, save
-from hmp.analysis.runs import slug
+from hmp.run_dir import slug
 
 
 def curve_stats(metrics: pd.DataFrame) -> pd.DataFrame:

@@ -99,7 +99,7 @@ def _episode_figures(episode_runs: dict, folder: Path, out: Path, tsne: bool, ts
     """Figure 2 (and t-SNE) of each chosen run."""
     from hmp.analysis.embedding import plot_embedding
     from hmp.analysis.episode import plot_episode, record_episodes
-    from hmp.analysis.runs import slug
+    from hmp.run_dir import slug
 
     figures = []
     for (task, name), run in episode_runs.items():

@@ -38,11 +38,6 @@ def component_labels(config: RunConfig) -> list[str]:
     return [f"{i} {head.kind}" for i, head in enumerate(config.agent.components)]
 
 
-def slug(name: str) -> str:
-    """A task or variant name as a file name part: "dmc:cartpole-swingup" -> "dmc-cartpole-swingup"."""
-    return re.sub(r"[^A-Za-z0-9_.-]", "-", name)
-
-
 def find_runs(folder) -> list[Run]:
     """Every run folder at or under ``folder``, sorted by task, variant and seed.
 

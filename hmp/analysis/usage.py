@@ -11,7 +11,8 @@ from pathlib import Path
 import pandas as pd
 
 from hmp.analysis.plotting import component_colors, plt, save
-from hmp.analysis.runs import Run, by_variant, slug
+from hmp.analysis.runs import Run, by_variant
+from hmp.run_dir import slug
 
 MEASURES = {"eval_usage": "most probable in evaluation", "train_usage": "mean selector probability (training)"}
 
