@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -11,13 +10,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import TINY
+from conftest import TINY, uniform_replay
 from hmp.config import RunConfig, apply_overrides, preset
 from hmp.envs import make_env
 from hmp.heads import make_head
 from hmp.learner import Learner
 from hmp.networks import build_networks
-from hmp.replay import SequenceReplay
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -59,15 +57,8 @@ def learner_and_batches(policy_loss: str, overrides: list[str] = ()):
     env = make_env("dmc:cartpole-swingup", 0, 2)
     mixture, policy_net, critic_net = build_networks(config.agent, env.spec.action_dim)
     learner = Learner(config.agent, mixture, policy_net, critic_net)
-    replay = SequenceReplay(1000, env.spec.obs_dim, env.spec.action_dim, config.agent.critic.retrace_steps)
     rng = np.random.default_rng(0)
-    obs = env.reset()
-    for _ in range(400):
-        action = rng.uniform(-1, 1, env.spec.action_dim)
-        step = env.step(action)
-        replay.add(obs=obs, action=action, reward=step.reward, discount=1.0, end=float(step.truncated),
-                   next_obs=step.obs, behaviour_log_prob=math.log(0.5))
-        obs = env.reset() if step.truncated else step.obs
+    replay = uniform_replay(env, 400, config.agent.critic.retrace_steps, rng)
     batches = replay.sample(rng, config.agent.learner.batch_size, config.agent.learner.updates_per_call)
     return learner, learner.init(jax.random.PRNGKey(0), env.spec.obs_dim), jax.tree.map(jnp.asarray, batches)
 

@@ -1,19 +1,17 @@
 """End to end: a short training run, the learner fitting its critic, the run folder, `hmp eval`."""
 import csv
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import TINY
+from conftest import TINY, uniform_replay
 from hmp.cli import main
 from hmp.config import RunConfig, apply_overrides, preset
 from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import build_networks
-from hmp.replay import SequenceReplay
 
 
 def test_critic_loss_decreases_on_fixed_data():
@@ -22,15 +20,8 @@ def test_critic_loss_decreases_on_fixed_data():
     env = make_env("dmc:cartpole-swingup", 0, 2)
     mixture, policy_net, critic_net = build_networks(cfg, env.spec.action_dim)
     learner = Learner(cfg, mixture, policy_net, critic_net)
-    replay = SequenceReplay(2000, env.spec.obs_dim, env.spec.action_dim, cfg.critic.retrace_steps)
     rng = np.random.default_rng(0)
-    obs = env.reset()
-    for _ in range(600):
-        action = rng.uniform(-1, 1, env.spec.action_dim)
-        step = env.step(action)
-        replay.add(obs=obs, action=action, reward=step.reward, discount=1.0, end=float(step.truncated),
-                   next_obs=step.obs, behaviour_log_prob=math.log(0.5))
-        obs = env.reset() if step.truncated else step.obs
+    replay = uniform_replay(env, 600, cfg.critic.retrace_steps, rng)
     state = learner.init(jax.random.PRNGKey(0), env.spec.obs_dim)
     step_fn = learner.make_step()
     batches = replay.sample(rng, cfg.learner.batch_size, cfg.learner.updates_per_call)
