@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _build_parser().parse_args(argv)
         return commands[args.command](args)
-    except (_UsageError, ValueError) as error:
+    except (_UsageError, ValueError, FileNotFoundError) as error:  # FileNotFoundError: e.g. no robot model
         print(f"hmp: error: {error}", file=sys.stderr)
         return USAGE_ERROR
     except KeyboardInterrupt:  # outside training (which checkpoints first), e.g. while compiling

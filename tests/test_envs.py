@@ -13,6 +13,7 @@ import pytest
 # The offline Menagerie copy sits next to the repository (also in CI).
 os.environ.setdefault("MENAGERIE_ROOT", str(Path(__file__).resolve().parents[2] / "shared" / "menagerie"))
 
+from hmp.cli import main  # noqa: E402
 from hmp.envs import FAMILIES, list_envs, make_env  # noqa: E402
 from hmp.envs.anymal import NOMINAL_HEIGHT, STAND, AnymalEnv  # noqa: E402
 from hmp.envs.gym import GymEnv  # noqa: E402
@@ -146,12 +147,22 @@ def test_anymal_seeds_differ_and_reward_in_unit_interval():
             env.reset()
 
 
-def test_anymal_needs_menagerie_root(monkeypatch):
-    monkeypatch.delenv("MENAGERIE_ROOT")
-    with pytest.raises(FileNotFoundError, match="MENAGERIE_ROOT"):
-        make_env("anymal:walk")
+def test_anymal_model_comes_through_mujoco_menagerie(monkeypatch, tmp_path, capsys):
+    from hmp.envs.anymal import scene_path
+    root = Path(os.environ["MENAGERIE_ROOT"]).resolve()
+    assert scene_path().resolve() == root / "anybotics_anymal_c" / "scene.xml"
     monkeypatch.setenv("MENAGERIE_ROOT", "/nonexistent")
-    with pytest.raises(FileNotFoundError, match="MENAGERIE_ROOT"):
+    with pytest.raises(FileNotFoundError, match="MENAGERIE_ROOT='/nonexistent'"):
+        make_env("anymal:walk")
+    assert main(["train", "--env", "anymal:walk", "--out", str(tmp_path / "run")]) == 2  # one line, no folder
+    err = capsys.readouterr().err.strip()
+    assert "MENAGERIE_ROOT='/nonexistent'" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "run").exists()
+    # Without MENAGERIE_ROOT the package downloads; an unreachable source must fail clearly.
+    monkeypatch.delenv("MENAGERIE_ROOT")
+    monkeypatch.setenv("MENAGERIE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("MENAGERIE_BASE_URL", (tmp_path / "no-such-mirror").as_uri())
+    with pytest.raises(FileNotFoundError, match="mujoco-menagerie download.*MENAGERIE_ROOT"):
         make_env("anymal:walk")
 
 

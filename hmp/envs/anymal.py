@@ -1,6 +1,7 @@
 """ANYmal C locomotion on flat ground as ``anymal:walk`` and ``anymal:run``.
 
-The robot is MuJoCo Menagerie's ANYmal C (``$MENAGERIE_ROOT/anybotics_anymal_c/scene.xml``). Its
+The robot is MuJoCo Menagerie's ANYmal C, loaded through the ``mujoco-menagerie`` package (which
+downloads it on first use, or reads ``$MENAGERIE_ROOT/anybotics_anymal_c/`` offline). Its
 position actuators (kp 100, ±80 N·m, joint damping 1) are the PD controller: the policy picks
 joint targets at 50 Hz, ``target = STAND + ACTION_SCALE * a`` for ``a`` in [-1, 1]^12.
 
@@ -33,11 +34,13 @@ import os
 from pathlib import Path
 
 import mujoco
+import mujoco_menagerie
 import numpy as np
 from dm_control.utils.rewards import tolerance
 
 from hmp.envs.base import EnvSpec, Step
 
+ROBOT = "anybotics_anymal_c"  # the MuJoCo Menagerie name
 TARGET_SPEED = {"walk": 0.5, "run": 1.0}  # m/s along the base's x axis
 STAND = np.array([0.0, 0.4, -0.8] * 2 + [0.0, -0.4, 0.8] * 2)  # LF, RF, LH, RH x (HAA, HFE, KFE)
 ACTION_SCALE = 0.5  # rad of target offset per unit action
@@ -55,14 +58,18 @@ def task_names() -> list[str]:
 
 
 def scene_path() -> Path:
-    """The Menagerie scene, found through MENAGERIE_ROOT (no default: say where to point it)."""
-    root = os.environ.get("MENAGERIE_ROOT")
-    if not root:
-        raise FileNotFoundError("anymal environments need MuJoCo Menagerie: set MENAGERIE_ROOT to a "
-                                "folder holding anybotics_anymal_c/ (offline copy: ../shared/menagerie)")
-    path = Path(root).expanduser().resolve() / "anybotics_anymal_c" / "scene.xml"
-    if not path.is_file():
-        raise FileNotFoundError(f"MENAGERIE_ROOT={root!r} has no anybotics_anymal_c/scene.xml ({path})")
+    """The Menagerie scene (floor, lights, robot): from ``$MENAGERIE_ROOT`` when set, else the
+    package's download cache, fetched on first use."""
+    try:
+        path = mujoco_menagerie.get(ROBOT).xml("scene")
+        problem = None if path.is_file() else f"{path} does not exist"
+    except mujoco_menagerie.MenagerieError as error:
+        path, problem = None, str(error)
+    if problem:
+        source = os.environ.get("MENAGERIE_ROOT")
+        source = f"MENAGERIE_ROOT={source!r}" if source else "the mujoco-menagerie download"
+        raise FileNotFoundError(f"anymal environments need MuJoCo Menagerie's {ROBOT}; {source}: {problem} "
+                                "(offline, set MENAGERIE_ROOT to a folder holding it, e.g. ../shared/menagerie)")
     return path
 
 
