@@ -64,7 +64,7 @@ def scene_path() -> Path:
         path = mujoco_menagerie.get(ROBOT).xml("scene")
         problem = None if path.is_file() else f"{path} does not exist"
     except mujoco_menagerie.MenagerieError as error:
-        path, problem = None, str(error)
+        problem = str(error)
     if problem:
         source = os.environ.get("MENAGERIE_ROOT")
         source = f"MENAGERIE_ROOT={source!r}" if source else "the mujoco-menagerie download"
