@@ -2,8 +2,9 @@
 
 The robot is MuJoCo Menagerie's ANYmal C, loaded through the ``mujoco-menagerie`` package (which
 downloads it on first use, or reads ``$MENAGERIE_ROOT/anybotics_anymal_c/`` offline). Its
-position actuators (kp 100, ±80 N·m, joint damping 1) are the PD controller: the policy picks
-joint targets at 50 Hz, ``target = STAND + ACTION_SCALE * a`` for ``a`` in [-1, 1]^12.
+position actuators (kp 100, ±80 N·m, joint damping 1) are the PD controller: each 20 ms
+environment step (50 Hz; the agent's action repeat of 2 makes its decisions 25 Hz) takes joint
+targets ``target = STAND + ACTION_SCALE * a`` for ``a`` in [-1, 1]^12.
 
 Standing pose (the model ships no keyframe): legged_gym's ANYmal C defaults, HAA 0, HFE +0.4 /
 KFE -0.8 on the front legs and HFE -0.4 / KFE +0.8 on the hind legs (knees point inwards). The
@@ -45,7 +46,7 @@ TARGET_SPEED = {"walk": 0.5, "run": 1.0}  # m/s along the base's x axis
 STAND = np.array([0.0, 0.4, -0.8] * 2 + [0.0, -0.4, 0.8] * 2)  # LF, RF, LH, RH x (HAA, HFE, KFE)
 ACTION_SCALE = 0.5  # rad of target offset per unit action
 NOMINAL_HEIGHT = 0.506  # m, base height standing still at zero action
-CONTROL_DT = 0.02  # 50 Hz policy
+CONTROL_DT = 0.02  # s per environment step (50 Hz)
 EPISODE_STEPS = 1000
 MIN_HEIGHT, MIN_UPRIGHT = 0.3, 0.5  # fall: base below 0.3 m, or cos(tilt) below cos(60 deg)
 JOINT_NOISE = 0.1  # rad, uniform noise on the initial joint angles
