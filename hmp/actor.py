@@ -25,16 +25,27 @@ class Actor:
 
         return jax.jit(act)
 
-    def make_greedy(self):
-        """Jitted ``(params, obs [O]) -> (action [D], component)``: the mixture's expected action,
-        the deterministic action every evaluation uses, and the most probable component (what the
-        evaluation's usage counts)."""
+    def make_policy(self, rule: str):
+        """Jitted ``(params, obs [O], key, t) -> (action [D], component)``: how an evaluation acts.
 
-        def greedy(params, obs):
+        "mode": the mode of the most probable component, which is the component returned (one
+        component acts at a time, the paper's Figure 2 view; the default). "mean": the mixture's
+        expected action sum_i piH(i|s) E_i[a], with the most probable component. "sample": a
+        component drawn from the selector, then an action from it, with the key folded with the
+        evaluation step t.
+        """
+        if rule not in ("mode", "mean", "sample"):
+            raise ValueError(f"unknown evaluation action {rule!r}; choose from mode, mean, sample")
+
+        def policy(params, obs, key, t):
             dist = self.policy_net.apply(params, obs)
+            if rule == "sample":
+                return self.mixture.sample(jax.random.fold_in(key, t), dist)
+            if rule == "mode":
+                return self.mixture.mode(dist)
             return self.mixture.mean(dist), jnp.argmax(dist["selector"], axis=-1)
 
-        return jax.jit(greedy)
+        return jax.jit(policy)
 
 
 def component_usage(components, num_components: int) -> list[float]:

@@ -50,7 +50,7 @@ from hmp import run_dir
 from hmp.config import RunConfig, from_dict, to_dict
 
 FILENAME = run_dir.CHECKPOINT
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: per-dimension KL multipliers ([D] per component group)
 _MAGIC = b"HMPCKPT\x00"
 _HEADER = struct.Struct("<8sIQ32s")  # magic, format version, payload length, sha256(payload)
 

@@ -15,6 +15,9 @@ import time
 from pathlib import Path
 
 USAGE_ERROR, NON_FINITE = 2, 3
+# The acting rules of `hmp eval --action` (Actor.make_policy), as the output names them.
+EVAL_RULES = {"mode": "the mode of the most probable component", "mean": "the mixture's expected action",
+              "sample": "a component drawn from the selector, then an action from it"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -59,6 +62,8 @@ def _build_parser() -> argparse.ArgumentParser:
     ev.add_argument("run", help="run folder written by `hmp train`")
     ev.add_argument("--episodes", type=int, default=10)
     ev.add_argument("--seed", type=int, default=12345)
+    ev.add_argument("--action", choices=tuple(EVAL_RULES), help="how the policy acts: mode (of the most probable "
+                    "component), mean (the mixture's expected action) or sample; default: the run's eval_action")
     ev.add_argument("--zero-action", action="store_true", help="act with the zero action instead of the policy "
                                                                 "(a baseline: ANYmal's standing pose)")
 
@@ -230,11 +235,13 @@ def _eval(args) -> int:
     params = run_dir.load_params(run)["policy"]
     env = make_env(config.env, args.seed, config.action_repeat)
     mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
-    greedy = Actor(mixture, policy_net).make_greedy()
+    rule = args.action or config.eval_action
+    policy = Actor(mixture, policy_net).make_policy(rule)
     if args.zero_action:
-        greedy = lambda params, obs: (np.zeros(env.spec.action_dim, np.float32), 0)  # noqa: E731
-    result = run_episodes(env, greedy, jax.tree.map(np.asarray, params), args.episodes, mixture.num_components)
-    acting = "the zero action" if args.zero_action else "deterministic: the mixture's expected action"
+        policy = lambda params, obs, key, t: (np.zeros(env.spec.action_dim, np.float32), 0)  # noqa: E731
+    result = run_episodes(env, policy, jax.tree.map(np.asarray, params), args.episodes, mixture.num_components,
+                          jax.random.PRNGKey(args.seed))
+    acting = "the zero action" if args.zero_action else f"action rule {rule}: {EVAL_RULES[rule]}"
     print(f"{config.env} {config.preset}: return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} episodes "
           f"({acting})")
     if result.success is not None:
@@ -244,7 +251,8 @@ def _eval(args) -> int:
     if args.zero_action:
         return 0
     for i, (head, usage) in enumerate(zip(config.agent.components, result.usage)):
-        print(f"  component {i} ({head.kind}): most probable on {100 * usage:.1f}% of steps")
+        print(f"  component {i} ({head.kind}): {'acted' if rule == 'sample' else 'most probable'} on "
+              f"{100 * usage:.1f}% of steps")
     return 0
 
 

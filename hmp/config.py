@@ -8,10 +8,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
-from hmp.heads import make_head
+from hmp.heads import DISCRETE_DENSITIES, make_head
 
 ACTIVATIONS = ("elu", "leaky_relu", "tanh", "relu")
 POLICY_LOSSES = ("mpo", "ddpg")
+# The deterministic evaluation action: "mode", the mode of the most probable component (one component
+# acts at a time, the paper's Figure 2 view), or "mean", the mixture's expected action sum_i piH(i|s) E_i[a].
+EVAL_ACTIONS = ("mode", "mean")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,8 +51,8 @@ class SelectorConfig:
 
 @dataclasses.dataclass(frozen=True)
 class MPOConfig:
-    """E-step and decoupled M-step. Bounds marked 'per dim' are multiplied by the action dimension,
-    because each group's KL is summed over dimensions."""
+    """E-step and decoupled M-step. Bounds marked 'per dim' hold for each action dimension's KL
+    separately, each with its own multiplier (the reference's per-dimension constraining)."""
 
     num_samples: int = 20  # N_s actions per state from the target mixture
     epsilon: float = 0.1  # E-step KL bound (Eq. 3)
@@ -62,7 +65,7 @@ class MPOConfig:
     init_multiplier: float = 10.0
     init_scale_multiplier: float = 1000.0  # groups named "scale"
     dual_learning_rate: float = 1e-2
-    action_penalization: bool = False  # MPO's second E-step on the out-of-bounds cost
+    action_penalization: bool = True  # MPO's second E-step on the out-of-bounds cost (reference default)
     epsilon_penalty: float = 1e-3
 
 
@@ -96,8 +99,14 @@ class AgentConfig:
     # "mpo": E-step + decoupled M-step (HMP, RHPO, MPO). "ddpg": the deterministic policy gradient
     # -Q(s, mu(s)) through the one component's mean action, with the same critic and replay.
     policy_loss: str = "mpo"
+    # How discrete heads score an action: "paper" (Eq. 9 as printed, the bin mass) or "ball" (the
+    # mass / 2 delta, for the ablation); see docs/ALGORITHM.md.
+    discrete_density: str = "paper"
 
     def validate(self) -> None:
+        if self.discrete_density not in DISCRETE_DENSITIES:
+            raise ValueError(f"unknown discrete_density {self.discrete_density!r}; "
+                             f"choose from {', '.join(DISCRETE_DENSITIES)}")
         if not self.components:
             raise ValueError("the mixture is empty: give at least one component")
         if self.policy_loss not in POLICY_LOSSES:
@@ -119,13 +128,16 @@ class RunConfig:
     steps: int = 100_000  # environment steps, action repeat included
     action_repeat: int = 2
     eval_every: int = 10_000  # environment steps between evaluations
-    eval_episodes: int = 5
+    eval_episodes: int = 5  # per rule: deterministic (eval_return) and sampled (eval_return_sample)
+    eval_action: str = "mode"  # EVAL_ACTIONS: the deterministic action of every evaluation
     checkpoint_every: int = 20_000  # environment steps between checkpoints (each at the next episode end)
     agent: AgentConfig = AgentConfig()
     out: Optional[str] = None
 
     def validate(self) -> None:
         self.agent.validate()
+        if self.eval_action not in EVAL_ACTIONS:
+            raise ValueError(f"unknown eval_action {self.eval_action!r}; choose from {', '.join(EVAL_ACTIONS)}")
         if min(self.steps, self.action_repeat, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:
             raise ValueError("steps, action_repeat, eval_every, eval_episodes and checkpoint_every must be >= 1")
 

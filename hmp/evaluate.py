@@ -1,8 +1,9 @@
-"""Deterministic evaluation episodes: the mixture's expected action (Mixture.mean)."""
+"""Evaluation episodes, acting by one of the rules of ``Actor.make_policy`` (mode, mean, sample)."""
 from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from hmp.actor import component_usage
@@ -11,7 +12,7 @@ from hmp.actor import component_usage
 @dataclasses.dataclass(frozen=True)
 class EvalResult:
     returns: list[float]
-    usage: list[float]  # fraction of evaluation steps each component was the most probable
+    usage: list[float]  # fraction of evaluation steps each component acted (was the most probable, or drawn)
     # Share of episodes with info["success"] == 1 at any step, where the env reports one: Meta-World's
     # own evaluation rule (an episode succeeds once the flag has been set, not only if it ends so).
     success: float | None
@@ -26,13 +27,16 @@ class EvalResult:
         return float(np.std(self.returns))
 
 
-def run_episodes(env, greedy, params, episodes: int, num_components: int) -> EvalResult:
-    """``episodes`` episodes acting with ``greedy(params, obs) -> (action, component)``."""
-    returns, components, successes, velocities = [], [], [], []
+def run_episodes(env, policy, params, episodes: int, num_components: int, key=None) -> EvalResult:
+    """``episodes`` episodes acting with ``policy(params, obs, key, t) -> (action, component)``,
+    t counting the agent steps of this call (a sampling policy folds it into ``key``)."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    returns, components, successes, velocities, t = [], [], [], [], 0
     for _ in range(episodes):
         obs, total, done, succeeded = env.reset(), 0.0, False, None
         while not done:
-            action, component = greedy(params, obs)
+            action, component = policy(params, obs, key, t)
+            t += 1
             step = env.step(np.asarray(action))
             total += step.reward
             components.append(int(component))

@@ -71,15 +71,16 @@ class Learner:
         return optax.flatten(optax.adam(self.config.mpo.dual_learning_rate))
 
     def kl_bounds(self) -> dict:
-        """epsilon_p for every group; 'per dim' bounds times the action dimension."""
-        mpo, dim = self.config.mpo, self.mixture.heads[0].action_dim
+        """epsilon_p for every group: the selector's on its KL, a component group's on each action
+        dimension's KL (the losses give every dimension its own multiplier)."""
+        mpo = self.config.mpo
         per_dim = {"mean": mpo.epsilon_mean, "scale": mpo.epsilon_scale, "logits": mpo.epsilon_logits,
                    "a": mpo.epsilon_shape, "b": mpo.epsilon_shape}
         bounds = {"selector": self.config.selector.epsilon}
         for i, (cfg, head) in enumerate(zip(self.config.components, self.mixture.heads)):
             for g in head.groups:
                 eps = mpo.epsilon_discrete_scale if (cfg.kind == "discrete_gaussian" and g == "scale") else per_dim[g]
-                bounds[f"c{i}.{g}"] = eps * dim
+                bounds[f"c{i}.{g}"] = eps
         return bounds
 
     def init(self, key: jax.Array, obs_dim: int) -> LearnerState:
@@ -89,7 +90,11 @@ class Learner:
         policy = self.policy_net.init(key_policy, obs)
         critic = self.critic_net.init(key_critic, obs, action)
         mpo = self.config.mpo
-        multipliers = {g: jnp.float32(mpo.init_scale_multiplier if g.endswith(".scale") else mpo.init_multiplier)
+        dim = self.mixture.heads[0].action_dim
+        # One stored multiplier for the selector, one per action dimension [D] for every component group.
+        multipliers = {g: jnp.full((), mpo.init_multiplier, jnp.float32) if g == "selector" else
+                       jnp.full((dim,), mpo.init_scale_multiplier if g.endswith(".scale") else mpo.init_multiplier,
+                                jnp.float32)
                        for g in self.mixture.group_names()}
         duals = {"temperature": jnp.float32(mpo.init_temperature),
                  "penalty_temperature": jnp.float32(mpo.init_temperature), "multipliers": multipliers}
@@ -134,7 +139,7 @@ class Learner:
                                             self.mixture.mean(online))  # [T*B]
             policy_loss = -losses.masked_mean(q_actor, flat_mask)
             temperature_loss = multiplier_loss = 0.0
-            kls = {}
+            kls, responsibility = {}, jnp.ones(1)
         else:  # E-step weights on the target's samples, then the decoupled M-step
             flat_q = sampled_q.reshape(mpo.num_samples, T * B)
             weights, temperature_loss = losses.e_step(flat_q, duals["temperature"], mpo.epsilon, flat_mask)
@@ -146,13 +151,17 @@ class Learner:
             terms = losses.decoupled_terms(self.mixture, online, flatten(target_next), flat_actions)
             policy_loss, multiplier_loss, kls = losses.m_step(terms, weights, duals["multipliers"], self.kl_bounds(),
                                                               flat_mask)
+            responsibility = losses.responsibilities(self.mixture, flatten(target_next), flat_actions, weights,
+                                                     flat_mask)  # [M]
 
         total = policy_loss + critic_loss + temperature_loss + multiplier_loss
         metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss, "q_mean": jnp.sum(mask * q) / jnp.sum(mask),
                    "temperature": losses.positive(duals["temperature"]),
                    "selector_usage": jnp.exp(target_next["selector"]).mean(axis=(0, 1)),  # [M]
-                   **{f"kl/{k}": v for k, v in kls.items()},
-                   **{f"multiplier/{k}": losses.positive(v) for k, v in duals["multipliers"].items()}}
+                   "responsibility": responsibility,  # [M]
+                   # Per-dimension KLs and multipliers are logged as their mean over dimensions.
+                   **{f"kl/{k}": jnp.mean(v) for k, v in kls.items()},
+                   **{f"multiplier/{k}": jnp.mean(losses.positive(v)) for k, v in duals["multipliers"].items()}}
         return total, metrics
 
     def update(self, state: LearnerState, batch: dict) -> tuple[LearnerState, dict]:

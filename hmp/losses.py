@@ -2,7 +2,8 @@
 
 Shape legend: N action samples per state, B states (any flattened batch), D action dims,
 M mixture components. Dual variables are stored unconstrained and used as softplus(x) + 1e-8.
-KL direction: KL(target || online), as the reference MPO does in its M-step.
+KL direction: KL(target || online), as the reference MPO does in its M-step. Every component group
+is constrained per action dimension (one multiplier and bound each, [D]); the selector has one.
 """
 from __future__ import annotations
 
@@ -21,8 +22,8 @@ def positive(raw: jax.Array) -> jax.Array:
 
 
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
-    """Mean of x [..., B] over entries where mask [B] is 1."""
-    return jnp.sum(x * mask, axis=-1) / jnp.maximum(jnp.sum(mask), 1.0)
+    """Mean of x [B, ...] over the states where mask [B] is 1 -> [...]."""
+    return jnp.tensordot(mask, x, axes=(0, 0)) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
 def e_step(q: jax.Array, raw_temperature: jax.Array, epsilon: float, mask: jax.Array):
@@ -45,8 +46,9 @@ def decoupled_terms(mixture: Mixture, online: MixtureParams, target: MixturePara
     value, scored on the E-step samples, and the KL(target || that mixture's changed part).
 
     online, target: mixture parameters over B states; actions [N, B, D].
-    Returns {group name: (log_prob [N, B], kl [B])}. Each term depends on its own group only, so at
-    online = target the gradients of the terms add up to the full gradient (DESIGN-NOTES).
+    Returns {group name: (log_prob [N, B], kl)}, kl [B] for the selector and [B, D] per dimension for
+    a component's group. Each term depends on its own group only, so at online = target the
+    gradients of the terms add up to the full gradient (DESIGN-NOTES).
     """
     target = sg(target)
     target_logw = target["selector"]  # [B, M]
@@ -65,20 +67,37 @@ def decoupled_terms(mixture: Mixture, online: MixtureParams, target: MixturePara
 
 
 def m_step(terms: dict, weights: jax.Array, raw_multipliers: dict, bounds: dict, mask: jax.Array):
-    """Weighted maximum likelihood with one Lagrangian KL constraint per group (Eq. 8).
+    """Weighted maximum likelihood with Lagrangian KL constraints per group (Eq. 8).
 
-    Returns the policy loss (multipliers stopped), the multipliers' own loss
-    sum_p lambda_p (epsilon_p - stopped KL_p), and per-group mean KLs for logging.
+    A component group's KL [B, D] is constrained per dimension: its multiplier is [D] and each
+    dimension's state-averaged KL is held to the bound epsilon_p on its own; the selector's KL [B]
+    has one multiplier. Returns the policy loss (multipliers stopped), the multipliers' own loss
+    sum_p sum_d lambda_pd (epsilon_p - stopped KL_pd), and the mean KLs per group ([] or [D]).
     """
     policy_loss, dual_loss, kls = 0.0, 0.0, {}
     for name, (log_prob, kl) in terms.items():
-        multiplier = positive(raw_multipliers[name])
-        mean_kl = masked_mean(kl, mask)
+        multiplier = positive(raw_multipliers[name])  # [] or [D]
+        mean_kl = masked_mean(kl, mask)  # [] or [D]
         nll = -masked_mean(jnp.sum(weights * log_prob, axis=0), mask)
-        policy_loss += nll + sg(multiplier) * mean_kl
-        dual_loss += multiplier * (bounds[name] - sg(mean_kl))
+        policy_loss += nll + jnp.sum(sg(multiplier) * mean_kl)
+        dual_loss += jnp.sum(multiplier * (bounds[name] - sg(mean_kl)))
         kls[name] = mean_kl
     return policy_loss, dual_loss, kls
+
+
+def responsibilities(mixture: Mixture, target: MixtureParams, actions: jax.Array, weights: jax.Array,
+                     mask: jax.Array) -> jax.Array:
+    """Share of the E-step weight that the M-step attributes to each component -> [M].
+
+    The posterior r_i(a) = piH(i|s) pi_i(a|s) / sum_j piH(j|s) pi_j(a|s) under the target mixture,
+    of each E-step sample a [N, B, D], averaged with the E-step weights [N, B] over samples and
+    valid states. A component whose share is ~0 gets no gradient, whatever Q says.
+    """
+    target = sg(target)
+    log_joint = target["selector"] + mixture.component_log_probs(target, actions)  # [N, B, M]
+    posterior = jax.nn.softmax(log_joint, axis=-1)  # [N, B, M]
+    weight = weights * mask  # [N, B]
+    return jnp.einsum("nb,nbm->m", weight, posterior) / jnp.maximum(jnp.sum(weight), 1e-12)
 
 
 def action_penalty_weights(actions: jax.Array, raw_temperature: jax.Array, epsilon: float, mask: jax.Array):

@@ -41,7 +41,8 @@ class Mixture:
         return action, component
 
     def mode(self, params: MixtureParams) -> tuple[jax.Array, jax.Array]:
-        """The mode of the most probable component (an alternative deterministic action).
+        """The mode of the most probable component: the default deterministic action, a member of
+        the policy class (one component acts at a time, the paper's Figure 2 view).
 
         Returns action [..., D] and the component index [...].
         """
@@ -52,9 +53,9 @@ class Mixture:
     def mean(self, params: MixtureParams) -> jax.Array:
         """The mixture's expected action sum_i piH(i|s) E_i[a]: [..., D].
 
-        This is the deterministic action of every evaluation. With coarse discrete heads in the
-        mixture it keeps their blend of bins (a 5-bin head that alternates 0 and 0.5 acts at 0.25),
-        which the mode of the most probable component throws away.
+        Not a member of the policy class: it blends components and bins (a bang-bang head becomes a
+        continuous controller). Evaluation uses it with ``eval_action=mean``; DDPG differentiates
+        the critic through it.
         """
         means = jnp.stack([head.mean(p) for head, p in zip(self.heads, params["components"])], axis=-2)  # [..., M, D]
         return jnp.sum(jnp.exp(params["selector"])[..., None] * means, axis=-2)

@@ -95,11 +95,9 @@ class Critic(nn.Module):
 
 
 def build_mixture(config: AgentConfig, action_dim: int) -> Mixture:
-    """Heads as configured; with action penalisation Gaussian samples are left unclipped, so the
-    penalty sees how far they fall outside [-1, 1]."""
-    clip = not config.mpo.action_penalization
+    """Heads as configured, discrete ones scored by ``config.discrete_density``."""
     return Mixture(tuple(make_head(c.kind, action_dim, sigma_ini=c.sigma_ini, c_ini=c.c_ini, n_bins=c.n_bins,
-                                   clip_samples=clip) for c in config.components))
+                                   discrete_density=config.discrete_density) for c in config.components))
 
 
 def build_networks(config: AgentConfig, action_dim: int) -> tuple[Mixture, Policy, Critic]:

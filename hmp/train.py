@@ -32,13 +32,17 @@ from hmp.replay import SequenceReplay
 __all__ = ["NonFiniteError", "train", "train_seeds"]
 
 
+# Learner metrics with one value per component [M], and the metrics.csv columns they become.
+_PER_COMPONENT = {"selector_usage": "train_usage", "responsibility": "train_resp"}
+
+
 def _scalar_metrics(metrics: dict) -> dict:
-    """Host copies of one seed's learner metrics; vector usage split into one column per component."""
+    """Host copies of one seed's learner metrics; per-component ones split into one column each."""
     out = {}
     for name, value in metrics.items():
         value = np.asarray(value)
-        if value.ndim:
-            out |= {f"train_usage_{i}": float(v) for i, v in enumerate(value)}
+        if name in _PER_COMPONENT:
+            out |= {f"{_PER_COMPONENT[name]}_{i}": float(v) for i, v in enumerate(value)}
         else:
             out[name] = float(value)
     return out
@@ -106,7 +110,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
     mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
     learner = Learner(agent, mixture, policy_net, critic_net)
     actor = Actor(mixture, policy_net)
-    learner_step, greedy, act_one = learner.make_step(vectorised=True), actor.make_greedy(), actor.make_act()
+    learner_step, act_one = learner.make_step(vectorised=True), actor.make_act()
+    deterministic, sampled = actor.make_policy(first.eval_action), actor.make_policy("sample")
     # [S] params, [S, O] observations, [S] actor keys, the agent step -> [S, D] actions, [S] log-densities
     act = jax.jit(jax.vmap(lambda params, obs, key, step: act_one(params, obs, jax.random.fold_in(key, step)),
                            in_axes=(0, 0, 0, None)))
@@ -146,9 +151,13 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
 
     def evaluate():
         for i, seed in enumerate(seeds):
-            result = run_episodes(seed.eval_env, greedy, seed_slice(state.target_policy, i),
-                                  first.eval_episodes, mixture.num_components)
+            params = seed_slice(state.target_policy, i)
+            result = run_episodes(seed.eval_env, deterministic, params, first.eval_episodes, mixture.num_components)
+            # The stochastic return: its own key stream per seed and evaluation, so resumes repeat it.
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed.config.seed), 2), loop.env_steps)
+            stochastic = run_episodes(seed.eval_env, sampled, params, first.eval_episodes, mixture.num_components, key)
             row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
+                   "eval_return_sample": stochastic.mean, "eval_return_sample_std": stochastic.std,
                    **({"eval_success": result.success} if result.success is not None else {}),
                    **({"eval_forward_velocity": result.forward_velocity}
                       if result.forward_velocity is not None else {}),

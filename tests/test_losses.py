@@ -8,6 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from scipy import special
 
@@ -162,35 +163,111 @@ def m_step_eval(terms, weights, raw_multipliers, bounds, mask):
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_m_step_losses_and_dual_gradients(seed):
+    """The selector's KL [B] has one multiplier; a component group's KL [B, D] one per dimension,
+    each dimension's mean KL held to the bound on its own."""
     rng = np.random.default_rng(70 + seed)
-    terms = {n: (rng.normal(-1.0, 1.0, (N, B)), rng.uniform(0.0, 0.2, B)) for n in NAMES}
+    shape = {n: (B,) if n == "selector" else (B, D) for n in NAMES}
+    terms = {n: (rng.normal(-1.0, 1.0, (N, B)), rng.uniform(0.0, 0.2, shape[n])) for n in NAMES}
     weights = special.softmax(rng.normal(size=(N, B)), axis=0)
     mask = (rng.random(B) < 0.7).astype(np.float64)
     mask[0] = 1.0
-    raw_mult = {n: rng.normal() for n in NAMES}
+    raw_mult = {n: rng.normal(size=shape[n][1:]) for n in NAMES}
     valid = mask.sum()
-    mean_kl = {n: np.sum(terms[n][1] * mask) / valid for n in NAMES}
-    # Half the bounds below the mean KL (constraint violated), half above.
-    bounds = {n: mean_kl[n] * (0.5 if i % 2 == 0 else 2.0) for i, n in enumerate(NAMES)}
+    mean_kl = {n: np.tensordot(mask, terms[n][1], axes=(0, 0)) / valid for n in NAMES}  # [] or [D]
+    # Per group and dimension, the bound below the mean KL (constraint violated) or above it.
+    bounds = {n: float(np.mean(mean_kl[n])) * (0.5 if i % 2 == 0 else 2.0) for i, n in enumerate(NAMES)}
     f32 = lambda tree: jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
     (policy_loss, dual_loss, kls), (gp_terms, gp_raw), (gd_terms, gd_raw) = jax.tree.map(
         lambda x: np.asarray(x, np.float64), m_step_eval(f32(terms), f32(weights), f32(raw_mult), f32(bounds), f32(mask)))
     mult = {n: softplus(raw_mult[n]) + 1e-8 for n in NAMES}
     nll = {n: -np.sum(np.sum(weights * terms[n][0], 0) * mask) / valid for n in NAMES}
-    np.testing.assert_allclose(policy_loss, sum(nll[n] + mult[n] * mean_kl[n] for n in NAMES), rtol=1e-5)
-    np.testing.assert_allclose(dual_loss, sum(mult[n] * (bounds[n] - mean_kl[n]) for n in NAMES), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(policy_loss, sum(nll[n] + np.sum(mult[n] * mean_kl[n]) for n in NAMES), rtol=1e-5)
+    np.testing.assert_allclose(dual_loss, sum(np.sum(mult[n] * (bounds[n] - mean_kl[n])) for n in NAMES),
+                               rtol=1e-5, atol=1e-7)
     for n in NAMES:
+        assert kls[n].shape == shape[n][1:]
         np.testing.assert_allclose(kls[n], mean_kl[n], rtol=1e-5)
         # The multipliers learn from the dual only; the policy loss sees them stopped ...
-        assert gp_raw[n] == 0.0
+        assert np.all(gp_raw[n] == 0.0)
         # ... and the dual sees the KL stopped and no log-likelihood at all.
         assert np.all(gd_terms[n][0] == 0.0) and np.all(gd_terms[n][1] == 0.0)
-        # d dual / d raw = sigmoid(raw) (eps - KL): negative (multiplier grows) iff KL > bound.
+        # d dual / d raw_d = sigmoid(raw_d) (eps - KL_d): negative (multiplier grows) iff KL_d > bound.
         np.testing.assert_allclose(gd_raw[n], sigmoid(raw_mult[n]) * (bounds[n] - mean_kl[n]), rtol=1e-4, atol=1e-8)
-        assert np.sign(gd_raw[n]) == (-1.0 if mean_kl[n] > bounds[n] else 1.0)
-        # The policy loss: weighted NLL and multiplier-weighted KL, over valid states only.
+        np.testing.assert_array_equal(np.sign(gd_raw[n]), np.where(mean_kl[n] > bounds[n], -1.0, 1.0))
+        # The policy loss: weighted NLL and multiplier-weighted KL, over valid states only; a
+        # dimension's KL is weighted by that dimension's multiplier.
         np.testing.assert_allclose(gp_terms[n][0], -weights * mask / valid, rtol=1e-5, atol=1e-8)
-        np.testing.assert_allclose(gp_terms[n][1], mult[n] * mask / valid, rtol=1e-5, atol=1e-8)
+        want = (mult[n] * mask[:, None] if n != "selector" else mult[n] * mask) / valid
+        np.testing.assert_allclose(gp_terms[n][1], want, rtol=1e-5, atol=1e-8)
+
+
+def test_per_dimension_multipliers_hold_each_dimension_to_its_own_bound():
+    """A Gaussian fitted by the decoupled M-step against a fixed target N(0, 1) and Q = 4 a_0 + a_1:
+    the unconstrained fit would move dimension 0 far more than dimension 1. With one multiplier per
+    dimension, primal-dual descent ends with each dimension's mean KL at its own bound, not one
+    dimension taking the budget of the others; dimension 2 (no signal) stays inside."""
+    dim, n, eps = 3, 64, 2.5e-3
+    mixture = Mixture((make_head("gaussian", dim),))
+    rng = np.random.default_rng(5)
+    target = {"selector": jnp.zeros((B, 1)), "components": ({"mean": jnp.zeros((B, dim)),
+                                                              "scale": jnp.ones((B, dim))},)}
+    actions = jnp.asarray(rng.normal(size=(n, B, dim)), jnp.float32)
+    q = 4.0 * actions[..., 0] + actions[..., 1]  # [N, B]
+    weights, _ = losses.e_step(q, jnp.float32(0.0), 0.1, jnp.ones(B))
+    bounds = {"selector": 1e-3, "c0.mean": eps, "c0.scale": 1e-6}
+    mask = jnp.ones(B)
+
+    def objective(online_raw, raw_mult):
+        online = {"selector": target["selector"], "components": (
+            {"mean": online_raw["mean"], "scale": jax.nn.softplus(online_raw["scale"]) / jnp.log(2.0)},)}
+        terms = losses.decoupled_terms(mixture, online, target, actions)
+        return losses.m_step(terms, weights, raw_mult, bounds, mask)
+
+    opt_policy, opt_dual = optax.adam(1e-3), optax.adam(1e-2)
+
+    @jax.jit
+    def run(online_raw, raw_mult):
+        def step(carry, _):
+            online_raw, raw_mult, s_p, s_d = carry
+            g_p = jax.grad(lambda o: objective(o, raw_mult)[0])(online_raw)
+            g_d = jax.grad(lambda r: objective(online_raw, r)[1])(raw_mult)
+            u_p, s_p = opt_policy.update(g_p, s_p)
+            u_d, s_d = opt_dual.update(g_d, s_d)
+            raw_mult = jax.tree.map(lambda x: jnp.maximum(x, -18.0), optax.apply_updates(raw_mult, u_d))
+            return (optax.apply_updates(online_raw, u_p), raw_mult, s_p, s_d), None
+
+        carry = (online_raw, raw_mult, opt_policy.init(online_raw), opt_dual.init(raw_mult))
+        (online_raw, raw_mult, _, _), _ = jax.lax.scan(step, carry, None, length=6000)
+        return objective(online_raw, raw_mult)[2]
+
+    online_raw = {"mean": jnp.zeros((B, dim)), "scale": jnp.zeros((B, dim))}
+    raw_mult = {"selector": jnp.float32(1.0), "c0.mean": jnp.full(dim, 1.0), "c0.scale": jnp.full(dim, 10.0)}
+    kls = jax.tree.map(np.asarray, run(online_raw, raw_mult))
+    mean_kl = kls["c0.mean"]  # [D]
+    assert mean_kl.shape == (dim,)
+    np.testing.assert_allclose(mean_kl[:2], eps, rtol=0.25)  # both signalled dimensions at their own bound
+    assert mean_kl[2] < 1.25 * eps
+
+
+@pytest.mark.parametrize("seed", SEEDS[:3])
+def test_responsibilities_against_numpy(seed):
+    """r_i(a) = w_i pi_i(a) / sum_j w_j pi_j(a) under the target mixture, averaged with the E-step
+    weights over valid states; computed here from the heads' float64 log-densities."""
+    _, raw_target, actions, weights = draw_mixture_inputs(300 + seed, same=True)
+    mask = np.ones(B, np.float32)
+    mask[-1] = 0.0
+    weights = 2.0 * weights  # with the action penalty the weights sum to 2 per state
+    target = params_from_raw(*raw_target)
+    got = np.asarray(losses.responsibilities(MIXTURE, target, jnp.asarray(actions), jnp.asarray(weights),
+                                             jnp.asarray(mask)), np.float64)
+    log_probs = np.stack([np.asarray(h.log_prob(p, actions), np.float64)
+                          for h, p in zip(MIXTURE.heads, target["components"])], -1)  # [N, B, M]
+    joint = np.exp(np.asarray(target["selector"], np.float64) + log_probs)
+    posterior = joint / joint.sum(-1, keepdims=True)
+    w = np.float64(weights) * mask
+    want = np.einsum("nb,nbm->m", w, posterior) / w.sum()
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    assert abs(got.sum() - 1.0) < 1e-5 and np.all(got > 0)
 
 
 # ----- decoupled M-step on a mixture -----------------------------------------------------------------
@@ -273,7 +350,7 @@ def test_each_decoupled_term_trains_exactly_its_own_group(seed):
     # KL(target || that head); the selector's KL is the categorical KL of the weights.
     for name in names:
         np.testing.assert_allclose(terms[name][0], recombined[name][0], rtol=1e-6, atol=1e-6)
-        assert terms[name][0].shape == (N, B) and terms[name][1].shape == (B,)
+        assert terms[name][0].shape == (N, B) and terms[name][1].shape == ((B,) if name == "selector" else (B, D))
         if name != "selector":
             np.testing.assert_allclose(terms[name][1], recombined[name][1], rtol=1e-6, atol=1e-7)
             assert np.all(terms[name][1] >= -1e-6)

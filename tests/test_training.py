@@ -45,16 +45,21 @@ def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     assert [int(r["env_steps"]) for r in rows] == [0, 1500, 3000]
     last = rows[-1]
-    for column in ("eval_return", "critic_loss", "policy_loss", "temperature", "multiplier/selector",
-                   "kl/c1.a", "train_usage_3", "eval_usage_0"):
+    for column in ("eval_return", "eval_return_sample", "critic_loss", "policy_loss", "temperature",
+                   "multiplier/selector", "multiplier/c0.mean", "kl/c1.a", "train_usage_3", "train_resp_3",
+                   "eval_usage_0"):
         assert np.isfinite(float(last[column])), column
     assert int(last["updates"]) > 0
     assert abs(sum(float(last[f"eval_usage_{i}"]) for i in range(4)) - 1.0) < 1e-6
+    assert abs(sum(float(last[f"train_resp_{i}"]) for i in range(4)) - 1.0) < 1e-5
 
-    capsys.readouterr()
-    assert main(["eval", str(run), "--episodes", "2"]) == 0
-    out = capsys.readouterr().out
-    assert "over 2 episodes" in out and "component 3 (discrete_gaussian)" in out
+    for rule, words in ((None, "action rule mode: the mode of the most probable component"),
+                        ("mean", "action rule mean: the mixture's expected action"),
+                        ("sample", "action rule sample: a component drawn")):
+        capsys.readouterr()
+        assert main(["eval", str(run), "--episodes", "2"] + (["--action", rule] if rule else [])) == 0
+        out = capsys.readouterr().out
+        assert "over 2 episodes" in out and words in out and "component 3 (discrete_gaussian)" in out, out
 
 
 @pytest.mark.parametrize("args, message", [

@@ -1,8 +1,8 @@
 """One deterministic evaluation episode seen from inside the mixture (the paper's Figure 2).
 
 Each agent step records the selector probabilities piH(i|s), every component's mean action
-E_i[a|s], the executed action (the mixture mean sum_i piH(i|s) E_i[a|s], what every evaluation
-acts with, from ``Actor.make_greedy``), the most probable component and the reward. The figure
+E_i[a|s], the executed action (by the run's ``eval_action`` rule, ``Actor.make_policy``: by
+default the mode of the most probable component), the most probable component and the reward. The figure
 stacks the selector probabilities over time above one panel per action dimension, where the
 executed action is coloured by the most probable component.
 
@@ -33,7 +33,7 @@ class Episode:
     obs: np.ndarray  # [T, O] the state each action was chosen in
     probs: np.ndarray  # [T, M] selector probabilities
     component_means: np.ndarray  # [T, M, D] each component's mean action
-    action: np.ndarray  # [T, D] executed action, the mixture mean
+    action: np.ndarray  # [T, D] executed action (the run's eval_action rule)
     top: np.ndarray  # [T] int, the most probable component
     reward: np.ndarray  # [T] per agent step (summed over the action repeat)
 
@@ -47,7 +47,8 @@ def record_episodes(run, episodes: int = 1, seed: int = EVAL_SEED, max_steps: in
     params = jax.tree.map(np.asarray, run_dir.load_params(run)["policy"])
     env = make_env(config.env, seed, config.action_repeat)
     mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
-    greedy = Actor(mixture, policy_net).make_greedy()
+    act = Actor(mixture, policy_net).make_policy(config.eval_action)
+    greedy = lambda params, obs: act(params, obs, None, 0)  # noqa: E731  (deterministic: no key)
 
     @jax.jit
     def inspect(params, obs):

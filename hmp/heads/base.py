@@ -16,8 +16,12 @@ import jax.numpy as jnp
 
 Params = dict[str, jax.Array]
 
-# Half-width of the ball that spreads a bin's mass into a pseudo-density (paper Eq. 9).
+# Radius of the ball around each bin value inside which an action takes that bin's mass (paper Eq. 9).
 DELTA = 0.1
+# How a discrete head scores an action (AgentConfig.discrete_density): "paper" is Eq. 9 as printed,
+# the bin's mass; "ball" divides it by the ball's length 2 DELTA (a density per unit action, the
+# normalisation this project used before; kept for the ablation).
+DISCRETE_DENSITIES = ("paper", "ball")
 
 
 class Head(Protocol):
@@ -43,7 +47,7 @@ class Head(Protocol):
         """Expected sampled action [..., D] (what the environment executes, on average)."""
 
     def kl(self, p: Params, q: Params) -> jax.Array:
-        """KL(p || q) summed over action dims -> [...]."""
+        """KL(p || q) per action dimension -> [..., D] (every head factorises over dimensions)."""
 
 
 def scaled_softplus(raw: jax.Array, initial: float, minimum: float = 1e-4) -> jax.Array:
@@ -67,17 +71,26 @@ def nearest_bin(action: jax.Array, n_bins: int) -> jax.Array:
     return jnp.clip(jnp.round(position), 0, n_bins - 1).astype(jnp.int32)
 
 
-def pseudo_log_density(log_probs: jax.Array, action: jax.Array) -> jax.Array:
+def check_density(density: str) -> None:
+    if density not in DISCRETE_DENSITIES:
+        raise ValueError(f"unknown discrete_density {density!r}; choose from {', '.join(DISCRETE_DENSITIES)}")
+
+
+def pseudo_log_density(log_probs: jax.Array, action: jax.Array, density: str = "paper") -> jax.Array:
     """Eq. 9 per dimension, product over dimensions.
 
     log_probs [..., D, K] bin log-probabilities; action [..., D] -> [...]:
-    sum_d log p_d(nearest bin) - log(2 DELTA).
+    sum_d log p_d(nearest bin), the bin masses as printed ("paper"), or with - log(2 DELTA) per
+    dimension ("ball"). The "ball" values are 5x larger per dimension, which hands discrete heads
+    most of the M-step responsibility for continuous heads' samples (docs/ALGORITHM.md).
     """
     n_bins = log_probs.shape[-1]
     index = nearest_bin(action, n_bins)  # [..., D]
     # One-hot selection broadcasts parameters over extra leading sample dims of the action.
     picked = jnp.sum(log_probs * jax.nn.one_hot(index, n_bins), axis=-1)  # [..., D]
-    return jnp.sum(picked - jnp.log(2.0 * DELTA), axis=-1)
+    if density == "ball":
+        picked = picked - jnp.log(2.0 * DELTA)
+    return jnp.sum(picked, axis=-1)
 
 
 def sample_bins(key: jax.Array, log_probs: jax.Array) -> jax.Array:

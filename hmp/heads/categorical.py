@@ -5,20 +5,23 @@ import dataclasses
 
 import jax
 
-from hmp.heads.base import Params, categorical_kl, mean_bins, mode_bins, pseudo_log_density, sample_bins
+from hmp.heads.base import (Params, categorical_kl, check_density, mean_bins, mode_bins, pseudo_log_density,
+                            sample_bins)
 
 
 @dataclasses.dataclass(frozen=True)
 class CategoricalHead:
-    """Logits [..., D, K] over K bin values evenly spread on [-1, 1]; scored by Eq. 9."""
+    """Logits [..., D, K] over K bin values evenly spread on [-1, 1]; scored by Eq. 9 (``density``)."""
 
     action_dim: int
     n_bins: int = 5
+    density: str = "paper"  # base.DISCRETE_DENSITIES
     groups: tuple[str, ...] = ("logits",)
 
     def __post_init__(self):
         if not (isinstance(self.n_bins, int) and self.n_bins >= 2):
             raise ValueError(f"categorical n_bins must be an integer >= 2, got {self.n_bins}")
+        check_density(self.density)
 
     def raw_size(self) -> int:
         return self.action_dim * self.n_bins
@@ -31,7 +34,7 @@ class CategoricalHead:
         return sample_bins(key, params["logits"])
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
-        return pseudo_log_density(jax.nn.log_softmax(params["logits"], axis=-1), action)
+        return pseudo_log_density(jax.nn.log_softmax(params["logits"], axis=-1), action, self.density)
 
     def mode(self, params: Params) -> jax.Array:
         return mode_bins(params["logits"])
@@ -42,4 +45,4 @@ class CategoricalHead:
     def kl(self, p: Params, q: Params) -> jax.Array:
         log_p = jax.nn.log_softmax(p["logits"], axis=-1)
         log_q = jax.nn.log_softmax(q["logits"], axis=-1)
-        return categorical_kl(log_p, log_q).sum(axis=-1)
+        return categorical_kl(log_p, log_q)

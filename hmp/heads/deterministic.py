@@ -51,4 +51,4 @@ class DeterministicHead:
 
     def kl(self, p: Params, q: Params) -> jax.Array:
         """KL between the two noisy behaviours: equal scales, so only the means count."""
-        return jnp.sum(0.5 * ((p["mean"] - q["mean"]) / self.sigma_ini) ** 2, axis=-1)
+        return 0.5 * ((p["mean"] - q["mean"]) / self.sigma_ini) ** 2

@@ -6,8 +6,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from hmp.heads.base import (Params, bin_centres, categorical_kl, mean_bins, mode_bins, pseudo_log_density,
-                            sample_bins, scaled_softplus)
+from hmp.heads.base import (Params, bin_centres, categorical_kl, check_density, mean_bins, mode_bins,
+                            pseudo_log_density, sample_bins, scaled_softplus)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,6 +20,7 @@ class DiscreteGaussianHead:
     action_dim: int
     n_bins: int = 5
     sigma_ini: float = 1.0
+    density: str = "paper"  # base.DISCRETE_DENSITIES
     groups: tuple[str, ...] = ("mean", "scale")
 
     def __post_init__(self):
@@ -27,6 +28,7 @@ class DiscreteGaussianHead:
             raise ValueError(f"discrete_gaussian n_bins must be an integer >= 2, got {self.n_bins}")
         if not self.sigma_ini > 0:
             raise ValueError(f"discrete_gaussian sigma_ini must be > 0, got {self.sigma_ini}")
+        check_density(self.density)
 
     def raw_size(self) -> int:
         return 2 * self.action_dim
@@ -44,7 +46,7 @@ class DiscreteGaussianHead:
         return sample_bins(key, self.bin_log_probs(params))
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
-        return pseudo_log_density(self.bin_log_probs(params), action)
+        return pseudo_log_density(self.bin_log_probs(params), action, self.density)
 
     def mode(self, params: Params) -> jax.Array:
         return mode_bins(self.bin_log_probs(params))
@@ -53,4 +55,4 @@ class DiscreteGaussianHead:
         return mean_bins(self.bin_log_probs(params))
 
     def kl(self, p: Params, q: Params) -> jax.Array:
-        return categorical_kl(self.bin_log_probs(p), self.bin_log_probs(q)).sum(axis=-1)
+        return categorical_kl(self.bin_log_probs(p), self.bin_log_probs(q))

@@ -13,18 +13,15 @@ _LOG_SQRT_2PI = 0.5 * jnp.log(2.0 * jnp.pi)
 
 @dataclasses.dataclass(frozen=True)
 class GaussianHead:
-    """N(mean, scale^2) per action dimension.
+    """N(mean, scale^2) per action dimension, run as the reference MPO runs it.
 
-    Samples are clipped to [-1, 1], the action the environment executes; replay stores that value
-    and every density is evaluated on it, at acting and at learning time alike. The density of a
-    clipped sample is the Gaussian density at the bound (a pseudo-density for the point mass).
-    With ``clip_samples=False`` (used with MPO's action penalisation) samples stay unbounded and
-    the environment and critic clip them.
+    Samples are left unbounded: replay stores them as sampled and every density scores that value,
+    at acting and at learning time alike; only the environment and the critic clip them to
+    [-1, 1]. MPO's action penalisation (on by default) keeps the means inside the bounds.
     """
 
     action_dim: int
     sigma_ini: float = 1.0
-    clip_samples: bool = True
     groups: tuple[str, ...] = ("mean", "scale")
 
     def __post_init__(self):
@@ -40,8 +37,7 @@ class GaussianHead:
 
     def sample(self, key: jax.Array, params: Params) -> jax.Array:
         noise = jax.random.normal(key, params["mean"].shape)
-        action = params["mean"] + params["scale"] * noise
-        return jnp.clip(action, -1.0, 1.0) if self.clip_samples else action
+        return params["mean"] + params["scale"] * noise
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
         z = (action - params["mean"]) / params["scale"]
@@ -51,10 +47,8 @@ class GaussianHead:
         return jnp.clip(params["mean"], -1.0, 1.0)
 
     def mean(self, params: Params) -> jax.Array:
-        """E[clip(a, -1, 1)] in closed form; the plain mean when samples are left unclipped."""
+        """E[clip(a, -1, 1)] in closed form: the action the environment executes, on average."""
         mean, scale = params["mean"], params["scale"]
-        if not self.clip_samples:
-            return mean
         lo, hi = (-1.0 - mean) / scale, (1.0 - mean) / scale
         cdf_lo, cdf_hi = jax.scipy.stats.norm.cdf(lo), jax.scipy.stats.norm.cdf(hi)
         inside = mean * (cdf_hi - cdf_lo) + scale * (jax.scipy.stats.norm.pdf(lo) - jax.scipy.stats.norm.pdf(hi))
@@ -63,4 +57,4 @@ class GaussianHead:
     def kl(self, p: Params, q: Params) -> jax.Array:
         var_ratio = (p["scale"] / q["scale"]) ** 2
         mean_term = ((p["mean"] - q["mean"]) / q["scale"]) ** 2
-        return jnp.sum(0.5 * (var_ratio + mean_term - 1.0 - jnp.log(var_ratio)), axis=-1)
+        return 0.5 * (var_ratio + mean_term - 1.0 - jnp.log(var_ratio))  # [..., D]

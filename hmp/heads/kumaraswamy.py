@@ -102,4 +102,4 @@ class KumaraswamyHead:
                                      _log1mexp(jnp.where(deep, -1.0, a_q * log_x)))
         log_p = jnp.log(a_p) + jnp.log(b_p) + (a_p - 1.0) * log_x + (b_p - 1.0) * y
         log_q = jnp.log(a_q) + jnp.log(b_q) + (a_q - 1.0) * log_x + (b_q - 1.0) * log_one_minus_xq
-        return jnp.sum((log_p - log_q) @ _U_WEIGHTS, axis=-1)
+        return (log_p - log_q) @ _U_WEIGHTS  # [..., D]

@@ -1,0 +1,181 @@
+"""How the agent acts: unclipped Gaussian samples (the environment and the critic clip them, replay
+and every density keep them as sampled) and the evaluation rules (mode of the most probable
+component, the mixture mean, a sample), each against an independent computation."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import hmp.train
+from conftest import TINY
+from hmp import checkpoint
+from hmp.actor import Actor
+from hmp.config import RunConfig, apply_overrides, preset
+from hmp.envs import make_env
+from hmp.learner import Learner
+from hmp.networks import Critic, build_networks
+from hmp.train import train
+
+
+class RecordingEnv:
+    """The training environment, passed through, recording every action it is given."""
+
+    def __init__(self, env):
+        self.env, self.spec, self.actions = env, env.spec, []
+
+    def step(self, action):
+        self.actions.append(np.array(action))
+        return self.env.step(action)
+
+    def __getattr__(self, name):  # reset, get_state, set_state, close
+        return getattr(self.env, name)
+
+
+def test_wide_gaussian_samples_enter_replay_unclipped_and_are_scored_unclipped(tmp_path, monkeypatch):
+    """mpo with sigma_ini 3: many samples fall outside [-1, 1]. Replay stores exactly what the
+    actor sampled, and the behaviour log-density is the Gaussian density of that value (before
+    learning starts the acting parameters are the initial ones, so it can be recomputed)."""
+    config = apply_overrides(RunConfig(env="dmc:cartpole-swingup", preset="mpo", steps=600, agent=preset("mpo")),
+                             TINY + ["components.0.sigma_ini=3.0", "eval_every=100000", "eval_episodes=1"])
+    made = []
+
+    def make(name, seed=0, action_repeat=1):
+        env = make_env(name, seed, action_repeat)
+        made.append(RecordingEnv(env) if not made else env)
+        return made[-1]
+
+    monkeypatch.setattr(hmp.train, "make_env", make)
+    train(config, tmp_path / "run", progress=False)
+    given = np.stack(made[0].actions)  # [T, D] what the environment wrapper was handed
+    replay = checkpoint.load(tmp_path / "run").replay
+    stored = replay["action"][: int(replay["size"])]
+    np.testing.assert_array_equal(stored, given)
+    outside = np.abs(stored) > 1.0
+    assert outside.mean() > 0.4  # N(0, 3^2): P(|a| > 1) = 0.74
+
+    env = make_env(config.env, 0, config.action_repeat)
+    mixture, policy_net, critic_net = build_networks(config.agent, env.spec.action_dim)
+    state = Learner(config.agent, mixture, policy_net, critic_net).init(jax.random.PRNGKey(config.seed),
+                                                                        env.spec.obs_dim)
+    n = 150  # all before learning starts (min_replay 200)
+    dist = policy_net.apply(state.target_policy, jnp.asarray(replay["obs"][:n]))
+    mean, scale = (np.asarray(dist["components"][0][k], np.float64) for k in ("mean", "scale"))
+    want = stats.norm.logpdf(np.float64(stored[:n]), mean, scale).sum(-1)
+    np.testing.assert_allclose(replay["behaviour_log_prob"][:n], want, rtol=1e-5, atol=1e-4)
+    clipped = stats.norm.logpdf(np.clip(np.float64(stored[:n]), -1, 1), mean, scale).sum(-1)
+    assert np.abs(replay["behaviour_log_prob"][:n] - clipped)[outside[:n].any(-1)].min() > 1e-3
+
+
+def test_environment_and_critic_see_the_clipped_action():
+    env_a, env_b = make_env("dmc:cheetah-run", 3, 2), make_env("dmc:cheetah-run", 3, 2)
+    env_a.reset(), env_b.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        action = rng.normal(0.0, 3.0, env_a.spec.action_dim)
+        a, b = env_a.step(action), env_b.step(np.clip(action, -1.0, 1.0))
+        np.testing.assert_array_equal(a.obs, b.obs)
+        assert a.reward == b.reward
+    critic = Critic((16, 16))
+    obs, action = rng.normal(size=(32, 5)), rng.normal(0.0, 3.0, (32, 2))
+    params = critic.init(jax.random.PRNGKey(1), obs, action)
+    np.testing.assert_array_equal(critic.apply(params, obs, action), critic.apply(params, obs, np.clip(action, -1, 1)))
+    assert np.abs(critic.apply(params, obs, action) - critic.apply(params, obs, 0.5 * action)).max() > 1e-4
+
+
+# ----- evaluation rules -----------------------------------------------------------------------------
+
+def random_policy(seed: int, scale: float = 1.0):
+    """hmp-nkcd on a 2-d action, with N(0, scale^2) parameters: large enough that the selector and
+    every head are far from their (near-uniform) initialisation."""
+    config = preset("hmp-nkcd")
+    mixture, policy_net, _ = build_networks(config, 2)
+    obs = np.random.default_rng(seed).normal(size=(64, 5)).astype(np.float32)
+    params = policy_net.init(jax.random.PRNGKey(seed), obs)
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(seed + 100), len(leaves))
+    params = jax.tree.unflatten(tree, [scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+    return mixture, policy_net, params, obs
+
+
+def numpy_dist(policy_net, params, obs):
+    dist = policy_net.apply(params, obs)
+    return jax.tree.map(lambda x: np.asarray(x, np.float64), dist)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_mode_rule_acts_with_the_mode_of_the_most_probable_component(seed):
+    mixture, policy_net, params, obs = random_policy(seed)
+    action, component = Actor(mixture, policy_net).make_policy("mode")(params, obs, None, 0)
+    dist = numpy_dist(policy_net, params, obs)
+    top = np.argmax(dist["selector"], -1)
+    assert len(set(top.tolist())) > 1  # the state decides
+    np.testing.assert_array_equal(component, top)
+    gaussian, kumaraswamy, categorical, discrete = dist["components"]
+    bins = np.linspace(-1, 1, 5)
+
+    def kuma_mode(a, b):  # maximiser of the density on a grid of the clipped support, per element
+        x = np.linspace(1e-6, 1 - 1e-6, 200_001)
+        log_f = lambda a_, b_: (a_ - 1) * np.log(x) + (b_ - 1) * np.log1p(-x**a_)
+        return np.array([2 * x[np.argmax(log_f(a_, b_))] - 1 for a_, b_ in zip(a.ravel(), b.ravel())]).reshape(a.shape)
+
+    z = (bins - discrete["mean"][..., None]) / discrete["scale"][..., None]
+    modes = [np.clip(gaussian["mean"], -1, 1),
+             kuma_mode(kumaraswamy["a"], kumaraswamy["b"]),
+             bins[np.argmax(categorical["logits"], -1)],
+             bins[np.argmax(-0.5 * z**2, -1)]]
+    want = np.stack(modes, 1)[np.arange(len(obs)), top]  # [B, D]
+    np.testing.assert_allclose(action, want, atol=2e-4)
+
+
+def test_mean_rule_acts_with_the_mixture_mean():
+    mixture, policy_net, params, obs = random_policy(2)
+    action, component = Actor(mixture, policy_net).make_policy("mean")(params, obs, None, 0)
+    dist = numpy_dist(policy_net, params, obs)
+    gaussian, kumaraswamy, categorical, discrete = dist["components"]
+    bins = np.linspace(-1, 1, 5)
+    m, s = gaussian["mean"], gaussian["scale"]
+    # E[clip(X, -1, 1)], X ~ N(m, s^2), by quadrature in numpy (independent of the closed form).
+    x = np.linspace(-12, 12, 40_001)
+    clipped = np.trapezoid(np.clip(m[..., None] + s[..., None] * x, -1, 1) * stats.norm.pdf(x), x, axis=-1)
+    a, b = kumaraswamy["a"], kumaraswamy["b"]
+    from scipy.special import beta
+    kuma = 2 * b * beta(1 + 1 / a, b) - 1
+    cat = (special_softmax(categorical["logits"]) * bins).sum(-1)
+    z = (bins - discrete["mean"][..., None]) / discrete["scale"][..., None]
+    disc = (special_softmax(-0.5 * z**2) * bins).sum(-1)
+    means = np.stack([clipped, kuma, cat, disc], 1)  # [B, M, D]
+    want = (np.exp(dist["selector"])[..., None] * means).sum(1)
+    np.testing.assert_allclose(action, want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(component, np.argmax(dist["selector"], -1))
+
+
+def special_softmax(x):
+    e = np.exp(x - x.max(-1, keepdims=True))
+    return e / e.sum(-1, keepdims=True)
+
+
+def test_sample_rule_draws_a_component_from_the_selector_then_an_action_from_it():
+    mixture, policy_net, params, obs = random_policy(3, scale=0.3)
+    policy = Actor(mixture, policy_net).make_policy("sample")
+    selector = np.exp(numpy_dist(policy_net, params, obs)["selector"])  # [B, M]
+    most_even = np.argmax(selector.min(-1))
+    assert selector[most_even].min() > 0.03  # every component is drawn often enough to be checked
+    one = obs[most_even:most_even + 1]
+    key = jax.random.PRNGKey(7)
+    draws = [policy(params, one, key, t) for t in range(4000)]
+    components = np.array([int(c[0]) for _, c in draws])
+    actions = np.array([np.asarray(a[0]) for a, _ in draws])
+    probs = np.exp(numpy_dist(policy_net, params, one)["selector"][0])
+    probs = probs / probs.sum()  # float32 log-softmax: sums to 1 only to ~1e-7
+    counts = np.bincount(components, minlength=4)
+    assert stats.chisquare(counts, probs * len(draws)).pvalue > 1e-3, (counts, probs)
+    # Draws from the categorical head lie on its five bins; the Gaussian's are continuous.
+    bins = np.linspace(-1, 1, 5)
+    on_bins = np.isclose(actions[..., None], bins, atol=1e-6).any(-1).all(-1)
+    assert on_bins[components == 2].all() and not on_bins[components == 0].any()
+    # The same key and step give the same draw; the steps give many different ones (the key is folded with t).
+    np.testing.assert_array_equal(policy(params, one, key, 5)[0], draws[5][0])
+    assert len({tuple(a) for a in actions[components == 0]}) == (components == 0).sum() > 100
