@@ -122,7 +122,7 @@ _NARROW, _BANG_BANG, _FINE_BINS = (HeadConfig("gaussian", sigma_ini=0.3), HeadCo
 DISTRACTORS = (
     # uniform over the corners {-1, 1}^D: random bang-bang, whatever the state
     HeadConfig("categorical", n_bins=2, learning_rate=1e-7),
-    # zero-mean noise with sigma 3, mostly clipped to the bounds: random, near bang-bang
+    # zero-mean noise with sigma 3, which the environment mostly clips to the bounds: random, near bang-bang
     HeadConfig("gaussian", sigma_ini=3.0, learning_rate=1e-7),
     # mean 0 and scale 0.1 over the bins {-1, -0.5, 0, 0.5, 1}: the zero action, i.e. doing nothing
     HeadConfig("discrete_gaussian", n_bins=5, sigma_ini=0.1, learning_rate=1e-7),

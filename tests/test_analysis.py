@@ -55,6 +55,7 @@ def _write_run(run, task: str, variant: str, seed: int, params: tuple) -> None:
         row |= {f"eval_usage_{i}": u for i, u in enumerate(usage[k])}
         if k > 0:  # the learner's metrics start after the first evaluation
             row |= {f"train_usage_{i}": u / 2 + 0.25 for i, u in enumerate(usage[k])}
+            row |= {f"train_resp_{i}": u / 4 + 0.375 for i, u in enumerate(usage[k])}
         writer.write(row)
     run_dir.save_params(run, *params)
 
@@ -155,6 +156,8 @@ def test_usage_is_the_mean_over_seeds(sweep):
     training = mean_usage(metrics, task, "mix", "train_usage", 2)  # no learner metrics at step 0
     assert training.index.tolist() == list(STEPS[1:])
     np.testing.assert_allclose(training.to_numpy(), USAGE[task, "mix"][:, 1:].mean(axis=0) / 2 + 0.25)
+    responsibility = mean_usage(metrics, task, "mix", "train_resp", 2)
+    np.testing.assert_allclose(responsibility.to_numpy(), USAGE[task, "mix"][:, 1:].mean(axis=0) / 4 + 0.375)
 
 
 def test_final_returns_and_normalisation(sweep):
@@ -209,15 +212,20 @@ def test_episode_arrays_are_the_mixture_on_the_visited_states(sweep):
     assert (first.obs.shape, first.probs.shape, first.component_means.shape) == ((T, O), (T, M), (T, M, D))
     assert (first.action.shape, first.top.shape, first.reward.shape) == ((T, D), (T,), (T,))
     np.testing.assert_allclose(first.probs.sum(axis=1), 1.0, atol=1e-6)
-    np.testing.assert_allclose(first.action, np.einsum("tm,tmd->td", first.probs, first.component_means), atol=1e-5)
     np.testing.assert_array_equal(first.top, first.probs.argmax(axis=1))
     assert first.probs.std(axis=0).max() > 1e-3  # the perturbed selector depends on the state
     assert not np.array_equal(first.obs, second.obs)  # the second episode starts from another reset
     # The selector probabilities are the saved policy's on the recorded states (batched here) ...
     config, _ = run_dir.read_config(run)
-    _, policy_net, _ = build_networks(config.agent, D)
+    mixture, policy_net, _ = build_networks(config.agent, D)
     dist = policy_net.apply(run_dir.load_params(run)["policy"], first.obs)
     np.testing.assert_allclose(first.probs, np.exp(dist["selector"]), atol=1e-5)
+    # The executed action is the run's eval_action rule, by default the most probable component's mode.
+    assert config.eval_action == "mode"
+    modes = np.stack([np.asarray(h.mode(p)) for h, p in zip(mixture.heads, dist["components"])], 1)  # [T, M, D]
+    np.testing.assert_allclose(first.action, modes[np.arange(T), first.top], atol=1e-6)
+    means = np.stack([np.asarray(h.mean(p)) for h, p in zip(mixture.heads, dist["components"])], 1)
+    np.testing.assert_allclose(first.component_means, means, atol=1e-6)
     # ... and replaying the recorded actions from the same seed revisits those states and rewards.
     env = make_env(config.env, EVAL_SEED, config.action_repeat)
     np.testing.assert_array_equal(env.reset(), first.obs[0])

@@ -1,8 +1,10 @@
-"""Selector usage over training, per component, mean over seeds.
+"""Selector usage and responsibilities over training, per component, mean over seeds.
 
-Two measures from metrics.csv: ``eval_usage_i``, the share of evaluation steps on which
-component i was the most probable, and ``train_usage_i``, the mean selector probability of
-component i in the learner's batch (absent before learning starts).
+Three measures from metrics.csv: ``eval_usage_i``, the share of evaluation steps on which
+component i was the most probable; ``train_usage_i``, the mean selector probability of component
+i in the learner's batch; and ``train_resp_i``, its responsibility, the share of the E-step weight
+that the M-step attributes to it (the learner columns are absent before learning starts; runs
+older than the responsibilities have no ``train_resp`` columns and get two panels).
 """
 from __future__ import annotations
 
@@ -14,7 +16,8 @@ from hmp.analysis.plotting import component_colors, plt, save
 from hmp.analysis.runs import Run, by_variant
 from hmp.run_dir import slug
 
-MEASURES = {"eval_usage": "most probable in evaluation", "train_usage": "mean selector probability (training)"}
+MEASURES = {"eval_usage": "most probable in evaluation", "train_usage": "mean selector probability (training)",
+            "train_resp": "responsibility: share of the M-step's weight (training)"}
 
 
 def mean_usage(metrics: pd.DataFrame, task: str, variant: str, measure: str, components: int) -> pd.DataFrame:
@@ -35,13 +38,15 @@ def plot_usage(metrics: pd.DataFrame, runs: list[Run], out: Path) -> dict[tuple[
         labels = group[0].labels
         if len(labels) < 2:
             continue
-        fig, axes = plt.subplots(len(MEASURES), 1, figsize=(8, 5), sharex=True)
-        for ax, (measure, title) in zip(axes, MEASURES.items()):
+        measures = {m: t for m, t in MEASURES.items() if f"{m}_0" in metrics.columns}
+        fig, axes = plt.subplots(len(measures), 1, figsize=(8, 2.5 * len(measures)), sharex=True, squeeze=False)
+        axes = axes[:, 0]
+        for ax, (measure, title) in zip(axes, measures.items()):
             usage = mean_usage(metrics, task, variant, measure, len(labels))
             ax.stackplot(usage.index, usage.to_numpy().T, labels=labels, colors=component_colors(len(labels)))
             ax.set(ylabel="share", ylim=(0, 1), title=title)
         axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
         axes[-1].set_xlabel("environment steps")
-        fig.suptitle(f"{variant} on {task}: selector usage, mean over seeds")
+        fig.suptitle(f"{variant} on {task}: selector usage and responsibilities, mean over seeds")
         paths[task, variant] = save(fig, out / f"usage_{slug(task)}_{slug(variant)}.png")
     return paths
