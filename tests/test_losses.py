@@ -371,3 +371,26 @@ def test_decoupled_terms_add_up_to_full_gradient_at_online_equal_target(seed):
     for name in names:
         np.testing.assert_allclose(terms[name][0], full_log_prob, rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(terms[name][1], 0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("dim", [1, 6])
+def test_narrow_gaussian_keeps_its_own_samples_under_eq9_as_printed(dim):
+    """hmp-nc at initialisation (uniform selector): under Eq. 9 as printed the Gaussian (sigma 0.3)
+    is responsible for most of its own samples; with the bin mass divided by 2 delta ("ball") the
+    bang-bang head takes them (0.74 at D = 1, 0.997 at D = 6), which starved the Gaussian."""
+    import dataclasses
+
+    from hmp.config import preset
+    from hmp.networks import build_networks
+    shares = {}
+    for density in ("paper", "ball"):
+        mixture, policy_net, _ = build_networks(dataclasses.replace(preset("hmp-nc"), discrete_density=density), dim)
+        obs = jnp.asarray(np.random.default_rng(dim).normal(size=(256, 5)), jnp.float32)
+        dist = policy_net.apply(policy_net.init(jax.random.PRNGKey(dim), obs), obs)
+        np.testing.assert_allclose(np.exp(dist["selector"]), 0.5, atol=0.02)  # near-uniform at initialisation
+        gaussian = mixture.heads[0]
+        own = jax.vmap(lambda k: gaussian.sample(k, dist["components"][0]))(jax.random.split(jax.random.PRNGKey(0), 20))
+        shares[density] = float(losses.responsibilities(mixture, dist, own, jnp.full(own.shape[:2], 0.05),
+                                                        jnp.ones(256))[0])
+    assert shares["paper"] > 0.55, shares
+    assert shares["ball"] < (0.3 if dim == 1 else 0.01), shares
