@@ -32,13 +32,22 @@ def test_deterministic_head_matches_numpy(seed):
     actions = rng.uniform(-1, 1, size=(6, dim)).astype(np.float32)
     expected = stats.norm.logpdf(actions, mu, sigma).sum(-1)
     np.testing.assert_allclose(head.log_prob(p, jnp.asarray(actions)), expected, rtol=1e-4, atol=1e-4)
-    kl = ((np.tanh(raw) - np.tanh(raw_q)) ** 2 / (2 * sigma**2)).sum(-1)
+    # KL per action dimension [6, D]: equal noise scales, so (mu_p - mu_q)^2 / (2 sigma^2).
+    kl = (np.tanh(raw) - np.tanh(raw_q)) ** 2 / (2 * sigma**2)
+    assert head.kl(p, q).shape == (6, dim)
     np.testing.assert_allclose(head.kl(p, q), kl, rtol=1e-4, atol=1e-5)
 
-    # Samples: clip(mu + sigma * noise); Monte Carlo mean and std of the unclipped part.
+    # Samples at mu = 0: clip(mu + sigma * noise); Monte Carlo mean and std against those of the
+    # clipped normal (sqrt E[clip(X, -1, 1)^2], by quadrature).
     samples = np.asarray(head.sample(jax.random.PRNGKey(seed), {"mean": jnp.zeros((200_000, dim))}))
     assert samples.min() >= -1 and samples.max() <= 1
-    assert abs(samples.mean()) < 0.01 and abs(samples.std() - stats.truncnorm.std(-np.inf, np.inf, 0, sigma)) < 0.01
+    clipped_std = np.sqrt(stats.norm(0.0, sigma).expect(lambda x: np.clip(x, -1.0, 1.0) ** 2))
+    assert abs(samples.mean()) < 0.01 and abs(samples.std() - clipped_std) < 0.01
+    # The actor still clips (unlike GaussianHead): near the bound, the mass beyond it sits exactly on it.
+    near = np.asarray(head.sample(jax.random.PRNGKey(seed + 10), {"mean": jnp.full((200_000, dim), 0.95)}))
+    assert near.max() == 1.0 and near.min() >= -1.0
+    p_clip = stats.norm.sf(0.05 / sigma)
+    assert np.all(np.abs((near == 1.0).mean(0) - p_clip) < 5 * np.sqrt(p_clip * (1 - p_clip) / len(near)))
 
 
 def test_invalid_exploration_noise_raises():

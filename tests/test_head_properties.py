@@ -1,5 +1,6 @@
 """Property-based checks (hypothesis) of every head on extreme but valid parameters: log-densities
-finite on every action any head can produce, KLs finite and non-negative, samples in bounds."""
+finite on every action any head can produce, per-dimension KLs finite and non-negative, samples in
+bounds (all but the Gaussian's, which are unbounded), means and modes in bounds."""
 import functools
 
 import jax
@@ -18,11 +19,14 @@ HEADS = {
     "categorical": make_head("categorical", DIM, n_bins=5),
     "bang_bang": make_head("categorical", DIM, n_bins=2),
     "discrete_gaussian": make_head("discrete_gaussian", DIM, n_bins=5),
+    "discrete_gaussian_ball": make_head("discrete_gaussian", DIM, n_bins=21, discrete_density="ball"),
     "deterministic": make_head("deterministic", DIM, sigma_ini=0.2),
 }
 # Actions every head can meet: exact bounds and bins (bang-bang, categorical), points just inside
-# the bounds (Kumaraswamy samples, clipped Gaussians), the centre, and arbitrary values.
-EDGE_ACTIONS = np.array([[-1.0, 1.0], [1.0, -1.0], [0.0, 0.5], [-0.999999, 0.999999], [0.1, -0.1]], np.float32)
+# the bounds (Kumaraswamy samples), the centre, arbitrary values, and points far beyond the bounds
+# (Gaussian samples are unbounded, and every head scores every component's samples).
+EDGE_ACTIONS = np.array([[-1.0, 1.0], [1.0, -1.0], [0.0, 0.5], [-0.999999, 0.999999], [0.1, -0.1],
+                         [-3.7, 2.5], [40.0, -1.05]], np.float32)
 
 
 def raw_strategy(head):
@@ -54,9 +58,14 @@ def test_head_outputs_are_finite_and_bounded(name, data, seed):
     raw_p = data.draw(raw_strategy(head))
     raw_q = data.draw(raw_strategy(head))
     out = jax.device_get(checks(name)(raw_p, raw_q, jax.random.PRNGKey(seed)))
-    for key in ("samples", "mode", "mean"):
+    # The Gaussian's samples are unbounded (the environment clips); its mean E[clip(a)] and its mode
+    # clip(mean) lie in the box like every other head's.
+    for key in ("mode", "mean") if name == "gaussian" else ("samples", "mode", "mean"):
         assert np.all(np.abs(out[key]) <= 1.0), (key, out[key])
+    assert np.all(np.isfinite(out["samples"])), out["samples"]
+    assert out["log_prob"].shape == (len(EDGE_ACTIONS) + 1, BATCH)
     assert np.all(np.isfinite(out["log_prob"])), out["log_prob"]
+    assert out["kl"].shape == out["kl_self"].shape == (BATCH, DIM)  # one KL per action dimension
     assert np.all(np.isfinite(out["kl"])), out["kl"]
     # Exact KLs are >= 0 up to float32 rounding; the Kumaraswamy quadrature estimate is allowed a
     # small absolute error on top (it is checked against Monte Carlo in test_heads.py).

@@ -2,6 +2,9 @@
 
 Every check draws fresh parameters through ``head.params(raw)`` from random raw network outputs
 over several seeds, action dims 1..3 and 2 / 5 / 11 (balls touch) / 13 (balls overlap) bins.
+Discrete heads score an action by Eq. 9 as printed, the mass of its bin ("paper", the default);
+the pseudo-density checks also run the "ball" normalisation (that mass / 2 DELTA per dimension).
+Gaussian samples are unbounded; ``kl`` is per action dimension, [..., D], for every head.
 The heads compute in float32: tolerances are stated next to each check (float32 relative precision
 is 6e-8, so a log-density of size L carries ~1e-7 L absolute error).
 
@@ -10,6 +13,7 @@ jitted ``evaluate`` (and one jitted ``sample``) at fixed shapes, shared by all t
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -18,8 +22,8 @@ import numpy as np
 import pytest
 from scipy import integrate, special, stats
 
-from hmp.heads import (DELTA, CategoricalHead, DiscreteGaussianHead, GaussianHead, KumaraswamyHead,
-                       make_head)
+from hmp.heads import (DELTA, DISCRETE_DENSITIES, CategoricalHead, DiscreteGaussianHead, GaussianHead,
+                       KumaraswamyHead, make_head)
 
 LN2 = np.log(2.0)
 KUMA_EPS = 1e-6  # the documented clip of the Kumaraswamy into the open interval (kumaraswamy._EPS)
@@ -51,6 +55,16 @@ def cases(*kinds, min_bins=0):
 
 ALL = cases("gaussian", "kumaraswamy", "categorical", "discrete_gaussian")
 DISCRETE = cases("categorical", "discrete_gaussian")
+DENSITIES = pytest.mark.parametrize("density", ["paper", "ball"])
+# What each discrete density subtracts from a bin's log-mass, per action dimension.
+LOG_NORMALISER = {"paper": 0.0, "ball": np.log(2.0 * DELTA)}
+
+
+def discrete_head(kind, dim, kw, density):
+    """A discrete head scored by ``density``, built the way the networks build it (make_head)."""
+    head = make_head(kind, dim, discrete_density=density, **kw)
+    assert head.density == density
+    return head
 
 
 # ----- the heads, jitted at fixed shapes -----------------------------------------------------------
@@ -61,7 +75,8 @@ def evaluate(head, raw, raw_q, actions, pool, key, raw_sample):
     p, q = head.params(raw), head.params(raw_q)
     mode = head.mode(p)
     out = {"p": p, "log_prob": head.log_prob(p, actions), "kl": head.kl(p, q), "kl_self": head.kl(p, p),
-           "mode": mode, "log_prob_mode": head.log_prob(p, mode), "pool": head.log_prob(p, pool),
+           "mode": mode, "mean": head.mean(p), "log_prob_mode": head.log_prob(p, mode),
+           "pool": head.log_prob(p, pool),
            "pool_grad": jax.grad(lambda p_: jnp.sum(head.log_prob(p_, pool)))(p),
            "sample": head.sample(key, head.params(raw_sample))}
     if hasattr(head, "bin_log_probs"):
@@ -142,7 +157,8 @@ def pick(table, index):
 
 
 def ref_log_prob(kind, ref, action):
-    """log (pseudo-)density of action [..., D] in float64, per the documented choice of each head."""
+    """log (pseudo-)density of action [..., D] in float64, per the documented choice of each head
+    (discrete heads, default "paper" density: the nearest bin's log-mass per dimension)."""
     action = np.asarray(action, np.float64)
     if kind == "gaussian":
         return stats.norm.logpdf(action, ref["mean"], ref["scale"]).sum(-1)
@@ -150,7 +166,7 @@ def ref_log_prob(kind, ref, action):
         x = np.clip((action + 1.0) / 2.0, KUMA_EPS, 1.0 - KUMA_EPS)
         return (kuma_log_unit(ref["a"], ref["b"], x) - LN2).sum(-1)
     nearest = np.argmin(np.abs(action[..., None] - centres(ref["log_probs"].shape[-1])), axis=-1)  # [..., D]
-    return (pick(ref["log_probs"], nearest) - np.log(2.0 * DELTA)).sum(-1)
+    return pick(ref["log_probs"], nearest).sum(-1)
 
 
 def draw_raw(kind, head, rng, batch=N_STATE, scale=1.0):
@@ -207,6 +223,10 @@ def test_params_match_reference_and_start_at_initial_distribution(kind, kw, dim)
     lambda: DiscreteGaussianHead(1, n_bins=5, sigma_ini=-1e-9),
     lambda: GaussianHead(1, sigma_ini=-1e-9),
     lambda: make_head("beta", 2),
+    lambda: make_head("categorical", 2, discrete_density="mass"),
+    lambda: make_head("discrete_gaussian", 2, discrete_density="Paper"),
+    lambda: CategoricalHead(3, n_bins=5, density="density"),
+    lambda: DiscreteGaussianHead(1, n_bins=5, density=""),
 ])
 def test_invalid_hyperparameters_raise(bad):
     with pytest.raises(ValueError):
@@ -221,13 +241,25 @@ def test_smallest_valid_hyperparameters_build():
     assert make_head("kumaraswamy", 1, c_ini=1e-6).c_ini == 1e-6
 
 
+def test_discrete_density_options_and_gaussian_has_no_clipping_switch():
+    assert DISCRETE_DENSITIES == ("paper", "ball")
+    for kind in ("categorical", "discrete_gaussian"):
+        assert make_head(kind, 2).density == "paper"  # Eq. 9 as printed is the default
+        for density in DISCRETE_DENSITIES:
+            assert make_head(kind, 2, discrete_density=density).density == density
+    # Gaussian samples are always unbounded now: neither the head nor make_head take clip_samples.
+    assert "clip_samples" not in {f.name for f in dataclasses.fields(GaussianHead)}
+    with pytest.raises(TypeError):
+        make_head("gaussian", 2, clip_samples=True)
+
+
 # ----- sampling ------------------------------------------------------------------------------------
-@ALL
+@cases("kumaraswamy", "categorical", "discrete_gaussian")
 def test_samples_lie_inside_action_box(kind, kw, dim):
     head = make_head(kind, dim, **kw)
     for seed in SEEDS:
         rng = np.random.default_rng(seed)
-        # Scale 3 puts Gaussian means far outside [-1, 1], so clipping is exercised.
+        # Scale 3 gives extreme shapes / logits / discrete-Gaussian means far outside [-1, 1].
         raw = draw_raw(kind, head, rng, N_SAMPLE, scale=3.0)
         action = sample(head, key(seed), raw)
         assert action.shape == (N_SAMPLE, dim)
@@ -236,28 +268,63 @@ def test_samples_lie_inside_action_box(kind, kw, dim):
         if kind in ("categorical", "discrete_gaussian"):
             # Discrete samples are exactly bin values.
             assert np.all(np.min(np.abs(action[..., None] - centres(kw["n_bins"])), axis=-1) < 1e-6)
-        if kind == "gaussian":
-            assert np.any(np.abs(action) == 1.0)  # clipped samples lie exactly on the bound
-            assert np.any(np.abs(action) < 1.0)
 
 
 @cases("gaussian")
-def test_gaussian_sample_distribution_with_clipping(kind, kw, dim):
-    # E[clip(X, -1, 1)] and the point masses at +-1 of X ~ N(m, s), in closed form.
+def test_gaussian_samples_are_unclipped(kind, kw, dim):
+    """Samples are mean + scale * noise exactly as drawn: no clipping to the action box (only the
+    environment and the critic clip), so means far outside [-1, 1] give samples far outside."""
+    head = make_head(kind, dim, **kw)
+    for seed in SEEDS:
+        rng = np.random.default_rng(seed)
+        raw = draw_raw(kind, head, rng, N_SAMPLE, scale=3.0)
+        action = sample(head, key(seed), raw)
+        assert action.shape == (N_SAMPLE, dim)
+        assert np.all(np.isfinite(action))
+        assert np.mean(np.abs(action) > 1.0) > 0.2  # means ~ N(0, 3): most draws end up outside
+        assert np.all(np.abs(action) != 1.0)  # no point mass on the bounds
+        ref = ref_params(kind, kw, raw, dim)
+        # Standardised, every sample is an ordinary normal draw (nothing piled up at a bound).
+        z = (action - ref["mean"]) / ref["scale"]
+        assert np.all(np.abs(z) < 6.0)
+        assert np.abs(z.mean()) < 5 / np.sqrt(z.size) and np.abs(z.std() - 1.0) < 5 / np.sqrt(2 * z.size)
+
+
+@cases("gaussian")
+def test_gaussian_sample_distribution_and_executed_mean(kind, kw, dim):
+    """Samples are N(m, s^2): mean, variance, the mass beyond the bounds and a Kolmogorov-Smirnov
+    test per dimension. mean() is E[clip(X, -1, 1)], the action the environment executes on average:
+    it matches the closed form and the Monte-Carlo average of clipped samples, not the plain mean."""
     head = make_head(kind, dim, **kw)
     for seed in (0, 1):
         raw = draw_raw(kind, head, np.random.default_rng(11 + seed))[0]
+        if seed == 1:
+            # One wide distribution straddling a bound: mean 0.6, scale 1.5 in the first dimension.
+            raw[0], raw[dim] = 0.6, inverse_scaled_softplus(1.5, kw["sigma_ini"], 1e-6)
         x = many_samples(head, raw, 150, seed)  # [38400, D]
         n = x.shape[0]
         ref = ref_params(kind, kw, raw, dim)
         m, s = ref["mean"], ref["scale"]
+        assert np.all(np.abs(x.mean(0) - m) < 5 * s / np.sqrt(n))
+        assert np.all(np.abs(x.var(0) / s**2 - 1.0) < 5 * np.sqrt(2.0 / n))
+        for d in range(dim):
+            ks = stats.kstest(x[:, d], stats.norm(m[d], s[d]).cdf).statistic
+            assert ks < 1.95 / np.sqrt(n), (d, ks)  # 0.1% critical value
         alpha, beta = (-1.0 - m) / s, (1.0 - m) / s
         p_low, p_high = stats.norm.cdf(alpha), stats.norm.sf(beta)
-        mean = (-p_low + p_high + m * (stats.norm.cdf(beta) - p_low)
-                + s * (stats.norm.pdf(alpha) - stats.norm.pdf(beta)))
-        assert np.all(np.abs(x.mean(0) - mean) < 5 * x.std(0) / np.sqrt(n) + 1e-6)
-        for frac, p in (((x == -1.0).mean(0), p_low), ((x == 1.0).mean(0), p_high)):
+        for frac, p in (((x < -1.0).mean(0), p_low), ((x > 1.0).mean(0), p_high)):
             assert np.all(np.abs(frac - p) < 5 * np.sqrt(p * (1 - p) / n) + 1e-5)
+        if seed == 1:
+            assert p_low[0] + p_high[0] > 0.4 and (x[:, 0] > 1.0).mean() > 0.3  # beyond the bounds occur
+        # E[clip(X, -1, 1)] in closed form, against head.mean() and the average of clipped samples.
+        executed = (-p_low + p_high + m * (stats.norm.cdf(beta) - p_low)
+                    + s * (stats.norm.pdf(alpha) - stats.norm.pdf(beta)))
+        got = run(head, np.broadcast_to(raw, (N_STATE, raw.size)))["mean"]  # [8, D], every row the same
+        np.testing.assert_allclose(got, np.broadcast_to(executed, got.shape), rtol=1e-5, atol=1e-6)
+        clipped = np.clip(x, -1.0, 1.0)
+        assert np.all(np.abs(got[0] - clipped.mean(0)) < 5 * clipped.std(0) / np.sqrt(n) + 1e-6)
+        if seed == 1:  # ... which the unclipped mean 0.6 is not: E[clip] = 0.29 here
+            assert abs(got[0, 0] - 0.6) > 0.1 and abs(x[:, 0].mean() - 0.6) < 5 * 1.5 / np.sqrt(n)
 
 
 @cases("kumaraswamy")
@@ -377,12 +444,13 @@ def test_kumaraswamy_density_integrates_to_one(kind, kw, dim):
     assert shapes.min() < 0.5 and shapes.max() > 2.0  # both singular and vanishing ends were covered
 
 
+@DENSITIES
 @DISCRETE
-def test_pseudo_density_inside_a_ball_is_eq9(kind, kw, dim):
-    """Eq. 9 literally: sum_k p_k 1[a in B_delta(c_k)] / (2 delta) per dim, product over dims.
-    Up to 11 bins the balls are disjoint (at 11 they touch), so the sum has exactly one term;
-    from 12 on, points are kept to the part of the ball no other ball covers."""
-    head = make_head(kind, dim, **kw)
+def test_pseudo_density_inside_a_ball_is_eq9(kind, kw, dim, density):
+    """Eq. 9 literally: sum_k p_k 1[a in B_delta(c_k)] per dim ("paper"; divided by 2 delta for
+    "ball"), product over dims. Up to 11 bins the balls are disjoint (at 11 they touch), so the sum
+    has exactly one term; from 12 on, points are kept to the part of the ball no other ball covers."""
+    head = discrete_head(kind, dim, kw, density)
     c = centres(kw["n_bins"])
     reach = min(DELTA, (c[1] - c[0]) - DELTA)  # own-ball-only half-width
     for seed in SEEDS:
@@ -396,13 +464,17 @@ def test_pseudo_density_inside_a_ball_is_eq9(kind, kw, dim):
         # log sum_k p_k 1[inside], in log space (bin masses of narrow discrete Gaussians underflow).
         per_dim = special.logsumexp(np.where(inside, np.broadcast_to(ref["log_probs"], inside.shape), -np.inf), -1)
         got = run(head, raw, actions=actions)["log_prob"]
-        np.testing.assert_allclose(got, (per_dim - np.log(2 * DELTA)).sum(-1), rtol=1e-6, atol=1e-5)
-        np.testing.assert_allclose(got, (pick(ref["log_probs"], k) - np.log(2 * DELTA)).sum(-1), rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(got, (per_dim - LOG_NORMALISER[density]).sum(-1), rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(got, (pick(ref["log_probs"], k) - LOG_NORMALISER[density]).sum(-1),
+                                   rtol=1e-6, atol=1e-5)
+        if density == "paper":  # a bin's mass: never above 1
+            assert np.all(got <= 1e-6)
 
 
+@DENSITIES
 @DISCRETE
-def test_pseudo_density_outside_every_ball_takes_the_nearest_ball(kind, kw, dim):
-    head = make_head(kind, dim, **kw)
+def test_pseudo_density_outside_every_ball_takes_the_nearest_ball(kind, kw, dim, density):
+    head = discrete_head(kind, dim, kw, density)
     c = centres(kw["n_bins"])
     for seed in SEEDS:
         rng = np.random.default_rng(500 + seed)
@@ -414,21 +486,22 @@ def test_pseudo_density_outside_every_ball_takes_the_nearest_ball(kind, kw, dim)
         nearest = np.argmin(np.abs(np.float64(actions)[..., None] - c), axis=-1)
         ref = ref_params(kind, kw, raw, dim)
         got = run(head, raw, actions=actions)["log_prob"]
-        np.testing.assert_allclose(got, (pick(ref["log_probs"], nearest) - np.log(2 * DELTA)).sum(-1),
+        np.testing.assert_allclose(got, (pick(ref["log_probs"], nearest) - LOG_NORMALISER[density]).sum(-1),
                                    rtol=1e-6, atol=1e-5)
         # Out-of-bounds actions score as their bound's ball (mapped into the support).
         inside_box = np.where(np.abs(actions) > 1, np.sign(actions), actions).astype(np.float32)
         np.testing.assert_allclose(got, run(head, raw, actions=inside_box)["log_prob"], rtol=1e-6, atol=1e-6)
 
 
+@DENSITIES
 @cases("categorical", "discrete_gaussian", min_bins=11)
-def test_pseudo_density_overlapping_balls_nearest_centre_decides(kind, kw, dim):
+def test_pseudo_density_overlapping_balls_nearest_centre_decides(kind, kw, dim, density):
     """Where balls overlap (12+ bins) or touch (11), the documented choice is the nearest centre's mass
     alone: no mass is counted twice (Eq. 9 taken literally would add both bins)."""
     c = centres(kw["n_bins"])
     spacing = c[1] - c[0]
     assert spacing <= 2 * DELTA + 1e-9
-    head = make_head(kind, dim, **kw)
+    head = discrete_head(kind, dim, kw, density)
     for seed in SEEDS:
         rng = np.random.default_rng(600 + seed)
         raw = draw_raw(kind, head, rng)
@@ -442,32 +515,118 @@ def test_pseudo_density_overlapping_balls_nearest_centre_decides(kind, kw, dim):
         ref = ref_params(kind, kw, raw, dim)
         nearest = np.argmin(np.abs(a64[..., None] - c), axis=-1)
         got = run(head, raw, actions=actions)["log_prob"]
-        want = (pick(ref["log_probs"], nearest) - np.log(2 * DELTA)).sum(-1)
+        want = (pick(ref["log_probs"], nearest) - LOG_NORMALISER[density]).sum(-1)
         if width > 1e-9:  # at 11 bins the points sit on the cell boundary: either bin is acceptable
             np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-5)
         both = np.where(near, np.broadcast_to(ref["log_probs"], near.shape), -np.inf)
-        literal = (special.logsumexp(both, axis=-1) - np.log(2 * DELTA)).sum(-1)
+        literal = (special.logsumexp(both, axis=-1) - LOG_NORMALISER[density]).sum(-1)
         assert np.all(got <= literal + 1e-5 + 1e-6 * np.abs(literal))
         assert np.mean(got < literal - 1e-3) > 0.5
 
 
-@cases("categorical", "discrete_gaussian")
-def test_bang_bang_and_bounds_score_the_end_bins(kind, kw, dim):
-    head = make_head(kind, dim, **kw)
+@DENSITIES
+@DISCRETE
+def test_bang_bang_and_bounds_score_the_end_bins(kind, kw, dim, density):
+    head = discrete_head(kind, dim, kw, density)
     raw = draw_raw(kind, head, np.random.default_rng(9))
     ref = ref_params(kind, kw, raw, dim)
     actions = np.empty((N_ACT, N_STATE, dim), np.float32)
     actions[:3], actions[3:] = -1.0, 1.0  # exactly the bounds (bang-bang bins when n_bins = 2)
     got = run(head, raw, actions=actions)["log_prob"]
     for rows, k in ((slice(0, 3), 0), (slice(3, None), kw["n_bins"] - 1)):
-        want = (ref["log_probs"][..., k] - np.log(2 * DELTA)).sum(-1)
+        want = (ref["log_probs"][..., k] - LOG_NORMALISER[density]).sum(-1)
         np.testing.assert_allclose(got[rows], np.broadcast_to(want, got[rows].shape), rtol=1e-6, atol=1e-5)
+
+
+def eq9_bin(a, c):
+    """The bin whose mass Eq. 9 gives the coordinate a (a float), straight from the printed
+    definition: the bins whose ball |a - c_k| <= DELTA holds a; that bin if there is exactly one;
+    otherwise (no ball, or overlapping balls) the nearest centre. Returns (bin, number of balls)."""
+    holding = [k for k, centre in enumerate(c) if abs(a - centre) <= DELTA]
+    if len(holding) == 1:
+        return holding[0], 1
+    nearest = min(range(len(c)), key=lambda k: abs(a - c[k]))
+    if abs(a) > 1.0:  # beyond the bounds the nearest centre is the end bin
+        assert nearest == (0 if a < 0 else len(c) - 1)
+    return nearest, len(holding)
+
+
+def eq9_coordinates(rng, n_bins, size):
+    """``size`` action coordinates covering every case of Eq. 9, shuffled: inside a ball, between
+    balls (in no ball; from 11 bins the balls cover [-1, 1], so anywhere in the box there, in two
+    or three balls at 21), exactly on the bounds, beyond them, and a few fixed outside points
+    (-1.05 and 1.05 lie in the end balls)."""
+    c = centres(n_bins)
+    spacing = c[1] - c[0]
+    n = size // 10
+    k = rng.integers(0, n_bins, 4 * n)
+    inside = c[k] + rng.uniform(-0.95, 0.95, 4 * n) * DELTA
+    if spacing > 2 * DELTA:
+        gap = rng.integers(0, n_bins - 1, 2 * n)
+        between = c[gap] + DELTA + (spacing - 2 * DELTA) * rng.uniform(0.01, 0.99, 2 * n)
+    else:
+        between = rng.uniform(-1.0, 1.0, 2 * n)
+    bounds = rng.choice([-1.0, 1.0], n)
+    beyond = rng.choice([-1.0, 1.0], 2 * n) * rng.uniform(1.0, 4.0, 2 * n)
+    fixed = np.resize([-3.7, 2.5, -1.05, 1.05], size - 9 * n)
+    return rng.permutation(np.concatenate([inside, between, bounds, beyond, fixed])).astype(np.float32)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def eq9_scores(kind, n_bins, params, actions):
+    """log_prob of actions [A, S, D] under both densities of one discrete head: {density: [A, S]}."""
+    heads = [make_head(kind, actions.shape[-1], n_bins=n_bins, discrete_density=d) for d in DISCRETE_DENSITIES]
+    return {head.density: head.log_prob(params, actions) for head in heads}
+
+
+@pytest.mark.parametrize("dim", [1, 3])
+@pytest.mark.parametrize("n_bins", [2, 5, 9, 11, 21])
+@pytest.mark.parametrize("kind", ["categorical", "discrete_gaussian"])
+def test_eq9_pseudo_density_brute_force(kind, n_bins, dim):
+    """Eq. 9 as printed, by brute force in float64, one coordinate at a time: per dimension the mass
+    of the bin whose ball holds the action (the nearest centre's if none or several do), product
+    over dimensions. "paper" is that product, "ball" the product / (2 DELTA)^D. Bin masses come from
+    fresh distribution parameters, turned into probabilities here in numpy."""
+    c = centres(n_bins)
+    n_states, n_actions = 4, 32
+    for seed in (0, 1):
+        rng = np.random.default_rng([n_bins, dim, seed, kind == "categorical"])
+        if kind == "categorical":
+            # Unnormalised logits: the head normalises them itself.
+            params = {"logits": rng.normal(0.0, 2.0, (n_states, dim, n_bins)).astype(np.float32)}
+            logits = np.float64(params["logits"])
+            probs = np.exp(logits - logits.max(-1, keepdims=True))
+        else:
+            params = {"mean": rng.uniform(-1.5, 1.5, (n_states, dim)).astype(np.float32),
+                      "scale": rng.uniform(0.25, 2.0, (n_states, dim)).astype(np.float32)}
+            energy = -(c - np.float64(params["mean"])[..., None]) ** 2 / (2 * np.float64(params["scale"])[..., None] ** 2)
+            probs = np.exp(energy - energy.max(-1, keepdims=True))
+        probs /= probs.sum(-1, keepdims=True)  # [S, D, K]
+        actions = eq9_coordinates(rng, n_bins, n_actions * n_states * dim).reshape(n_actions, n_states, dim)
+
+        mass = np.ones((n_actions, n_states))
+        balls = np.zeros(actions.shape, int)
+        for a, s, d in np.ndindex(*actions.shape):
+            k, balls[a, s, d] = eq9_bin(float(actions[a, s, d]), c)
+            mass[a, s] *= probs[s, d, k]
+        got = jax.tree.map(lambda x: np.asarray(x, np.float64), eq9_scores(kind, n_bins, params, actions))
+        np.testing.assert_allclose(got["paper"], np.log(mass), rtol=2e-6, atol=2e-5)
+        np.testing.assert_allclose(got["ball"], np.log(mass / (2 * DELTA) ** dim), rtol=2e-6, atol=2e-5)
+
+        # Every case of the definition was met.
+        in_box = np.abs(actions) <= 1.0
+        assert np.any(balls == 1) and np.any(actions == -1.0) and np.any(actions == 1.0)
+        assert np.any(actions < -1.1) and np.any(actions > 1.1)  # beyond the bounds and every ball
+        if c[1] - c[0] > 2 * DELTA:
+            assert np.any((balls == 0) & in_box)  # between balls
+        if n_bins == 21:
+            assert np.any(balls >= 2)  # overlapping balls
 
 
 @functools.lru_cache(maxsize=None)
 def producible_coordinates():
     """Action coordinates any head can produce: samples of every case with extreme and ordinary
-    parameters (clipped Gaussians, Kumaraswamy at the clip points, bin values), plus the bounds."""
+    parameters (unbounded Gaussians, Kumaraswamy at the clip points, bin values), plus the bounds."""
     values = [np.array([-1.0, 1.0, -0.99999994, 0.99999994, -1.0 + 2e-6, 1.0 - 2e-6, 0.0])]
     for i, (kind, kw, dim) in enumerate(CASES):
         head = make_head(kind, dim, **kw)
@@ -477,6 +636,7 @@ def producible_coordinates():
     values = np.concatenate(values).astype(np.float64)
     assert np.any(values == 1.0) and np.any(values == -1.0)
     assert np.any((np.abs(values) > 0.9999) & (np.abs(values) < 1.0))  # Kumaraswamy near the ends
+    assert np.any(values > 10.0) and np.any(values < -10.0)  # Gaussians far beyond the bounds
     return values
 
 
@@ -507,7 +667,8 @@ def test_kl_zero_for_equal_and_positive_for_different_params(kind, kw, dim):
         raw = draw_raw(kind, head, rng)
         raw_q = raw + rng.normal(0.0, 0.25 if kind == "kumaraswamy" else 0.7, raw.shape)
         out = run(head, raw, raw_q)
-        assert out["kl_self"].shape == out["kl"].shape == (N_STATE,)
+        # One KL per action dimension (the M-step constrains each dimension on its own).
+        assert out["kl_self"].shape == out["kl"].shape == (N_STATE, dim)
         np.testing.assert_allclose(out["kl_self"], 0.0, atol=1e-6)
         assert np.all(np.isfinite(out["kl"]))
         # Saturated discrete Gaussians (tiny scale, mean beyond the bins) may be one-hot under both.
@@ -523,16 +684,21 @@ def test_gaussian_kl_matches_closed_form_and_monte_carlo(kind, kw, dim):
         raw = draw_raw(kind, head, rng)
         raw_q = (raw + rng.normal(0.0, 0.5, raw.shape)).astype(np.float32)
         got = run(head, raw, raw_q)["kl"]
+        assert got.shape == (N_STATE, dim)
         rp, rq = ref_params(kind, kw, raw, dim), ref_params(kind, kw, raw_q, dim)
-        closed = np.sum(np.log(rq["scale"] / rp["scale"])
-                        + (rp["scale"] ** 2 + (rp["mean"] - rq["mean"]) ** 2) / (2 * rq["scale"] ** 2) - 0.5, -1)
+        closed = (np.log(rq["scale"] / rp["scale"])
+                  + (rp["scale"] ** 2 + (rp["mean"] - rq["mean"]) ** 2) / (2 * rq["scale"] ** 2) - 0.5)  # [8, D]
         np.testing.assert_allclose(got, closed, rtol=1e-4, atol=1e-6)
-        # Monte-Carlo with samples from p (the unclipped normal): the direction is KL(p || q).
+        # Monte-Carlo with samples from p (the unclipped normal): the direction is KL(p || q), per
+        # dimension, and the dimensions' sum is the KL of the whole (factorised) distribution.
         n = 100_000
         x = rp["mean"] + rp["scale"] * rng.standard_normal((n,) + rp["mean"].shape)
-        ratio = ref_log_prob(kind, rp, x) - ref_log_prob(kind, rq, x)
+        ratio = (stats.norm.logpdf(x, rp["mean"], rp["scale"])
+                 - stats.norm.logpdf(x, rq["mean"], rq["scale"]))  # [n, 8, D]
         se = ratio.std(0) / np.sqrt(n)
         assert np.all(np.abs(got - ratio.mean(0)) < 5 * se), (got, ratio.mean(0), se)
+        total = ref_log_prob(kind, rp, x) - ref_log_prob(kind, rq, x)  # [n, 8]
+        assert np.all(np.abs(got.sum(-1) - total.mean(0)) < 5 * total.std(0) / np.sqrt(n))
 
 
 @DISCRETE
@@ -543,22 +709,25 @@ def test_discrete_kl_is_exact_categorical_kl_over_bins(kind, kw, dim):
         raw = draw_raw(kind, head, rng)
         raw_q = (raw + rng.normal(0.0, 0.7, raw.shape)).astype(np.float32)
         got = run(head, raw, raw_q)["kl"]
+        assert got.shape == (N_STATE, dim)
         rp, rq = ref_params(kind, kw, raw, dim), ref_params(kind, kw, raw_q, dim)
-        exact = np.sum(rp["probs"] * (rp["log_probs"] - rq["log_probs"]), axis=(-2, -1))
+        exact = np.sum(rp["probs"] * (rp["log_probs"] - rq["log_probs"]), axis=-1)  # [8, D]
         np.testing.assert_allclose(got, exact, rtol=1e-4, atol=1e-6)
         # Monte-Carlo over the categorical: bins drawn (numpy, inverse CDF) from p's bin masses and
         # scored by bin log-masses -- an estimate of the KL over bins, not of a pseudo-density.
         n = 40_000
         u = rng.random((n,) + rp["probs"].shape[:-1])  # [n, 8, D]
         k = np.minimum((u[..., None] > np.cumsum(rp["probs"], -1)).sum(-1), kw["n_bins"] - 1)
-        ratio = np.sum(pick(rp["log_probs"], k) - pick(rq["log_probs"], k), -1)
+        ratio = pick(rp["log_probs"], k) - pick(rq["log_probs"], k)  # [n, 8, D]
         se = ratio.std(0) / np.sqrt(n)
-        assert np.all(np.abs(got - ratio.mean(0)) < 5 * se + 1e-6)
+        # Per dimension some bin masses are near one-hot: every draw is the same bin (se ~ 0), bins
+        # of mass < 1e-6 are never drawn, and the KL is float32: 1e-5 (relative from 1) covers that.
+        assert np.all(np.abs(got - ratio.mean(0)) < 5 * se + 1e-5 * (1.0 + np.abs(got)))
 
 
 def kuma_monte_carlo_kl(rng, rp, rq, n):
-    """KL(p || q) by exact inverse-CDF sampling from p, evaluated in log space in float64
-    (log x = log(1 - (1 - u)^(1/b)) / a), so that no sample is clipped or underflows."""
+    """KL(p || q) per dimension [..., D] by exact inverse-CDF sampling from p, evaluated in log space
+    in float64 (log x = log(1 - (1 - u)^(1/b)) / a), so that no sample is clipped or underflows."""
     u = rng.uniform(size=(n,) + rp["a"].shape)
     y = np.log1p(-u) / rp["b"]  # log (1 - u)^(1/b) = log(1 - x^a) < 0
 
@@ -568,7 +737,7 @@ def kuma_monte_carlo_kl(rng, rp, rq, n):
 
     log_x = log1mexp(y) / rp["a"]
     log_f = lambda a, b, log_one_minus_xa: np.log(a) + np.log(b) + (a - 1.0) * log_x + (b - 1.0) * log_one_minus_xa
-    ratio = np.sum(log_f(rp["a"], rp["b"], y) - log_f(rq["a"], rq["b"], log1mexp(rq["a"] * log_x)), -1)
+    ratio = log_f(rp["a"], rp["b"], y) - log_f(rq["a"], rq["b"], log1mexp(rq["a"] * log_x))  # [n, ..., D]
     return ratio.mean(0), ratio.std(0) / np.sqrt(n)
 
 
@@ -580,10 +749,11 @@ def test_kumaraswamy_kl_matches_large_monte_carlo(kind, kw, dim):
         raw = draw_raw(kind, head, rng)
         raw_q = (raw + rng.normal(0.0, 0.3, raw.shape)).astype(np.float32)
         got = run(head, raw, raw_q)["kl"]
+        assert got.shape == (N_STATE, dim)
         mc, se = kuma_monte_carlo_kl(rng, ref_params(kind, kw, raw, dim), ref_params(kind, kw, raw_q, dim), 200_000)
-        # 5 MC standard errors, plus 2e-4 per dimension for the float32 64-node quadrature itself
-        # (measured against adaptive float64 quadrature: ~1e-4 for these shapes).
-        assert np.all(np.abs(got - mc) < 5 * se + 2e-4 * dim), (got, mc, se)
+        # 5 MC standard errors, plus 2e-4 for the float32 64-node quadrature itself (measured against
+        # adaptive float64 quadrature: ~1e-4 per dimension for these shapes).
+        assert np.all(np.abs(got - mc) < 5 * se + 2e-4), (got, mc, se)
 
 
 # Small shapes pile mass at an end of [0, 1]; the KL must stay exact there (log-space quadrature).
@@ -599,11 +769,12 @@ def test_kumaraswamy_kl_small_shapes():
         (0.25, 2.0, 0.3, 3.0),
     ] + [(1.0, 1.0, 1.5, 1.5)] * 3)  # padding to 8 states
     to_raw = lambda v: inverse_scaled_softplus(v, kw["c_ini"], 1e-2)
-    got = run(head, to_raw(pairs[:, :2]), to_raw(pairs[:, 2:]))["kl"][:5]
+    got = run(head, to_raw(pairs[:, :2]), to_raw(pairs[:, 2:]))["kl"][:5]  # [5, D = 1]
+    assert got.shape == (5, 1)
     mc, se = kuma_monte_carlo_kl(np.random.default_rng(0), {"a": pairs[:5, :1], "b": pairs[:5, 1:2]},
                                  {"a": pairs[:5, 2:3], "b": pairs[:5, 3:4]}, 200_000)
     power_law = np.log(0.2 / 0.3) - 1.0 + 0.3 / 0.2
-    assert abs(mc[0] - power_law) < 5 * se[0]  # the reference itself
+    assert abs(mc[0, 0] - power_law) < 5 * se[0, 0]  # the reference itself
     assert np.all(got >= 0.0), got
     assert np.all(np.abs(got - mc) < 5 * se + 2e-4), (got, mc, se)
 
@@ -660,6 +831,6 @@ def test_discrete_mode_is_most_probable_bin(kind, kw, dim):
         ref = ref_params(kind, kw, raw, dim)
         out = run(head, raw)
         np.testing.assert_allclose(out["mode"], centres(kw["n_bins"])[np.argmax(ref["probs"], -1)], atol=1e-6)
-        # ... and maximises the pseudo-density.
-        want = (ref["log_probs"].max(-1) - np.log(2 * DELTA)).sum(-1)
+        # ... and maximises the pseudo-density (Eq. 9: the largest bin mass per dimension).
+        want = ref["log_probs"].max(-1).sum(-1)
         np.testing.assert_allclose(out["log_prob_mode"], want, rtol=1e-6, atol=1e-5)

@@ -5,6 +5,10 @@ one XLA compilation each; parameters come from random raw network outputs throug
 The sampler runs on RBG keys, which compile several times faster on CPU than threefry (10 s for
 these mixtures on a loaded 2-core machine); the mixture only hands keys to jax.random, and the
 learner's end-to-end tests run it on the default threefry keys.
+
+Discrete components score by Eq. 9 as printed (the bin's mass, "paper") in the first mixture and by
+the "ball" normalisation (mass / 2 DELTA per dimension) in the second; Gaussian components sample
+unbounded actions, so mixture samples may lie outside [-1, 1] when a Gaussian component is drawn.
 """
 from __future__ import annotations
 
@@ -26,8 +30,8 @@ N, B, REPEAT = 5, 6, 128  # actions per state, states, sample copies per state
 MIXTURES = {
     "gauss-kuma-cat2-dgauss5-D2": ((("gaussian", {"sigma_ini": 0.5}), ("kumaraswamy", {"c_ini": 1.0}),
                                    ("categorical", {"n_bins": 2}), ("discrete_gaussian", {"n_bins": 5, "sigma_ini": 1.0})), 2),
-    "cat13-gauss-kuma-D3": ((("categorical", {"n_bins": 13}), ("gaussian", {"sigma_ini": 0.2}),
-                             ("kumaraswamy", {"c_ini": 2.0})), 3),
+    "cat13ball-gauss-kuma-D3": ((("categorical", {"n_bins": 13, "discrete_density": "ball"}),
+                                 ("gaussian", {"sigma_ini": 0.2}), ("kumaraswamy", {"c_ini": 2.0})), 3),
 }
 
 
@@ -84,7 +88,8 @@ def centres(n_bins):
 
 
 def ref_component_log_prob(kind, kw, raw, action):
-    """log p_i(a) [N, B] from the raw output [B, R] (float64), per each head's documented choice."""
+    """log p_i(a) [N, B] from the raw output [B, R] (float64), per each head's documented choice
+    (discrete heads: the nearest bin's log-mass per dimension, less log 2 DELTA for "ball")."""
     raw, action = np.float64(raw), np.float64(action)
     dim = action.shape[-1]
     sp = lambda x: np.logaddexp(0.0, x)
@@ -107,7 +112,8 @@ def ref_component_log_prob(kind, kw, raw, action):
         log_p = special.log_softmax(-0.5 * ((c - raw[:, :dim, None]) / scale[..., None]) ** 2, -1)
     nearest = np.argmin(np.abs(action[..., None] - c), -1)  # [N, B, D]
     picked = np.take_along_axis(np.broadcast_to(log_p, nearest.shape + c.shape), nearest[..., None], -1)[..., 0]
-    return (picked - np.log(2 * DELTA)).sum(-1)
+    density = kw.get("discrete_density", "paper")
+    return (picked - (np.log(2 * DELTA) if density == "ball" else 0.0)).sum(-1)
 
 
 def test_group_names():
@@ -123,10 +129,10 @@ def test_log_prob_is_log_of_weighted_sum_of_component_densities(name):
     for seed in range(3):
         rng = np.random.default_rng(seed)
         raw_selector, raws = draw(mixture, rng, selector_scale=2.0)
-        # Actions from every source: the mixture's own samples, uniform draws a little past the
-        # bounds, the bounds themselves, and bin values.
+        # Actions from every source: the mixture's own samples (unbounded where a Gaussian drew
+        # them), uniform draws past the bounds, the bounds themselves, and bin values.
         own = draws(mixture, raw_selector, raws, seed)[0][:2]  # [2, B, D]
-        actions = np.concatenate([own, rng.uniform(-1.2, 1.2, (2, B, dim)),
+        actions = np.concatenate([own, rng.uniform(-2.0, 2.0, (2, B, dim)),
                                   rng.choice([-1.0, 1.0, 0.0, 0.5], (N - 4, B, dim))]).astype(np.float32)
         out = run(mixture, raw_selector, raws, actions)
         comp = np.stack([ref_component_log_prob(k, kw, r, actions) for (k, kw), r in zip(specs, raws)], -1)
@@ -143,7 +149,7 @@ def test_log_prob_is_log_of_weighted_sum_of_component_densities(name):
         np.testing.assert_allclose(out["log_prob"], want, rtol=2e-6, atol=2e-5)
 
 
-@pytest.mark.parametrize("name", ["gauss-kuma-cat2-dgauss5-D2", "cat13-gauss-kuma-D3"])
+@pytest.mark.parametrize("name", ["gauss-kuma-cat2-dgauss5-D2", "cat13ball-gauss-kuma-D3"])
 def test_sample_draws_components_by_selector_weight_and_actions_from_that_component(name):
     mixture, specs, dim = build(name)
     rng = np.random.default_rng(10)
@@ -153,7 +159,11 @@ def test_sample_draws_components_by_selector_weight_and_actions_from_that_compon
     comp = np.concatenate([c for _, c in runs]).astype(int)  # [n, B]
     act = np.concatenate([a for a, _ in runs])  # [n, B, D]
     n = comp.shape[0]
-    assert act.shape == (n, B, dim) and np.all(np.abs(act) <= 1.0)
+    assert act.shape == (n, B, dim) and np.all(np.isfinite(act))
+    # Only the Gaussian component's draws leave the action box (they are not clipped), and they do.
+    gaussian = np.isin(comp, [i for i, (kind, _) in enumerate(specs) if kind == "gaussian"])
+    assert np.all(np.abs(act[~gaussian]) <= 1.0)
+    assert np.any(np.abs(act[gaussian]) > 1.0)
     weights = special.softmax(np.float64(raw_selector), -1)  # [B, M]
     freq = (comp[..., None] == np.arange(mixture.num_components)).mean(0)
     assert np.all(np.abs(freq - weights) <= 5 * np.sqrt(weights * (1 - weights) / n) + 1e-4)
@@ -167,11 +177,10 @@ def test_sample_draws_components_by_selector_weight_and_actions_from_that_compon
             if len(x) < 200:
                 continue
             checked += 1
-            if kind == "gaussian":
+            if kind == "gaussian":  # unclipped N(m, sd^2): mean and standard deviation
                 m, sd = p["mean"][s], p["scale"][s]
-                al, be = (-1 - m) / sd, (1 - m) / sd
-                mean = (-stats.norm.cdf(al) + stats.norm.sf(be) + m * (stats.norm.cdf(be) - stats.norm.cdf(al))
-                        + sd * (stats.norm.pdf(al) - stats.norm.pdf(be)))
+                mean = m
+                assert np.all(np.abs(x.std(0) / sd - 1.0) < 5 / np.sqrt(2 * len(x))), (s, x.std(0), sd)
             elif kind == "kumaraswamy":
                 a, b = p["a"][s], p["b"][s]
                 mean = 2 * b * special.beta(1 + 1 / a, b) - 1
@@ -205,11 +214,12 @@ def test_mode_is_mode_of_most_probable_component(name):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_head_and_mixture_means_match_monte_carlo(seed):
-    """Every head's closed-form mean equals the average of many samples; the mixture mean is the
-    selector-weighted sum of the head means (and so the average of mixture samples)."""
+    """Every head's closed-form mean equals the average of many samples as the environment executes
+    them (clipped to [-1, 1]: only Gaussian samples leave the box); the mixture mean is the
+    selector-weighted sum of the head means (and so the average of clipped mixture samples)."""
     import jax
     import jax.numpy as jnp
-    from hmp.heads import make_head
+    from hmp.heads import GaussianHead, make_head
     from hmp.mixture import Mixture
     rng = np.random.default_rng(seed)
     dim = 2
@@ -220,12 +230,19 @@ def test_head_and_mixture_means_match_monte_carlo(seed):
                                   for h in heads)}
     keys = jax.random.split(jax.random.PRNGKey(seed), 40_000)
     for head, p in zip(heads, params["components"]):
-        samples = np.asarray(jax.vmap(lambda k: head.sample(k, p))(keys))  # [S, 3, D]
+        raw_samples = np.asarray(jax.vmap(lambda k: head.sample(k, p))(keys))  # [S, 3, D]
+        samples = np.clip(raw_samples, -1.0, 1.0)
         stderr = samples.std(0) / np.sqrt(len(keys)) + 1e-6
         assert np.all(np.abs(np.asarray(head.mean(p)) - samples.mean(0)) < 5 * stderr + 1e-4), type(head).__name__
+        if isinstance(head, GaussianHead):  # unclipped N(mean, scale^2) samples, some beyond the box
+            assert np.any(np.abs(raw_samples) > 1.0)
+            raw_stderr = np.asarray(p["scale"]) / np.sqrt(len(keys))
+            assert np.all(np.abs(raw_samples.mean(0) - np.asarray(p["mean"])) < 5 * raw_stderr)
+        else:
+            np.testing.assert_array_equal(raw_samples, samples)  # the other heads stay in the box
     mixture = Mixture(heads)
     expected = sum(np.exp(np.asarray(params["selector"]))[:, i, None] * np.asarray(h.mean(p))
                    for i, (h, p) in enumerate(zip(heads, params["components"])))
     np.testing.assert_allclose(np.asarray(mixture.mean(params)), expected, rtol=1e-5, atol=1e-6)
-    samples = np.asarray(jax.vmap(lambda k: mixture.sample(k, params)[0])(keys))
+    samples = np.clip(np.asarray(jax.vmap(lambda k: mixture.sample(k, params)[0])(keys)), -1.0, 1.0)
     assert np.all(np.abs(expected - samples.mean(0)) < 5 * samples.std(0) / np.sqrt(len(keys)) + 1e-4)

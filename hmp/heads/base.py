@@ -35,7 +35,7 @@ class Head(Protocol):
         """Network output [..., raw_size] -> distribution parameters (the groups)."""
 
     def sample(self, key: jax.Array, params: Params) -> jax.Array:
-        """One action [..., D] inside [-1, 1]^D."""
+        """One action [..., D]: inside [-1, 1]^D, except the Gaussian's, which is unbounded."""
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
         """Log-density (pseudo-density for discrete heads) of action [..., D] -> [...]."""
@@ -64,8 +64,9 @@ def nearest_bin(action: jax.Array, n_bins: int) -> jax.Array:
     """Index [..., D] of the bin centre closest to each action coordinate.
 
     Inside a ball of radius DELTA this is the ball's bin; outside every ball it maps the action to
-    the nearest ball (paper Sec. 4.3). From 11 bins on the balls overlap; the nearest centre then
-    decides, so every action belongs to exactly one bin and no mass is counted twice.
+    the nearest ball (paper Sec. 4.3). At 11 bins the balls touch, from 12 on they overlap; the
+    nearest centre then decides, so every action belongs to exactly one bin and no mass is counted
+    twice.
     """
     position = (jnp.clip(action, -1.0, 1.0) + 1.0) / 2.0 * (n_bins - 1)
     return jnp.clip(jnp.round(position), 0, n_bins - 1).astype(jnp.int32)

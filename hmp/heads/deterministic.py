@@ -17,8 +17,8 @@ class DeterministicHead:
 
     The noise scale is a fixed hyperparameter, not learned: the head's only parameter group is the
     mean. ``log_prob`` is the density of that noisy behaviour (the Gaussian density at the bound for
-    a clipped sample, as GaussianHead), which Retrace needs for its ratios; ``mean`` and ``mode`` are
-    mu(s), the action DDPG evaluates and differentiates the critic through.
+    a clipped sample; the baseline keeps TD3's clipped noise), which Retrace needs for its ratios;
+    ``mean`` and ``mode`` are mu(s), the action DDPG evaluates and differentiates the critic through.
     """
 
     action_dim: int
