@@ -246,8 +246,8 @@ def _eval(args) -> int:
           f"({acting})")
     if result.success is not None:
         print(f"success rate {result.success:.2f}")
-    if result.forward_velocity is not None:
-        print(f"mean forward velocity {result.forward_velocity:.3f} m/s")
+    for name, value in result.info.items():
+        print(f"mean {name} {value:.3f} (info, over all steps)")
     if args.zero_action:
         return 0
     for i, (head, usage) in enumerate(zip(config.agent.components, result.usage)):

@@ -16,7 +16,9 @@ class EvalResult:
     # Share of episodes with info["success"] == 1 at any step, where the env reports one: Meta-World's
     # own evaluation rule (an episode succeeds once the flag has been set, not only if it ends so).
     success: float | None
-    forward_velocity: float | None = None  # mean over steps of info["forward_velocity"] (anymal)
+    # Every other scalar the env reports in info (ANYmal's forward_velocity, Gym's x_velocity, ...):
+    # its mean over all evaluation steps that report it (metrics.csv column eval_info/<key>).
+    info: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def mean(self) -> float:
@@ -31,7 +33,7 @@ def run_episodes(env, policy, params, episodes: int, num_components: int, key=No
     """``episodes`` episodes acting with ``policy(params, obs, key, t) -> (action, component)``,
     t counting the agent steps of this call (a sampling policy folds it into ``key``)."""
     key = jax.random.PRNGKey(0) if key is None else key
-    returns, components, successes, velocities, t = [], [], [], [], 0
+    returns, components, successes, info, t = [], [], [], {}, 0
     for _ in range(episodes):
         obs, total, done, succeeded = env.reset(), 0.0, False, None
         while not done:
@@ -40,14 +42,15 @@ def run_episodes(env, policy, params, episodes: int, num_components: int, key=No
             step = env.step(np.asarray(action))
             total += step.reward
             components.append(int(component))
-            if "success" in step.info:
-                succeeded = bool(succeeded) or step.info["success"] == 1
-            if "forward_velocity" in step.info:
-                velocities.append(step.info["forward_velocity"])
+            for name, value in step.info.items():
+                if name == "success":
+                    succeeded = bool(succeeded) or value == 1
+                else:
+                    info.setdefault(name, []).append(value)
             obs, done = step.obs, step.terminated or step.truncated
         returns.append(total)
         if succeeded is not None:
             successes.append(float(succeeded))
     return EvalResult(returns, component_usage(components, num_components),
                       float(np.mean(successes)) if successes else None,
-                      float(np.mean(velocities)) if velocities else None)
+                      {name: float(np.mean(values)) for name, values in info.items()})

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -133,6 +134,9 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
         else:  # everything as it was at the checkpoint (the environments too), before anything is written
             state, seed.act_key, seed.loop = resume[i].restore(state, seed.replay, seed.rng, seed.env, seed.eval_env)
             seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, seed.loop.rows)
+            if i == 0 and not getattr(env, "exact_resume", True):
+                print(f"hmp: note: {spec.name} does not let its random state be captured; the run continues from "
+                      "its checkpoint, but not bit-for-bit as the uninterrupted run would have", file=sys.stderr)
         seeds.append(seed)
         states.append(state)
     if len({s.loop.env_steps for s in seeds}) != 1:
@@ -159,8 +163,7 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
             row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
                    "eval_return_sample": stochastic.mean, "eval_return_sample_std": stochastic.std,
                    **({"eval_success": result.success} if result.success is not None else {}),
-                   **({"eval_forward_velocity": result.forward_velocity}
-                      if result.forward_velocity is not None else {}),
+                   **{f"eval_info/{name}": value for name, value in result.info.items()},
                    **{f"eval_usage_{c}": u for c, u in enumerate(result.usage)},
                    "train_return": seed.loop.recent_return, "updates": int(state.updates[i]),
                    "wall_time_s": time.time() - start, **seed.loop.train_metrics}

@@ -198,10 +198,10 @@ def test_families_import_lazily():
 
 
 def test_evaluation_reports_anymal_forward_velocity():
-    """run_episodes' forward velocity is the mean over steps of what the env reports (here at the
-    standing pose, which barely moves)."""
+    """run_episodes' info means: the forward velocity is the mean over steps of what the env
+    reports (here at the standing pose, which barely moves)."""
     from hmp.evaluate import run_episodes
-    zero = lambda params, obs: (np.zeros(12, np.float32), 0)  # noqa: E731
+    zero = lambda params, obs, key, t: (np.zeros(12, np.float32), 0)  # noqa: E731
     result = run_episodes(make_env("anymal:walk", seed=4), zero, None, 1, 1)
     env, velocities, done = make_env("anymal:walk", seed=4), [], False
     env.reset()
@@ -209,8 +209,8 @@ def test_evaluation_reports_anymal_forward_velocity():
         step = env.step(np.zeros(12, np.float32))
         velocities.append(step.info["forward_velocity"])
         done = step.terminated or step.truncated
-    assert result.forward_velocity == pytest.approx(np.mean(velocities)) and abs(result.forward_velocity) < 0.05
-    assert result.success is None
+    assert result.info["forward_velocity"] == pytest.approx(np.mean(velocities))
+    assert abs(result.info["forward_velocity"]) < 0.05 and result.success is None
 
 
 def test_evaluation_success_counts_a_flag_set_at_any_step():
@@ -232,5 +232,5 @@ def test_evaluation_success_counts_a_flag_set_at_any_step():
             flag = float(self.episode == 1 and self.t == 3)
             return Step(np.zeros(2, np.float32), 1.0, False, self.t == 5, {"success": flag})
 
-    result = run_episodes(Flags(), lambda params, obs: (np.zeros(1), 0), None, 2, 1)
-    assert result.success == 0.5 and result.returns == [5.0, 5.0]
+    result = run_episodes(Flags(), lambda params, obs, key, t: (np.zeros(1), 0), None, 2, 1)
+    assert result.success == 0.5 and result.returns == [5.0, 5.0] and result.info == {}

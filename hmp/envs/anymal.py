@@ -75,6 +75,8 @@ def scene_path() -> Path:
 
 
 class AnymalEnv:
+    exact_resume = True
+
     def __init__(self, task: str, seed: int, episode_steps: int = EPISODE_STEPS):
         self._model = mujoco.MjModel.from_xml_path(str(scene_path()))
         self._data = mujoco.MjData(self._model)

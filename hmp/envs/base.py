@@ -35,6 +35,9 @@ class Step:
 
 class Env(Protocol):
     spec: EnvSpec
+    # False where get_state cannot capture the environment's random state (a generic dm_env): a
+    # resumed run then continues, but is not bit-for-bit the uninterrupted one.
+    exact_resume: bool
 
     def reset(self) -> np.ndarray:
         """Start an episode; returns the first observation [O]."""
@@ -51,6 +54,30 @@ class Env(Protocol):
     def close(self) -> None: ...
 
 
+def check_action_bounds(name: str, low: np.ndarray, high: np.ndarray) -> None:
+    """Refuse actions hmp cannot rescale from [-1, 1]: not a vector, unbounded, or empty intervals."""
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    if low.ndim != 1:
+        raise ValueError(f"{name}: hmp needs a vector of continuous actions, got action shape {low.shape}")
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise ValueError(f"{name}: its actions are unbounded (low {low.min()}, high {high.max()}); hmp rescales "
+                         "actions from [-1, 1] to finite bounds: wrap the environment to give it some")
+    if not (high > low).all():
+        raise ValueError(f"{name}: every action bound needs low < high, got low {low.tolist()}, high {high.tolist()}")
+
+
+def rescale(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """An agent action, clipped to [-1, 1] (what the environment executes), mapped onto [low, high]."""
+    return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+
+
+def scalar_info(info: dict) -> dict:
+    """The numeric scalar entries of an ``info`` dict, as floats (evaluation logs them)."""
+    return {k: float(v) for k, v in info.items()
+            if isinstance(v, (bool, int, float, np.number, np.bool_)) or (isinstance(v, np.ndarray) and v.ndim == 0
+                                                                           and v.dtype.kind in "biuf")}
+
+
 class ActionRepeat:
     """Repeat each agent action ``repeat`` times: rewards summed, stop early at an episode end.
 
@@ -60,7 +87,7 @@ class ActionRepeat:
 
     def __init__(self, env: Env, repeat: int):
         self.env, self.repeat = env, repeat
-        self.spec = env.spec
+        self.spec, self.exact_resume = env.spec, getattr(env, "exact_resume", True)
 
     def reset(self) -> np.ndarray:
         return self.env.reset()

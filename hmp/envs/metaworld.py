@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hmp.envs.base import EnvSpec, Step
+from hmp.envs.base import EnvSpec, Step, rescale
 
 
 def task_names() -> list[str]:
@@ -20,6 +20,8 @@ def task_names() -> list[str]:
 
 
 class MetaworldEnv:
+    exact_resume = True
+
     def __init__(self, task: str, seed: int):
         import gymnasium
         import metaworld  # noqa: F401  (registers the Meta-World/* ids)
@@ -35,8 +37,7 @@ class MetaworldEnv:
         return np.asarray(obs, np.float32)
 
     def step(self, action: np.ndarray) -> Step:
-        action = self._low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (self._high - self._low)
-        obs, reward, terminated, truncated, info = self._env.step(action.astype(np.float32))
+        obs, reward, terminated, truncated, info = self._env.step(rescale(action, self._low, self._high).astype(np.float32))
         return Step(np.asarray(obs, np.float32), float(reward), bool(terminated), bool(truncated),
                     {"success": float(info["success"])})
 

@@ -1,0 +1,106 @@
+"""Small user-defined environments, as a user's own module would define them: importing this
+module registers Gymnasium ids (``gym:toy_envs:ToyReach-v0`` makes Gymnasium import it), and
+``make_dm_env`` is a dm_env factory (``dmenv:toy_envs:make_dm_env``). The others are bad on
+purpose, one way each."""
+from __future__ import annotations
+
+import dm_env
+import gymnasium
+import numpy as np
+from dm_env import specs
+from gymnasium import spaces
+
+LOW, HIGH = np.array([-2.0, -0.5]), np.array([2.0, 0.5])
+
+
+class ToyReach(gymnasium.Env):
+    """A point moved by the action towards a goal; Dict observations, asymmetric action bounds.
+    ``actions`` records what the environment was given (after hmp rescaled it)."""
+
+    def __init__(self):
+        self.observation_space = spaces.Dict({"goal": spaces.Box(-1, 1, (2,)), "pos": spaces.Box(-5, 5, (2,))})
+        self.action_space = spaces.Box(LOW.astype(np.float32), HIGH.astype(np.float32))
+        self.actions = []
+
+    def _obs(self):
+        return {"goal": self.goal.astype(np.float32), "pos": self.pos.astype(np.float32)}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.goal, self.pos = self.np_random.uniform(-1, 1, 2), np.zeros(2)
+        return self._obs(), {}
+
+    def step(self, action):
+        self.actions.append(np.array(action))
+        self.pos = self.pos + 0.1 * np.asarray(action, np.float64)
+        distance = float(np.linalg.norm(self.pos - self.goal))
+        return self._obs(), -distance, False, False, {"distance": distance, "label": "text is not logged"}
+
+
+class ToyDiscrete(ToyReach):
+    def __init__(self):
+        super().__init__()
+        self.action_space = spaces.Discrete(3)
+
+
+class ToyImage(ToyReach):
+    def __init__(self):
+        super().__init__()
+        self.observation_space = spaces.Box(0, 255, (16, 16, 3), np.uint8)
+
+
+class ToyUnbounded(ToyReach):
+    def __init__(self):
+        super().__init__()
+        self.action_space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+
+
+class ToyBroken(ToyReach):
+    def __init__(self):
+        raise RuntimeError("the simulator licence is missing")
+
+
+for _name in ("ToyReach", "ToyDiscrete", "ToyImage", "ToyUnbounded", "ToyBroken"):
+    gymnasium.register(f"{_name}-v0", entry_point=f"toy_envs:{_name}", max_episode_steps=50)
+
+
+class ToyDmEnv(dm_env.Environment):
+    """A 1-d point to be pushed to +1 in 40 steps; dict observations; terminates at |x| >= 3."""
+
+    def __init__(self, seed: int = 0):
+        self._rng, self._x, self._t = np.random.default_rng(seed), 0.0, 0
+
+    def reset(self):
+        self._x, self._t = float(self._rng.uniform(-0.5, 0.5)), 0
+        return dm_env.restart(self._observation())
+
+    def _observation(self):
+        return {"x": np.array([self._x], np.float64), "t": np.array([self._t / 40.0], np.float64)}
+
+    def step(self, action):
+        self._x += 0.2 * float(action[0])
+        self._t += 1
+        reward = -abs(self._x - 1.0)
+        if abs(self._x) >= 3.0:
+            return dm_env.termination(reward, self._observation())
+        if self._t >= 40:
+            return dm_env.truncation(reward, self._observation())
+        return dm_env.transition(reward, self._observation())
+
+    def observation_spec(self):
+        return {"x": specs.Array((1,), np.float64, "x"), "t": specs.Array((1,), np.float64, "t")}
+
+    def action_spec(self):
+        return specs.BoundedArray((1,), np.float64, -1.0, 1.0, "push")
+
+
+def make_dm_env(seed: int = 0) -> ToyDmEnv:
+    return ToyDmEnv(seed)
+
+
+def make_broken_dm_env():
+    raise OSError("no such robot")
+
+
+def make_not_an_env():
+    return "not an environment"
