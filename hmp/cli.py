@@ -1,4 +1,4 @@
-"""Command line: ``hmp train``, ``hmp eval``, ``hmp sweep``, ``hmp report``, ``hmp envs``, ``hmp presets``,
+"""Command line: ``hmp train``, ``hmp eval``, ``hmp export``, ``hmp sweep``, ``hmp report``, ``hmp envs``, ``hmp presets``,
 ``hmp experiments``.
 
 Bad input (unknown environment, preset or config key, invalid head parameters, an --out folder
@@ -55,6 +55,9 @@ def _build_parser() -> argparse.ArgumentParser:
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="override any config field, e.g. --set critic.learning_rate=1e-4 "
                             "--set components.0.sigma_ini=0.5 (see docs/CONFIG.md)")
+    train.add_argument("--log", nargs="+", choices=("tensorboard", "wandb"), metavar="SINK",
+                       help="also log to tensorboard (event files in RUN/tensorboard) and/or wandb (offline unless "
+                            "WANDB_MODE says otherwise); metrics.csv is always written")
     train.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     train.add_argument("--no-progress", action="store_true")
 
@@ -64,8 +67,16 @@ def _build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=12345)
     ev.add_argument("--action", choices=tuple(EVAL_RULES), help="how the policy acts: mode (of the most probable "
                     "component), mean (the mixture's expected action) or sample; default: the run's eval_action")
+    ev.add_argument("--video", metavar="FILE.mp4", help="also render the episodes offscreen to a video (MUJOCO_GL=egl "
+                    "or osmesa), each frame bordered in the colour of the component that acted")
+    ev.add_argument("--video-frames", type=int, default=1000, help="render at most this many frames (default 1000)")
     ev.add_argument("--zero-action", action="store_true", help="act with the zero action instead of the policy "
                                                                 "(a baseline: ANYmal's standing pose)")
+
+    ex = sub.add_parser("export", help="serialise a run's deterministic policy with jax.export (runs with jax alone)")
+    ex.add_argument("run", help="run folder written by `hmp train` (finished: it has params.msgpack)")
+    ex.add_argument("--out", required=True, help="file to write, e.g. policy.jaxexport (and a .json beside it)")
+    ex.add_argument("--action", choices=("mode", "mean"), help="deterministic rule (default: the run's eval_action)")
 
     from hmp import sweep
     from hmp.analysis import report
@@ -115,7 +126,7 @@ def _resolve_train_config(args):
         raise ValueError("give --seed or --seeds, not both")
     config = _read_config_file(args.config) if args.config else RunConfig()
     given = {k: v for k, v in (("env", args.env), ("seed", args.seed), ("steps", args.steps),
-                                ("out", args.out)) if v is not None}
+                                ("out", args.out), ("log", tuple(args.log or ()) or None)) if v is not None}
     if args.preset is not None or not args.config:
         given["preset"] = args.preset or RunConfig.preset
         given["agent"] = preset(given["preset"])
@@ -124,6 +135,8 @@ def _resolve_train_config(args):
         given["preset"] = "custom"
     config = apply_overrides(dataclasses.replace(config, **given), args.overrides)
     config.validate()
+    from hmp.loggers import check_installed
+    check_installed(config.log)
     make_env(config.env, config.seed).close()  # unknown names fail here, before any file is written
     seeds = parse_seeds(args.seeds) if args.seeds is not None else None
     return config, seeds
@@ -173,7 +186,7 @@ def _resume(args) -> int:
     from hmp import checkpoint, run_dir
     flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
              "--seeds": args.seeds, "--config": args.config, "--steps": args.steps, "--out": args.out,
-             "--set": args.overrides or None, "--overwrite": args.overwrite or None}
+             "--set": args.overrides or None, "--overwrite": args.overwrite or None, "--log": args.log}
     conflicting = [flag for flag, value in flags.items() if value is not None]
     if conflicting:
         raise ValueError(f"--resume continues a run with its saved config; drop {', '.join(conflicting)}")
@@ -239,8 +252,19 @@ def _eval(args) -> int:
     policy = Actor(mixture, policy_net).make_policy(rule)
     if args.zero_action:
         policy = lambda params, obs, key, t: (np.zeros(env.spec.action_dim, np.float32), 0)  # noqa: E731
+    recorder = None
+    if args.video:
+        from hmp.extras import require
+        from hmp.video import Recorder
+        require("imageio_ffmpeg", "video", "hmp eval --video")  # before any episode runs
+        if args.video_frames < 1:
+            raise ValueError("--video-frames must be >= 1")
+        recorder = Recorder(env, policy, mixture.num_components, max_frames=args.video_frames)
+        env, policy = recorder, recorder.policy
     result = run_episodes(env, policy, jax.tree.map(np.asarray, params), args.episodes, mixture.num_components,
                           jax.random.PRNGKey(args.seed))
+    if recorder is not None:
+        print(f"wrote {args.video} ({recorder.write(args.video)} frames of {recorder.size[0]}x{recorder.size[1]})")
     acting = "the zero action" if args.zero_action else f"action rule {rule}: {EVAL_RULES[rule]}"
     print(f"{config.env} {config.preset}: return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} episodes "
           f"({acting})")
@@ -253,6 +277,14 @@ def _eval(args) -> int:
     for i, (head, usage) in enumerate(zip(config.agent.components, result.usage)):
         print(f"  component {i} ({head.kind}): {'acted' if rule == 'sample' else 'most probable'} on "
               f"{100 * usage:.1f}% of steps")
+    return 0
+
+
+def _export(args) -> int:
+    from hmp.policy import export
+    meta = export(args.run, args.out, args.action)
+    print(f"wrote {args.out} ({meta['obs_dim']} observation dims -> {meta['action_dim']} action dims in [-1, 1], "
+          f"rule {meta['rule']}; sha256 {meta['sha256'][:12]}...) and {args.out}.json")
     return 0
 
 
@@ -293,7 +325,7 @@ def _sweep(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    commands = {"train": _train, "eval": _eval, "sweep": _sweep, "report": _report, "envs": _envs,
+    commands = {"train": _train, "eval": _eval, "export": _export, "sweep": _sweep, "report": _report, "envs": _envs,
                 "presets": _presets, "experiments": _experiments}
     try:
         args = _build_parser().parse_args(argv)

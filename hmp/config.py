@@ -15,6 +15,7 @@ POLICY_LOSSES = ("mpo", "ddpg")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
 # acts at a time, the paper's Figure 2 view), or "mean", the mixture's expected action sum_i piH(i|s) E_i[a].
 EVAL_ACTIONS = ("mode", "mean")
+LOGGERS = ("tensorboard", "wandb")  # RunConfig.log; hmp/loggers.py writes them
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,9 +134,13 @@ class RunConfig:
     checkpoint_every: int = 20_000  # environment steps between checkpoints (each at the next episode end)
     agent: AgentConfig = AgentConfig()
     out: Optional[str] = None
+    log: tuple[str, ...] = ()  # sinks beside metrics.csv: "tensorboard", "wandb" (hmp/loggers.py)
 
     def validate(self) -> None:
         self.agent.validate()
+        unknown = [name for name in self.log if name not in LOGGERS]
+        if unknown or len(set(self.log)) != len(self.log):
+            raise ValueError(f"log: choose each of {', '.join(LOGGERS)} at most once, got {list(self.log)}")
         if self.eval_action not in EVAL_ACTIONS:
             raise ValueError(f"unknown eval_action {self.eval_action!r}; choose from {', '.join(EVAL_ACTIONS)}")
         if min(self.steps, self.action_repeat, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:

@@ -83,10 +83,11 @@ class MetricsWriter:
     """Writes rows to a CSV. Columns that appear later (training metrics start after the first
     evaluation) widen the header; the file is then rewritten atomically, empty cells for the past."""
 
-    def __init__(self, path: Path, rows: list[dict] | None = None):
+    def __init__(self, path: Path, rows: list[dict] | None = None, loggers: list | None = None):
         """``rows``: those of a resumed run's checkpoint. The file is rewritten to hold exactly them
-        (rows written after that checkpoint are dropped: the resumed run writes them again)."""
-        self.path, self.fields, self.rows = path, [], []
+        (rows written after that checkpoint are dropped: the resumed run writes them again).
+        ``loggers``: further sinks (hmp/loggers.py) that get every row written from now on."""
+        self.path, self.fields, self.rows, self.loggers = path, [], [], list(loggers or [])
         for row in rows or []:
             self.rows.append(row)
             self.fields += [k for k in row if k not in self.fields]
@@ -111,6 +112,12 @@ class MetricsWriter:
         else:
             with open(self.path, "a", newline="") as f:
                 csv.DictWriter(f, self.fields).writerow(row)
+        for logger in self.loggers:
+            logger.write(row)
+
+    def close(self) -> None:
+        for logger in self.loggers:
+            logger.close()
 
 
 def save_params(run: Path, policy, critic) -> None:
@@ -126,7 +133,12 @@ def load_params(run: Path) -> dict:
 
 
 def plot_curve(run: Path, rows: list[dict], title: str) -> None:
-    import matplotlib
+    """learning_curve.png, where matplotlib (the report extra) is installed; without it the run
+    has no PNG, and metrics.csv holds the same numbers."""
+    try:
+        import matplotlib
+    except ImportError:
+        return
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     steps = [r["env_steps"] for r in rows]

@@ -43,6 +43,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from hmp.extras import require
+
 if TYPE_CHECKING:  # hmp.experiments imports JAX: only where a sweep runs, not for `hmp --help`
     from hmp.experiments import Trial
 
@@ -268,11 +270,8 @@ def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int 
     process, which checkpoints, and trials not started yet do not start. Tune's own Ctrl-C handler
     is off: ending the workers would kill their processes before they checkpoint. A second signal
     stops at once (KeyboardInterrupt; the trials keep their previous checkpoints)."""
-    try:
-        import ray
-        from ray import tune
-    except ImportError:
-        raise ValueError("Ray is not installed: pip install 'hmp[ray]'") from None
+    ray = require("ray", "ray", "hmp sweep --ray-address")
+    tune = require("ray.tune", "ray", "hmp sweep --ray-address")
     for job in jobs:
         job.prepare()
     stop_file = storage / "stop"

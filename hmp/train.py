@@ -27,6 +27,7 @@ from hmp.config import RunConfig
 from hmp.envs import make_env
 from hmp.evaluate import run_episodes
 from hmp.learner import Learner
+from hmp.loggers import open_loggers
 from hmp.networks import build_networks
 from hmp.replay import SequenceReplay
 
@@ -130,10 +131,12 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
             seed.run.mkdir(parents=True, exist_ok=True)
             run_dir.clear(seed.run)
             run_dir.write_config(seed.run, config, spec)
-            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS)
+            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS,
+                                                loggers=open_loggers(config.log, seed.run, config))
         else:  # everything as it was at the checkpoint (the environments too), before anything is written
             state, seed.act_key, seed.loop = resume[i].restore(state, seed.replay, seed.rng, seed.env, seed.eval_env)
-            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, seed.loop.rows)
+            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, seed.loop.rows,
+                                                open_loggers(config.log, seed.run, config))
             if i == 0 and not getattr(env, "exact_resume", True):
                 print(f"hmp: note: {spec.name} does not let its random state be captured; the run continues from "
                       "its checkpoint, but not bit-for-bit as the uninterrupted run would have", file=sys.stderr)
@@ -261,6 +264,7 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
         run_dir.save_params(seed.run, seed_slice(state.target_policy, i), seed_slice(state.target_critic, i))
     save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
     for seed in seeds:
+        seed.writer.close()
         seed.env.close()
         seed.eval_env.close()
     return [seed.loop.rows for seed in seeds]

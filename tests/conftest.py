@@ -1,6 +1,8 @@
 import os
 from pathlib import Path
 
+import pytest
+
 # Tests never download: the ANYmal model comes from the offline Menagerie copy beside the repo.
 os.environ.setdefault("MENAGERIE_ROOT", str(Path(__file__).resolve().parents[2] / "shared" / "menagerie"))
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -8,6 +10,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # Small networks and batches, so end-to-end tests run in seconds on a 2-core CPU.
 TINY = ["critic.layers=[32,32]", "selector.layers=[16]", "learner.batch_size=8", "mpo.num_samples=4",
         "learner.min_replay=200", "learner.updates_per_call=4"]
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """A finished hmp-nkcd run on cartpole-swingup with TINY sizes (1200 env steps), shared by the
+    tests that read a run folder's policy (load_policy, export, video)."""
+    from hmp.cli import main
+    folder = tmp_path_factory.mktemp("tiny") / "run"
+    args = ["train", "--env", "dmc:cartpole-swingup", "--preset", "hmp-nkcd", "--steps", "1200", "--out",
+            str(folder), "--no-progress", "--set", "eval_every=1200", "--set", "eval_episodes=1"]
+    assert main(args + [a for item in TINY for a in ("--set", item)]) == 0
+    return folder
 
 
 def uniform_replay(env, transitions: int, sequence_length: int, rng):

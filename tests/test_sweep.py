@@ -234,7 +234,7 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, mon
 
 def test_ray_mode_without_ray_says_how_to_install_it(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
-    with pytest.raises(ValueError, match=r"Ray is not installed: pip install 'hmp\[ray\]'"):
+    with pytest.raises(ValueError, match=r'hmp sweep --ray-address needs ray: pip install "hmp-jax\[ray\]"'):
         sweep.run_ray([], "local", 1.0, None, tmp_path, "smoke")
 
 
@@ -264,7 +264,6 @@ sys.exit(sweep.main(parser.parse_args()))
 def test_ray_mode_runs_tune_trials_that_checkpoint_when_the_sweep_is_interrupted(tmp_path):
     """Ray Tune, one trial at a time: SIGINT to the sweep while the first runs; its process is
     stopped with SIGTERM and finishes its checkpoint, the second never starts, and the sweep exits 130."""
-    pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'hmp[ray]')")
     out = tmp_path / "s"
     first, second = (out / "dmc-cartpole-swingup" / name / "train.log" for name in ("mpo", "hmp-nc"))
     argv = BASE + ["--out", str(out), "--ray-address", "local", "--cpus-per-trial", "1", "--parallel", "1"]

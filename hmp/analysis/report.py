@@ -167,5 +167,8 @@ def add_arguments(parser) -> None:
 
 def main(args) -> int:
     """``hmp report``: write the report and print the path of results.md."""
+    from hmp.extras import require
+    for module in ("pandas", "matplotlib", "rliable", "sklearn"):
+        require(module, "report", "hmp report")
     print(write_report(args.folder, args.out, args.episode_variant, tsne=not args.no_tsne, last_k=args.last_k))
     return 0

@@ -70,9 +70,15 @@ def list_envs(family: str | None = None) -> list[str]:
     """Every listed name, ``family:name``, of one family or of all (then with the registered ones)."""
     if family is not None and family not in FAMILIES:
         raise ValueError(f"unknown environment family {family!r}; families: {', '.join(FAMILIES)}")
-    families = FAMILIES if family is None else (family,)
-    listed = [f"{f}:{task}" for f in families for task in _module(f).task_names()]
-    return listed + (sorted(_REGISTERED) if family is None else [])
+    if family is not None:
+        return [f"{family}:{task}" for task in _module(family).task_names()]
+    listed = []
+    for name in FAMILIES:  # all of them: those whose optional package is installed
+        try:
+            listed += [f"{name}:{task}" for task in _module(name).task_names()]
+        except ValueError:  # extras.require: the family's extra is not installed
+            continue
+    return listed + sorted(_REGISTERED)
 
 
 def _unknown(name: str) -> ValueError:

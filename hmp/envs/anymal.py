@@ -35,11 +35,11 @@ import os
 from pathlib import Path
 
 import mujoco
-import mujoco_menagerie
 import numpy as np
 from dm_control.utils.rewards import tolerance
 
 from hmp.envs.base import EnvSpec, Step
+from hmp.extras import require
 
 ROBOT = "anybotics_anymal_c"  # the MuJoCo Menagerie name
 TARGET_SPEED = {"walk": 0.5, "run": 1.0}  # m/s along the base's x axis
@@ -61,10 +61,11 @@ def task_names() -> list[str]:
 def scene_path() -> Path:
     """The Menagerie scene (floor, lights, robot): from ``$MENAGERIE_ROOT`` when set, else the
     package's download cache, fetched on first use."""
+    menagerie = require("mujoco_menagerie", "anymal", "anymal environments")
     try:
-        path = mujoco_menagerie.get(ROBOT).xml("scene")
+        path = menagerie.get(ROBOT).xml("scene")
         problem = None if path.is_file() else f"{path} does not exist"
-    except mujoco_menagerie.MenagerieError as error:
+    except menagerie.MenagerieError as error:
         problem = str(error)
     if problem:
         source = os.environ.get("MENAGERIE_ROOT")
@@ -144,6 +145,16 @@ class AnymalEnv:
 
     def set_state(self, state: dict) -> None:
         self._rng.bit_generator.state = state["rng"]
+
+    def render(self, height: int, width: int) -> np.ndarray:
+        """A camera that follows the base, offscreen."""
+        if getattr(self, "_renderer", None) is None or (self._renderer.height, self._renderer.width) != (height, width):
+            self._renderer = mujoco.Renderer(self._model, height, width)
+            self._camera = mujoco.MjvCamera()
+            self._camera.type, self._camera.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, 1
+            self._camera.distance, self._camera.elevation, self._camera.azimuth = 2.5, -20.0, 135.0
+        self._renderer.update_scene(self._data, self._camera)
+        return self._renderer.render()
 
     def close(self) -> None:
         pass

@@ -53,6 +53,8 @@ class Env(Protocol):
 
     def close(self) -> None: ...
 
+    # Optional (hmp eval --video): render(height, width) -> [H, W, 3] uint8, offscreen.
+
 
 def check_action_bounds(name: str, low: np.ndarray, high: np.ndarray) -> None:
     """Refuse actions hmp cannot rescale from [-1, 1]: not a vector, unbounded, or empty intervals."""
@@ -76,6 +78,20 @@ def scalar_info(info: dict) -> dict:
     return {k: float(v) for k, v in info.items()
             if isinstance(v, (bool, int, float, np.number, np.bool_)) or (isinstance(v, np.ndarray) and v.ndim == 0
                                                                            and v.dtype.kind in "biuf")}
+
+
+def render_gymnasium(env, name: str, height: int, width: int) -> np.ndarray:
+    """An RGB frame of a Gymnasium env: MuJoCo ones offscreen at any time (their renderer exists
+    whatever the render_mode), others only if made with render_mode="rgb_array"."""
+    unwrapped = env.unwrapped
+    renderer = getattr(unwrapped, "mujoco_renderer", None)
+    if renderer is not None:
+        renderer.width, renderer.height = width, height
+        unwrapped.render_mode = "rgb_array"
+        return np.asarray(unwrapped.render())
+    if env.render_mode == "rgb_array":
+        return np.asarray(env.render())
+    raise ValueError(f"{name} cannot render offscreen: make it with render_mode='rgb_array'")
 
 
 class ActionRepeat:
@@ -106,6 +122,11 @@ class ActionRepeat:
 
     def set_state(self, state: dict) -> None:
         self.env.set_state(state)
+
+    def render(self, height: int, width: int) -> np.ndarray:
+        if not hasattr(self.env, "render"):
+            raise ValueError(f"{self.spec.name} cannot render")
+        return self.env.render(height, width)
 
     def close(self) -> None:
         self.env.close()

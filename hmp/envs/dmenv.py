@@ -66,6 +66,13 @@ class DMEnv:
         terminated = bool(last and ts.discount == 0.0)
         return Step(_flatten(ts.observation), float(ts.reward or 0.0), terminated, bool(last and not terminated), {})
 
+    def render(self, height: int, width: int) -> np.ndarray:
+        """Camera 0 of a MuJoCo-based dm_env (the Control Suite's and anything with ``physics``)."""
+        physics = getattr(self._env, "physics", None)
+        if physics is None:
+            raise ValueError(f"{self.spec.name} cannot render: it has no MuJoCo physics")
+        return np.asarray(physics.render(height, width, camera_id=0))
+
     def get_state(self) -> dict:
         return {}  # nothing that a generic dm_env lets us capture
 

@@ -26,7 +26,7 @@ import difflib
 
 import numpy as np
 
-from hmp.envs.base import EnvSpec, Step, check_action_bounds, rescale, scalar_info
+from hmp.envs.base import EnvSpec, Step, check_action_bounds, render_gymnasium, rescale, scalar_info
 
 
 def task_names() -> list[str]:
@@ -124,6 +124,9 @@ class GymEnv:
     def step(self, action: np.ndarray) -> Step:
         obs, reward, terminated, truncated, info = self._env.step(rescale(action, self._low, self._high).astype(self._dtype))
         return Step(self._flatten(obs), float(reward), bool(terminated), bool(truncated), scalar_info(info))
+
+    def render(self, height: int, width: int) -> np.ndarray:
+        return render_gymnasium(self._env, self.spec.name, height, width)
 
     def get_state(self) -> dict:
         """The env's ``np_random`` bit generator (``reset`` resets the MuJoCo data and draws the

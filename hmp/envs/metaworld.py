@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from hmp.envs.base import EnvSpec, Step, rescale
+from hmp.envs.base import EnvSpec, Step, render_gymnasium, rescale
+from hmp.extras import require
 
 
 def task_names() -> list[str]:
-    import metaworld
+    metaworld = require("metaworld", "metaworld", "Meta-World environments")
     return sorted(metaworld.ALL_V3_ENVIRONMENTS)
 
 
@@ -24,7 +25,7 @@ class MetaworldEnv:
 
     def __init__(self, task: str, seed: int):
         import gymnasium
-        import metaworld  # noqa: F401  (registers the Meta-World/* ids)
+        require("metaworld", "metaworld", "Meta-World environments")  # registers the Meta-World/* ids
         # The checker only warns that Meta-World's observations leave their declared Box.
         self._env = gymnasium.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True)
         space = self._env.action_space
@@ -40,6 +41,9 @@ class MetaworldEnv:
         obs, reward, terminated, truncated, info = self._env.step(rescale(action, self._low, self._high).astype(np.float32))
         return Step(np.asarray(obs, np.float32), float(reward), bool(terminated), bool(truncated),
                     {"success": float(info["success"])})
+
+    def render(self, height: int, width: int) -> np.ndarray:
+        return render_gymnasium(self._env, self.spec.name, height, width)
 
     def get_state(self) -> dict:
         """Meta-World's own checkpoint (the task sampler's and the env's random generators) less

@@ -1,0 +1,95 @@
+"""A trained policy to take away: numpy in, numpy out (``load_policy``), and a serialised copy
+that runs with jax alone (``export``).
+
+Actions are in hmp's action space [-1, 1]^D; an environment made by ``hmp.envs.make_env`` takes
+them as they are, any other needs them rescaled to its bounds (``hmp.envs.base.rescale``).
+Observations are the flat float32 vectors of ``make_env`` (a Dict observation flattened in key
+order). The deterministic action is the run's ``eval_action`` rule unless another is asked for
+(``Actor.make_policy``: the mode of the most probable component by default).
+
+Shape legend: B states, O observation dims, D action dims.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hmp import __version__, run_dir
+from hmp.actor import Actor
+from hmp.config import RunConfig
+from hmp.networks import build_networks
+
+EXPORT_FORMAT = 1  # version of the .json description written next to an exported policy
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """``policy(obs)``: the deterministic action; ``policy.sample(obs, rng)``: a component drawn
+    from the selector, then an action from it. ``obs`` is [O] or [B, O]; actions [D] or [B, D]."""
+
+    config: RunConfig
+    obs_dim: int
+    action_dim: int
+    rule: str  # the deterministic rule: "mode" or "mean"
+    params: dict
+    _deterministic: object = dataclasses.field(repr=False)
+    _sampled: object = dataclasses.field(repr=False)
+
+    def _check(self, obs) -> np.ndarray:
+        obs = np.asarray(obs, np.float32)
+        if obs.shape[-1:] != (self.obs_dim,) or obs.ndim not in (1, 2):
+            raise ValueError(f"expected an observation of shape ({self.obs_dim},) or (B, {self.obs_dim}), "
+                             f"got {obs.shape}")
+        return obs
+
+    def __call__(self, obs) -> np.ndarray:
+        action, _ = self._deterministic(self.params, self._check(obs), None, 0)
+        return np.asarray(action)
+
+    def sample(self, obs, rng: np.random.Generator | int) -> np.ndarray:
+        """``rng``: a numpy Generator (one draw from it seeds the JAX key) or an integer seed."""
+        seed = int(rng.integers(2**31)) if isinstance(rng, np.random.Generator) else int(rng)
+        action, _ = self._sampled(self.params, self._check(obs), jax.random.PRNGKey(seed), 0)
+        return np.asarray(action)
+
+
+def load_policy(run, action: str | None = None) -> Policy:
+    """The final policy of a finished run folder (its params.msgpack), acting by ``action``
+    ("mode" or "mean"; default the run's eval_action)."""
+    config, spec = run_dir.read_config(run)
+    rule = action or config.eval_action
+    if rule not in ("mode", "mean"):
+        raise ValueError(f"deterministic action rule must be mode or mean, got {rule!r}")
+    mixture, policy_net, _ = build_networks(config.agent, spec["action_dim"])
+    actor = Actor(mixture, policy_net)
+    params = jax.tree.map(jnp.asarray, run_dir.load_params(run)["policy"])
+    return Policy(config, spec["obs_dim"], spec["action_dim"], rule, params, actor.make_policy(rule),
+                  actor.make_policy("sample"))
+
+
+def export(run, out, action: str | None = None) -> dict:
+    """Serialise the deterministic policy of ``run`` with ``jax.export`` (parameters baked in,
+    any batch size) to ``out``, and describe it in ``out`` + ".json" (shapes, rule, SHA-256 of the
+    file, versions). Returns that description."""
+    policy = load_policy(run, action)
+
+    def act(obs):  # [B, O] -> [B, D]
+        return policy._deterministic(policy.params, obs, None, 0)[0]
+
+    batch = jax.export.symbolic_shape("b")[0]
+    exported = jax.export.export(jax.jit(act))(jax.ShapeDtypeStruct((batch, policy.obs_dim), jnp.float32))
+    data = exported.serialize()
+    out = Path(out)
+    run_dir.atomic_write(out, bytes(data))
+    meta = {"format": EXPORT_FORMAT, "file": out.name, "sha256": hashlib.sha256(data).hexdigest(),
+            "obs_dim": policy.obs_dim, "action_dim": policy.action_dim, "rule": policy.rule,
+            "env": policy.config.env, "preset": policy.config.preset, "action_space": "[-1, 1] per dimension",
+            "versions": {"hmp": __version__, "jax": jax.__version__}}
+    run_dir.atomic_write(out.with_name(out.name + ".json"), json.dumps(meta, indent=2).encode())
+    return meta

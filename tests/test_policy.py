@@ -1,0 +1,98 @@
+"""A policy to take away: hmp.load_policy (numpy in, numpy out) and hmp export, run by a script
+that cannot import hmp."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import hmp
+from hmp import run_dir
+from hmp.cli import main
+from hmp.envs import make_env
+from hmp.networks import build_networks
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "run_exported_policy.py"
+
+
+def observations(n: int, seed: int = 0) -> np.ndarray:
+    env = make_env("dmc:cartpole-swingup", seed)
+    obs = [env.reset()]
+    for _ in range(n - 1):
+        obs.append(env.step(np.random.default_rng(len(obs)).uniform(-1, 1, 1)).obs)
+    return np.stack(obs)
+
+
+def test_load_policy_acts_by_the_mode_of_the_most_probable_component(tiny_run):
+    run = tiny_run
+    policy = hmp.load_policy(run)
+    obs = observations(16)
+    actions = policy(obs)
+    assert actions.shape == (16, 1) and actions.dtype == np.float32 and policy.rule == "mode"
+    # Independently: the saved parameters through the networks, the argmax component's mode.
+    config, _ = run_dir.read_config(run)
+    mixture, policy_net, _ = build_networks(config.agent, 1)
+    dist = policy_net.apply(run_dir.load_params(run)["policy"], obs)
+    top = np.argmax(np.asarray(dist["selector"]), -1)
+    modes = np.stack([np.asarray(h.mode(p)) for h, p in zip(mixture.heads, dist["components"])], 1)
+    np.testing.assert_allclose(actions, modes[np.arange(16), top], atol=1e-6)
+    np.testing.assert_allclose(policy(obs[3]), actions[3], atol=1e-6)  # one observation, no batch axis
+    mean = hmp.load_policy(run, action="mean")(obs)
+    assert np.all(np.abs(mean) <= 1.0) and not np.allclose(mean, actions)
+
+
+def test_sample_is_seeded_and_random(tiny_run):
+    run = tiny_run
+    policy = hmp.load_policy(run)
+    obs = observations(4)
+    np.testing.assert_array_equal(policy.sample(obs, 3), policy.sample(obs, 3))
+    draws = np.stack([policy.sample(obs, np.random.default_rng(s)) for s in range(20)])
+    assert len({tuple(d.ravel()) for d in draws}) > 15
+
+
+def test_load_policy_drives_an_episode_in_plain_python(tiny_run):
+    run = tiny_run
+    policy, env = hmp.load_policy(run), make_env("dmc:cartpole-swingup", seed=5, action_repeat=2)
+    obs, done, total, steps = env.reset(), False, 0.0, 0
+    while not done:
+        step = env.step(policy(obs))
+        obs, total, steps, done = step.obs, total + step.reward, steps + 1, step.terminated or step.truncated
+    assert steps == 500 and np.isfinite(total)
+
+
+def test_bad_policy_inputs(tiny_run, tmp_path):
+    run = tiny_run
+    with pytest.raises(ValueError, match="shape"):
+        hmp.load_policy(run)(np.zeros(3))
+    with pytest.raises(ValueError, match="mode or mean"):
+        hmp.load_policy(run, action="sample")
+    (tmp_path / "unfinished").mkdir()
+    run_dir.atomic_write(tmp_path / "unfinished" / run_dir.CONFIG, (run / run_dir.CONFIG).read_bytes())
+    with pytest.raises(ValueError, match="no saved parameters"):
+        hmp.load_policy(tmp_path / "unfinished")
+    assert main(["export", str(tmp_path / "unfinished"), "--out", str(tmp_path / "p.jaxexport")]) == 2
+
+
+def test_exported_policy_runs_without_hmp(tiny_run, tmp_path, capsys):
+    run = tiny_run
+    out = tmp_path / "policy.jaxexport"
+    assert main(["export", str(run), "--out", str(out)]) == 0
+    assert "rule mode" in capsys.readouterr().out
+    obs = observations(7, seed=2)
+    np.save(tmp_path / "obs.npy", obs)
+    # The example script, in a process where importing hmp fails.
+    code = (f"import sys; sys.modules['hmp'] = None; "
+            f"sys.argv = ['run', {str(out)!r}, {str(tmp_path / 'obs.npy')!r}, {str(tmp_path / 'act.npy')!r}]; "
+            f"exec(open({str(EXAMPLE)!r}).read())")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)
+    np.testing.assert_allclose(np.load(tmp_path / "act.npy"), hmp.load_policy(run)(obs), atol=1e-6)
+    # A changed byte is caught by the checksum.
+    data = bytearray(out.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    out.write_bytes(bytes(data))
+    failed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert failed.returncode != 0 and "does not match the checksum" in failed.stderr
