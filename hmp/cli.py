@@ -80,17 +80,30 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Seeds in one process: each holds its own environments and replay buffer in this process's memory,
+# and the vectorised learner's time grows linearly with them (README, Speed). More: more processes.
+MAX_SEEDS = 32
+
+
 def parse_seeds(spec: str) -> list[int]:
-    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine: ``"0-2,9"``."""
-    seeds = []
+    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine: ``"0-2,9"``.
+    At most MAX_SEEDS seeds, counted before any list is built (``0-10**12`` is refused at once)."""
+    from hmp.config import MAX_SEED
+    ranges = []
     for part in spec.split(","):
         low, dash, high = part.strip().partition("-")
         try:
-            seeds += list(range(int(low), int(high) + 1)) if dash else [int(low)]
+            ranges.append((int(low), int(high) if dash else int(low)))
         except ValueError:
             raise ValueError(f"--seeds {spec!r}: expected ranges and numbers like 0-4 or 0,3,7") from None
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ValueError(f"--seeds {spec!r}: expected distinct non-negative seeds, at least one")
+    count = sum(max(0, high - low + 1) for low, high in ranges)
+    if count > MAX_SEEDS:
+        raise ValueError(f"--seeds {spec!r}: {count} seeds, at most {MAX_SEEDS} train in one process (each keeps "
+                         "its environments and replay buffer in memory, and the learner's time grows with them); "
+                         "split them over several runs")
+    seeds = [seed for low, high in ranges for seed in range(low, high + 1)]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
+        raise ValueError(f"--seeds {spec!r}: expected distinct seeds in [0, {MAX_SEED}], at least one")
     return seeds
 
 

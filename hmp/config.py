@@ -6,7 +6,9 @@ each deviation says why next to the field. ``docs/CONFIG.md`` lists the choices 
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
+import math
+import numbers
+from typing import ClassVar, Optional
 
 from hmp.heads import DISCRETE_DENSITIES, make_head
 
@@ -15,6 +17,35 @@ POLICY_LOSSES = ("mpo", "ddpg")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
 # acts at a time, the paper's Figure 2 view), or "mean", the mixture's expected action sum_i piH(i|s) E_i[a].
 EVAL_ACTIONS = ("mode", "mean")
+# The largest run seed: the evaluation environment is seeded 10_000 above it, and JAX's PRNGKey
+# and the environments' generators take 32-bit signed seeds.
+MAX_SEED = 2**31 - 1 - 10_000
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The values a numeric config field allows: ``low`` to ``high`` (``high`` included, ``low``
+    unless ``low_open``), and finite. Each config class declares one per numeric field (RANGES)."""
+
+    low: float
+    high: float = math.inf
+    low_open: bool = False
+
+    def __contains__(self, value) -> bool:
+        above = self.low < value if self.low_open else self.low <= value
+        return math.isfinite(value) and above and value <= self.high
+
+    def __str__(self) -> str:
+        if self.high == math.inf:
+            return f"{'>' if self.low_open else '>='} {_number(self.low)}"
+        return f"in {'(' if self.low_open else '['}{_number(self.low)}, {_number(self.high)}]"
+
+
+def _number(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
+
+
+COUNT, POSITIVE = Range(1), Range(0, low_open=True)  # integers >= 1; rates, scales, epsilons > 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,11 +59,13 @@ class HeadConfig:
     layers: tuple[int, ...] = (200,)  # paper standard [200]
     activation: str = "elu"  # paper standard ELU
     learning_rate: float = 2e-4  # paper standard 2e-4
+    RANGES: ClassVar[dict] = {"sigma_ini": POSITIVE, "c_ini": POSITIVE, "n_bins": Range(2), "layers": COUNT,
+                              "learning_rate": POSITIVE}
 
     def validate(self) -> None:
         # The heads check their own hyperparameters: building one is the validation.
         make_head(self.kind, 1, sigma_ini=self.sigma_ini, c_ini=self.c_ini, n_bins=self.n_bins)
-        _check_network(f"{self.kind} head", self.layers, self.activation, self.learning_rate)
+        _check_activation(f"{self.kind} head", self.activation)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,9 +77,10 @@ class SelectorConfig:
     activation: str = "elu"
     learning_rate: float = 2e-4
     epsilon: float = 1e-3  # KL bound of the selector's categorical (total, not per dimension)
+    RANGES: ClassVar[dict] = {"layers": COUNT, "learning_rate": POSITIVE, "epsilon": POSITIVE}
 
     def validate(self) -> None:
-        _check_network("selector", self.layers, self.activation, self.learning_rate)
+        _check_activation("selector", self.activation)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +101,11 @@ class MPOConfig:
     dual_learning_rate: float = 1e-2
     action_penalization: bool = True  # MPO's second E-step on the out-of-bounds cost (reference default)
     epsilon_penalty: float = 1e-3
+    RANGES: ClassVar[dict] = {"num_samples": COUNT, "epsilon": POSITIVE, "epsilon_mean": POSITIVE,
+                              "epsilon_scale": POSITIVE, "epsilon_discrete_scale": POSITIVE,
+                              "epsilon_logits": POSITIVE, "epsilon_shape": POSITIVE, "init_temperature": POSITIVE,
+                              "init_multiplier": POSITIVE, "init_scale_multiplier": POSITIVE,
+                              "dual_learning_rate": POSITIVE, "epsilon_penalty": POSITIVE}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +115,8 @@ class CriticConfig:
     retrace_steps: int = 10  # Retrace series truncated after 10 steps (sequences of 11 states)
     retrace_lambda: float = 0.95
     discount: float = 0.99  # per agent step (one agent step = action_repeat env steps)
+    RANGES: ClassVar[dict] = {"layers": COUNT, "learning_rate": POSITIVE, "retrace_steps": COUNT,
+                              "retrace_lambda": Range(0, 1), "discount": Range(0, 1, low_open=True)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +128,9 @@ class LearnerConfig:
     steps_per_update: int = 2  # agent steps collected per learner update
     replay_capacity: int = 1_000_000  # transitions
     min_replay: int = 1000  # agent steps before learning starts
+    RANGES: ClassVar[dict] = {"batch_size": COUNT, "target_update_period": COUNT, "grad_clip": POSITIVE,
+                              "updates_per_call": COUNT, "steps_per_update": COUNT, "replay_capacity": COUNT,
+                              "min_replay": COUNT}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,8 +160,6 @@ class AgentConfig:
         for head in self.components:
             head.validate()
         self.selector.validate()
-        if self.mpo.num_samples < 1 or self.learner.batch_size < 1 or self.critic.retrace_steps < 1:
-            raise ValueError("num_samples, batch_size and retrace_steps must be >= 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,22 +175,53 @@ class RunConfig:
     checkpoint_every: int = 20_000  # environment steps between checkpoints (each at the next episode end)
     agent: AgentConfig = AgentConfig()
     out: Optional[str] = None
+    RANGES: ClassVar[dict] = {"seed": Range(0, MAX_SEED), "steps": COUNT, "action_repeat": COUNT,
+                              "eval_every": COUNT, "eval_episodes": COUNT, "checkpoint_every": COUNT}
 
     def validate(self) -> None:
+        """The whole config, one pass before anything is written: every number in its field's
+        declared range (ValueError naming the field and the range), then the choices and the
+        bounds that depend on other fields."""
+        check_ranges(self)
         self.agent.validate()
         if self.eval_action not in EVAL_ACTIONS:
             raise ValueError(f"unknown eval_action {self.eval_action!r}; choose from {', '.join(EVAL_ACTIONS)}")
-        if min(self.steps, self.action_repeat, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:
-            raise ValueError("steps, action_repeat, eval_every, eval_episodes and checkpoint_every must be >= 1")
+        if self.action_repeat > self.steps:
+            raise ValueError(f"action_repeat must be in [1, {self.steps}] (steps: one agent step is action_repeat "
+                             f"env steps), got {self.action_repeat}")
+        # A Retrace sequence is retrace_steps stored agent steps; sampling starts at min_replay of them.
+        learner, agent_steps = self.agent.learner, math.ceil(self.steps / self.action_repeat)
+        limits = {"learner.min_replay": learner.min_replay, "learner.replay_capacity": learner.replay_capacity,
+                  "the run's agent steps, steps / action_repeat": agent_steps}
+        name, bound = min(limits.items(), key=lambda item: item[1])
+        if self.agent.critic.retrace_steps > bound:
+            raise ValueError(f"agent.critic.retrace_steps must be in [1, {bound}] (at most {name}: a Retrace sequence is "
+                             f"that many stored agent steps), got {self.agent.critic.retrace_steps}")
 
 
-def _check_network(what: str, layers, activation: str, learning_rate: float) -> None:
+def check_ranges(node, where: str = "") -> None:
+    """Every number of the config dataclass ``node`` (nested configs, component lists and layer
+    sizes included) in the Range its class declares for the field; ValueError naming the first
+    that is not. A numeric field without a declared range is a KeyError: every one has one."""
+    for field in dataclasses.fields(node):
+        value, path = getattr(node, field.name), where + field.name
+        if dataclasses.is_dataclass(value):
+            check_ranges(value, path + ".")
+        elif isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
+            for i, item in enumerate(value):
+                check_ranges(item, f"{path}.{i}.")
+        else:
+            for number in (value if isinstance(value, tuple) else (value,)):
+                if isinstance(number, numbers.Real) and not isinstance(number, bool):
+                    allowed = type(node).RANGES[field.name]
+                    if number not in allowed:
+                        kind = "an integer" if isinstance(number, numbers.Integral) else "a finite number"
+                        raise ValueError(f"{path} must be {kind} {allowed}, got {value!r}")
+
+
+def _check_activation(what: str, activation: str) -> None:
     if activation not in ACTIVATIONS:
         raise ValueError(f"{what}: unknown activation {activation!r}; choose from {', '.join(ACTIVATIONS)}")
-    if not all(isinstance(w, int) and w > 0 for w in layers):
-        raise ValueError(f"{what}: layer sizes must be positive integers, got {layers}")
-    if not learning_rate > 0:
-        raise ValueError(f"{what}: learning rate must be > 0, got {learning_rate}")
 
 
 PRESETS: dict[str, tuple[HeadConfig, ...]] = {
@@ -211,7 +284,8 @@ def _coerce(tp, value, where: str):
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ValueError(f"{where}: expected a mapping, got {value!r}")
-        hints = typing.get_type_hints(tp)
+        types = typing.get_type_hints(tp)
+        hints = {field.name: types[field.name] for field in dataclasses.fields(tp)}  # not the RANGES
         unknown = set(value) - set(hints)
         if unknown:
             raise ValueError(f"unknown config key {where}.{sorted(unknown)[0]}")
