@@ -17,8 +17,9 @@ SIGTERM asks for one: the run finishes its episode, writes it and exits with 128
 number; a second signal stops at once and keeps the previous checkpoint. The last one, written
 after the final evaluation, is marked finished.
 
-File layout: 8 bytes magic, uint32 format version, uint64 payload length, the payload's SHA-256
-(32 bytes), then the payload, a flax.serialization msgpack map (arrays keep dtype and shape).
+File layout (run_dir.Framing, shared with params.msgpack): 8 bytes magic, uint32 format version,
+uint64 payload length, the payload's SHA-256 (32 bytes), then the payload, a flax.serialization
+msgpack map (arrays keep dtype and shape).
 The write is atomic (temp file, fsync, rename, run_dir.atomic_write), so a kill mid-write
 leaves the previous checkpoint. A wrong magic, version, length or checksum is refused with one
 line (CheckpointError, a ValueError: exit status 2 on the command line), never half-loaded.
@@ -33,11 +34,10 @@ because numpy's PCG64 state holds 128-bit integers that msgpack cannot, and JSON
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
+import shlex
 import signal
-import struct
 import threading
 from pathlib import Path
 
@@ -51,12 +51,13 @@ from hmp.config import RunConfig, from_dict, to_dict
 
 FILENAME = run_dir.CHECKPOINT
 FORMAT_VERSION = 2  # 2: per-dimension KL multipliers ([D] per component group)
-_MAGIC = b"HMPCKPT\x00"
-_HEADER = struct.Struct("<8sIQ32s")  # magic, format version, payload length, sha256(payload)
 
 
-class CheckpointError(ValueError):
+class CheckpointError(run_dir.FileFormatError):
     """A checkpoint that is missing, truncated, corrupt or from another format or run."""
+
+
+FRAMING = run_dir.Framing(b"HMPCKPT\x00", FORMAT_VERSION, "checkpoint", CheckpointError)
 
 
 class NonFiniteError(RuntimeError):
@@ -90,29 +91,17 @@ class Loop:
 # ----- the file ----------------------------------------------------------------------------------
 
 def encode(tree: dict) -> bytes:
-    payload = flax.serialization.msgpack_serialize(tree)
-    return _HEADER.pack(_MAGIC, FORMAT_VERSION, len(payload), hashlib.sha256(payload).digest()) + payload
+    return FRAMING.encode(tree)
 
 
 def decode(data: bytes, where: str = "checkpoint") -> dict:
     """The tree ``encode`` wrote, or CheckpointError (one line) for anything else."""
-    if len(data) < _HEADER.size:
-        raise CheckpointError(f"{where} is truncated ({len(data)} bytes); refusing to load it")
-    magic, version, length, digest = _HEADER.unpack_from(data)
-    if magic != _MAGIC:
-        raise CheckpointError(f"{where} is not an hmp checkpoint; refusing to load it")
-    if version != FORMAT_VERSION:
-        raise CheckpointError(f"{where} has format version {version}; this hmp reads version {FORMAT_VERSION}")
-    payload = data[_HEADER.size:]
-    if len(payload) != length:
-        raise CheckpointError(f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); "
-                              "refusing to load it")
-    if hashlib.sha256(payload).digest() != digest:
-        raise CheckpointError(f"{where} is corrupt (checksum mismatch); refusing to load it")
-    try:
-        return flax.serialization.msgpack_restore(payload)
-    except Exception as error:  # noqa: BLE001 (the checksum matched: a writer bug, still refused)
-        raise CheckpointError(f"{where} cannot be decoded ({type(error).__name__}); refusing to load it") from None
+    return FRAMING.decode(data, where)
+
+
+def resume_command(folder: Path) -> str:
+    """The command that continues the run (or --seeds group) in ``folder``, quoted for a shell."""
+    return shlex.join(["hmp", "train", "--resume", str(folder)])
 
 
 def path(run: Path) -> Path:
@@ -228,7 +217,7 @@ class StopOnSignal:
     def _handle(self, signum, frame):
         name = signal.Signals(signum).name
         if self.signum is not None:
-            kept = (f"the checkpoint at env step {self.loop.saved_at} is kept: hmp train --resume {self.run}"
+            kept = (f"the checkpoint at env step {self.loop.saved_at} is kept: {resume_command(self.run)}"
                     if self.loop.saved_at is not None else "no checkpoint was written yet")
             raise Interrupted(f"stopped by a second {name} before the next checkpoint; {kept}", signum)
         self.signum = signum
@@ -239,4 +228,4 @@ class StopOnSignal:
     def interrupted(self) -> Interrupted:
         name = signal.Signals(self.signum).name
         return Interrupted(f"stopped by {name} at env step {self.loop.env_steps}, checkpoint written; "
-                           f"continue with: hmp train --resume {self.run}", self.signum)
+                           f"continue with: {resume_command(self.run)}", self.signum)

@@ -21,8 +21,9 @@ EVAL_RULES = {"mode": "the mode of the most probable component", "mean": "the mi
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line instead of usage + message
-        raise _UsageError(f"{self.prog}: {message}")
+    def error(self, message):  # one line instead of usage + message; main adds the "hmp: error:" prefix
+        command = self.prog.partition(" ")[2]
+        raise _UsageError(f"{command}: {message}" if command else message)
 
 
 class _UsageError(Exception):
@@ -155,7 +156,7 @@ def _train(args) -> int:
     config, seeds = _resolve_train_config(args)
     if args.print_config:
         return _print_config(config)
-    from hmp import run_dir
+    from hmp import checkpoint, run_dir
     stamp = time.strftime("%Y%m%d-%H%M%S")
     env_slug, preset_slug = run_dir.slug(config.env), run_dir.slug(config.preset)
     if seeds is None:
@@ -168,11 +169,15 @@ def _train(args) -> int:
     for run in runs:
         if run.exists() and not run.is_dir():
             raise ValueError(f"--out {run} is a file, not a folder")
+        holder = run_dir.lock_holder(run)
+        if holder is not None:
+            raise run_dir.in_use(run, holder)
         if run_dir.holds_run(run) and not args.overwrite:
             where = run if seeds is None else run.parent
-            raise ValueError(f"{run} already holds a run; continue it with `hmp train --resume {where}` "
+            raise ValueError(f"{run} already holds a run; continue it with `{checkpoint.resume_command(where)}` "
                              "or start it again with --overwrite")
-    return _run_training(configs, runs, args)
+    with run_dir.locked(runs):
+        return _run_training(configs, runs, args)
 
 
 def seed_folders(folder: Path) -> list[Path]:
@@ -182,8 +187,9 @@ def seed_folders(folder: Path) -> list[Path]:
 
 
 def _resume(args) -> int:
-    """Checks, in order: no conflicting flags, the folder, its configs, their checkpoints (exit 2 each)."""
-    from hmp import checkpoint, run_dir
+    """Checks, in order: no conflicting flags, the folder, its lock, its configs, their checkpoints
+    (exit 2 each)."""
+    from hmp import run_dir
     flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
              "--seeds": args.seeds, "--config": args.config, "--steps": args.steps, "--out": args.out,
              "--set": args.overrides or None, "--overwrite": args.overwrite or None}
@@ -194,9 +200,16 @@ def _resume(args) -> int:
     if not folder.is_dir():
         raise ValueError(f"no run folder at {folder}")
     runs = [folder] if (folder / run_dir.CONFIG).exists() or not seed_folders(folder) else seed_folders(folder)
+    with run_dir.locked(runs):  # before reading: no other process may be writing the checkpoints
+        return _resume_locked(folder, runs, args)
+
+
+def _resume_locked(folder: Path, runs: list[Path], args) -> int:
+    from hmp import checkpoint, run_dir
     configs, saved = [], []
     for run in runs:
         config, _ = run_dir.read_config(run)
+        config.validate()
         checkpoint_ = checkpoint.load(run)
         if checkpoint_.config != config:
             raise ValueError(f"{checkpoint.path(run)} was written with another config than "
@@ -210,7 +223,7 @@ def _resume(args) -> int:
         return 0
     if any(s.finished for s in saved) or len({s.env_steps for s in saved}) != 1:
         raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume them one by one "
-                         f"with `hmp train --resume {runs[0]}`")
+                         f"with `{checkpoint.resume_command(runs[0])}`")
     return _run_training(configs, runs, args, resume=saved)
 
 
@@ -245,14 +258,14 @@ def _eval(args) -> int:
         raise ValueError("--episodes must be >= 1")
     run = Path(args.run)
     config, _ = run_dir.read_config(run)
-    params = run_dir.load_params(run)["policy"]
     env = make_env(config.env, args.seed, config.action_repeat)
     mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
+    params = run_dir.load_policy(run, policy_net, env.spec.obs_dim)
     rule = args.action or config.eval_action
     policy = Actor(mixture, policy_net).make_policy(rule)
     if args.zero_action:
         policy = lambda params, obs, key, t: (np.zeros(env.spec.action_dim, np.float32), 0)  # noqa: E731
-    result = run_episodes(env, policy, jax.tree.map(np.asarray, params), args.episodes, mixture.num_components,
+    result = run_episodes(env, policy, params, args.episodes, mixture.num_components,
                           jax.random.PRNGKey(args.seed))
     acting = "the zero action" if args.zero_action else f"action rule {rule}: {EVAL_RULES[rule]}"
     print(f"{config.env} {config.preset}: return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} episodes "

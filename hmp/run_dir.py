@@ -3,30 +3,82 @@
     config.json      the full resolved RunConfig plus the environment spec
     metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
     learning_curve.png
-    params.msgpack   final target policy and critic (what `hmp eval` loads)
+    params.msgpack   final target policy and critic (what `hmp eval` loads), framed like the
+                     checkpoint (``Framing``: magic, version, SHA-256)
     checkpoint.msgpack  everything needed to continue the run (hmp/checkpoint.py)
+    lock             the one-writer lock (``locked``): the PID of the process that holds it last
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import fcntl
+import hashlib
 import io
 import json
 import os
 import re
+import struct
+import sys
 from pathlib import Path
+from typing import ClassVar
 
 import flax.serialization
 
 from hmp.config import RunConfig, from_dict, to_dict
 
 CONFIG, METRICS, CURVE, PARAMS = "config.json", "metrics.csv", "learning_curve.png", "params.msgpack"
-CHECKPOINT = "checkpoint.msgpack"
+CHECKPOINT, LOCK = "checkpoint.msgpack", "lock"
 
 
 def slug(name: str) -> str:
     """A name as a file or folder name part: "dmc:cartpole-swingup" -> "dmc-cartpole-swingup"."""
     return re.sub(r"[^A-Za-z0-9._-]", "-", name)
+
+
+class FileFormatError(ValueError):
+    """A file hmp wrote that reads back truncated, corrupt, foreign or of another format version."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Framing:
+    """The framing of every binary file hmp reads back (checkpoint, parameters): 8 bytes magic,
+    uint32 format version, uint64 payload length, the payload's SHA-256, then the payload, a
+    flax.serialization msgpack map. ``decode`` refuses anything else with one line (``error``)."""
+
+    magic: bytes
+    version: int
+    what: str  # the file's kind in messages: "checkpoint", "parameters file"
+    error: type = FileFormatError
+    HEADER: ClassVar[struct.Struct] = struct.Struct("<8sIQ32s")
+
+    def encode(self, tree: dict) -> bytes:
+        payload = flax.serialization.msgpack_serialize(tree)
+        return self.HEADER.pack(self.magic, self.version, len(payload), hashlib.sha256(payload).digest()) + payload
+
+    def decode(self, data: bytes, where: str) -> dict:
+        """The tree ``encode`` wrote, or ``error`` naming ``where`` and what is wrong."""
+        if len(data) < self.HEADER.size:
+            raise self.error(f"{where} is truncated ({len(data)} bytes); refusing to load it")
+        magic, version, length, digest = self.HEADER.unpack_from(data)
+        if magic != self.magic:
+            raise self.error(f"{where} is not an hmp {self.what}; refusing to load it")
+        if version != self.version:
+            raise self.error(f"{where} has format version {version}; this hmp reads version {self.version}")
+        payload = data[self.HEADER.size:]
+        if len(payload) != length:
+            raise self.error(f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); "
+                             "refusing to load it")
+        if hashlib.sha256(payload).digest() != digest:
+            raise self.error(f"{where} is corrupt (checksum mismatch); refusing to load it")
+        try:
+            return flax.serialization.msgpack_restore(payload)
+        except Exception as error:  # noqa: BLE001 (the checksum matched: a writer bug, still refused)
+            raise self.error(f"{where} cannot be decoded ({type(error).__name__}); refusing to load it") from None
+
+
+PARAMS_FRAMING = Framing(b"HMPPARAM", 1, "parameters file")
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -48,6 +100,50 @@ def atomic_write(path: Path, data: bytes) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+def lock_holder(folder: Path) -> str | None:
+    """Who holds ``folder``'s lock ("process <pid>"), or None if no process does; writes nothing."""
+    try:
+        file = open(Path(folder) / LOCK)
+    except FileNotFoundError:
+        return None
+    with file:
+        try:
+            fcntl.flock(file, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return _holder(file)
+    return None
+
+
+def _holder(file) -> str:
+    file.seek(0)
+    pid = file.read().strip()
+    return f"process {pid}" if pid.isdigit() else "another process"
+
+
+def in_use(folder: Path, holder: str) -> ValueError:
+    return ValueError(f"{folder} is in use by {holder} (one writer per run folder); wait for it to end or stop it")
+
+
+@contextlib.contextmanager
+def locked(folders: list[Path]):
+    """Hold an exclusive lock on each folder (created if need be) for the with-block: the
+    ``lock`` file, flock'ed, with this process's PID in it. The OS releases it when the process
+    dies, however it dies. Another holder: ValueError naming its PID, before anything else is
+    written."""
+    with contextlib.ExitStack() as stack:
+        for folder in folders:
+            Path(folder).mkdir(parents=True, exist_ok=True)
+            file = stack.enter_context(open(Path(folder) / LOCK, "a+"))
+            try:
+                fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise in_use(folder, _holder(file)) from None
+            file.truncate(0)
+            file.write(f"{os.getpid()}\n")
+            file.flush()
+        yield
 
 
 RUN_FILES = (CONFIG, METRICS, CURVE, PARAMS, CHECKPOINT)
@@ -114,15 +210,47 @@ class MetricsWriter:
 
 
 def save_params(run: Path, policy, critic) -> None:
-    atomic_write(run / PARAMS, flax.serialization.msgpack_serialize(
+    atomic_write(run / PARAMS, PARAMS_FRAMING.encode(
         {"policy": flax.serialization.to_state_dict(policy), "critic": flax.serialization.to_state_dict(critic)}))
 
 
 def load_params(run: Path) -> dict:
+    """{"policy", "critic"} as saved; FileFormatError (one line naming the file) if it is damaged.
+    A file from before parameters were framed is loaded with a warning: it has no checksum."""
     path = Path(run) / PARAMS
     if not path.is_file():
         raise ValueError(f"{run} has no saved parameters ({PARAMS})")
-    return flax.serialization.msgpack_restore(path.read_bytes())
+    data = path.read_bytes()
+    if data.startswith(PARAMS_FRAMING.magic):
+        return PARAMS_FRAMING.decode(data, str(path))
+    try:  # unframed: a bare msgpack map of the policy and critic
+        tree = flax.serialization.msgpack_restore(data)
+    except Exception:  # noqa: BLE001 (msgpack raises several kinds for garbage)
+        tree = None
+    if not (isinstance(tree, dict) and set(tree) == {"policy", "critic"}):
+        raise FileFormatError(f"{path} is not an hmp {PARAMS_FRAMING.what}; refusing to load it")
+    print(f"hmp: warning: {path} has no checksum (written before hmp framed parameters); loaded unverified",
+          file=sys.stderr)
+    return tree
+
+
+def load_policy(run: Path, policy_net, obs_dim: int):
+    """The saved policy parameters, checked against the networks ``policy_net`` builds (same
+    structure, shapes and dtypes); ValueError naming the file if they are another config's."""
+    import jax
+    import numpy as np
+    saved = load_params(run)["policy"]
+    template = flax.serialization.to_state_dict(
+        policy_net.init(jax.random.PRNGKey(0), np.zeros((1, obs_dim), np.float32)))
+
+    def layout(tree):
+        return [(jax.tree_util.keystr(where), np.shape(x), np.asarray(x).dtype)
+                for where, x in jax.tree_util.tree_leaves_with_path(tree)]
+
+    if jax.tree.structure(saved) != jax.tree.structure(template) or layout(saved) != layout(template):
+        raise FileFormatError(f"{Path(run) / PARAMS} does not fit the networks of {Path(run) / CONFIG} "
+                              "(parameters of another config?); refusing to load it")
+    return jax.tree.map(np.asarray, saved)
 
 
 def plot_curve(run: Path, rows: list[dict], title: str) -> None:

@@ -65,6 +65,11 @@ def rows_without_wall_time(run: Path) -> list[dict]:
     return [{k: v for k, v in row.items() if k != "wall_time_s"} for row in csv.DictReader(open(run / "metrics.csv"))]
 
 
+def contents(run: Path) -> dict[str, bytes]:
+    """The run folder's files but the lock, which records its last holder's PID (run_dir.locked)."""
+    return {p.name: p.read_bytes() for p in run.iterdir() if p.name != run_dir.LOCK}
+
+
 def leaves(tree) -> list[tuple[str, np.ndarray]]:
     return [(jax.tree_util.keystr(p), np.asarray(x)) for p, x in jax.tree_util.tree_leaves_with_path(tree)]
 
@@ -196,10 +201,10 @@ def test_second_signal_stops_at_once_keeping_the_last_checkpoint(reference, tmp_
 
 
 def test_resuming_a_finished_run_says_so(reference, capsys):
-    before = {p.name: p.read_bytes() for p in reference.iterdir()}
+    before = contents(reference)
     assert main(["train", "--resume", str(reference)]) == 0
     assert "already finished (3000 of 3000 env steps)" in capsys.readouterr().out
-    assert {p.name: p.read_bytes() for p in reference.iterdir()} == before
+    assert contents(reference) == before
 
 
 # ----- refused input ------------------------------------------------------------------------------
@@ -230,7 +235,8 @@ def _damage(run: Path, how: str) -> None:
     ("missing", "has no checkpoint (checkpoint.msgpack); nothing to resume"),
     ("truncated", "is truncated or padded"),
     ("flipped", "is corrupt (checksum mismatch); refusing to load it"),
-    ("other-format", "has format version 2; this hmp reads version 1"),
+    ("other-format", f"has format version {checkpoint.FORMAT_VERSION + 1}; this hmp reads version "
+                     f"{checkpoint.FORMAT_VERSION}"),
     ("incomplete", "lacks parts of a checkpoint"),
     ("other-config", "was written with another config"),
     ("conflicting-flags", "--resume continues a run with its saved config; drop --steps, --set"),
@@ -242,20 +248,20 @@ def test_resume_refuses_bad_input_with_one_line_and_exit_2(reference, tmp_path, 
         for p in reference.iterdir():
             (run / p.name).write_bytes(p.read_bytes())
         _damage(run, how)
-    before = {p.name: p.read_bytes() for p in run.iterdir()} if run.exists() else None
+    before = contents(run) if run.exists() else None
     extra = ["--steps", "10", "--set", "seed=1"] if how == "conflicting-flags" else []
     assert main(["train", "--resume", str(run)] + extra) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
-    assert ({p.name: p.read_bytes() for p in run.iterdir()} if run.exists() else None) == before
+    assert (contents(run) if run.exists() else None) == before
 
 
 def test_out_folder_holding_a_run_is_refused(reference, capsys):
-    before = {p.name: p.read_bytes() for p in reference.iterdir()}
+    before = contents(reference)
     assert main(["train", "--out", str(reference)] + ARGS) == 2
     err = capsys.readouterr().err.strip()
     assert "already holds a run" in err and "--resume" in err and "--overwrite" in err and len(err.splitlines()) == 1
-    assert {p.name: p.read_bytes() for p in reference.iterdir()} == before
+    assert contents(reference) == before
 
 
 # ----- the non-finite guard -----------------------------------------------------------------------

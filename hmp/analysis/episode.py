@@ -44,9 +44,9 @@ def record_episodes(run, episodes: int = 1, seed: int = EVAL_SEED, max_steps: in
     if episodes < 1 or (max_steps is not None and max_steps < 1):
         raise ValueError(f"episodes and max_steps must be >= 1, got {episodes} and {max_steps}")
     config, _ = run_dir.read_config(run)
-    params = jax.tree.map(np.asarray, run_dir.load_params(run)["policy"])
     env = make_env(config.env, seed, config.action_repeat)
     mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
+    params = run_dir.load_policy(run, policy_net, env.spec.obs_dim)
     act = Actor(mixture, policy_net).make_policy(config.eval_action)
     greedy = lambda params, obs: act(params, obs, None, 0)  # noqa: E731  (deterministic: no key)
 

@@ -13,10 +13,18 @@
 Episodes are drawn for every variant with more than one component, or for the one named; each
 uses the variant's lowest seed that saved its parameters (params.msgpack appears when a run
 finishes). A mixture variant none of whose runs has finished is listed as such.
+
+Everything is written into a temporary folder first and moved into place at the end, so a
+report that fails writes nothing. A run whose lock is held (it is being trained) and a
+metrics.csv whose last row was cut off mid-write (that row is left out) are reported on stderr
+and in results.json.
 """
 from __future__ import annotations
 
 import json
+import shutil
+import sys
+import tempfile
 from pathlib import Path
 
 REPORT, MARKDOWN, JSON = "report", "results.md", "results.json"
@@ -37,26 +45,38 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
     from hmp.analysis.runs import by_variant, find_runs, read_metrics
     from hmp.analysis.scores import final_returns, known_maxima, normalize
     from hmp.analysis.usage import plot_usage
+    from hmp.run_dir import lock_holder
 
     runs = find_runs(folder)
     episode_runs = _episode_runs(by_variant(runs), episode_variant)  # bad names fail before anything is written
+    in_training = {str(run.path): holder for run in runs if (holder := lock_holder(run.path)) is not None}
+    for path, holder in in_training.items():
+        print(f"hmp: warning: {path} is being trained by {holder}; reporting its rows so far", file=sys.stderr)
     metrics = read_metrics(runs)
+    for path in metrics.attrs["incomplete"]:
+        print(f"hmp: warning: the last row of {path} is incomplete (cut off mid-write); left out", file=sys.stderr)
     scores, basis = normalize(final_returns(metrics, last_k), known_maxima(runs))
-    out = Path(out_folder) if out_folder is not None else Path(folder) / REPORT
-    out.mkdir(parents=True, exist_ok=True)
-    results = {
-        "folder": str(folder), "last_k": last_k, "bootstrap_reps": reps,
-        "tasks": {task: {"normalization": basis[task], "variants": summary}
-                  for task, summary in _task_summaries(metrics, scores).items()},
-        "aggregate": aggregate(scores, reps).to_dict(orient="index"),
-        "figures": {"curves": {task: p.name for task, p in plot_curves(metrics, out).items()},
-                    "usage": [{"task": task, "variant": variant, "png": p.name}
-                              for (task, variant), p in plot_usage(metrics, runs, out).items()],
-                    "episodes": _episode_figures(episode_runs, Path(folder), out, tsne, tsne_episodes, max_steps)},
-    }
-    (out / JSON).write_text(json.dumps(results, indent=2))
-    (out / MARKDOWN).write_text(_markdown(results))
-    return out / MARKDOWN
+    final = Path(out_folder) if out_folder is not None else Path(folder) / REPORT
+    with tempfile.TemporaryDirectory(prefix=".report-", dir=folder) as staging:  # removed, whatever happens
+        out = Path(staging)
+        results = {
+            "folder": str(folder), "last_k": last_k, "bootstrap_reps": reps,
+            "tasks": {task: {"normalization": basis[task], "variants": summary}
+                      for task, summary in _task_summaries(metrics, scores).items()},
+            "aggregate": aggregate(scores, reps).to_dict(orient="index"),
+            "figures": {"curves": {task: p.name for task, p in plot_curves(metrics, out).items()},
+                        "usage": [{"task": task, "variant": variant, "png": p.name}
+                                  for (task, variant), p in plot_usage(metrics, runs, out).items()],
+                        "episodes": _episode_figures(episode_runs, Path(folder), out, tsne, tsne_episodes,
+                                                     max_steps)},
+            "in_training": in_training, "incomplete_last_rows": metrics.attrs["incomplete"],
+        }
+        (out / JSON).write_text(json.dumps(results, indent=2))
+        (out / MARKDOWN).write_text(_markdown(results))
+        final.mkdir(parents=True, exist_ok=True)
+        for file in out.iterdir():
+            shutil.move(file, final / file.name)
+    return final / MARKDOWN
 
 
 def _task_summaries(metrics, scores) -> dict[str, dict[str, dict]]:
@@ -126,6 +146,12 @@ def _markdown(results: dict) -> str:
              f"Final return: the {final} of each run; mean ± std over seeds (numpy std, ddof=0). Best: the "
              "highest point of the mean-over-seeds learning curve. Score: the final return normalised per task "
              "(line under each task's heading).", ""]
+    lines += [f"Still being trained ({holder}): {path}; its rows so far are reported." for path, holder in
+              results["in_training"].items()]
+    lines += [f"Incomplete: the last row of {path} was cut off mid-write and is left out."
+              for path in results["incomplete_last_rows"]]
+    if results["in_training"] or results["incomplete_last_rows"]:
+        lines.append("")
     figures = results["figures"]
     for task, entry in results["tasks"].items():
         lines += [f"## {task}", "", f"Score normalisation: {entry['normalization']}.", "",

@@ -8,6 +8,7 @@ task and seed come from its config.json; its variant is the name of the folder a
 from __future__ import annotations
 
 import dataclasses
+import io
 import re
 from pathlib import Path
 
@@ -79,18 +80,25 @@ def by_variant(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
 def read_metrics(runs: list[Run]) -> pd.DataFrame:
     """All runs' metrics.csv rows in one frame: task, variant, seed, then every metrics column
     (env_steps, eval_return, eval_return_std, eval_usage_i, train_usage_i, ...; a column a run
-    lacks, e.g. a fourth component's usage, is NaN there)."""
-    frames = []
+    lacks, e.g. a fourth component's usage, is NaN there). A last row without its line end was
+    cut off mid-write: it is left out, and the file listed in ``frame.attrs["incomplete"]``."""
+    frames, incomplete = [], []
     for run in runs:
         path = run.path / run_dir.METRICS
         if not path.is_file():
             raise ValueError(f"{run.path} has no {run_dir.METRICS}")
+        text = path.read_text()
+        if text and not text.endswith("\n"):  # MetricsWriter ends every row with one
+            incomplete.append(str(path))
+            text = text[:text.rfind("\n") + 1]
         try:
-            rows = pd.read_csv(path)
+            rows = pd.read_csv(io.StringIO(text))
         except (pd.errors.EmptyDataError, pd.errors.ParserError) as error:
             raise ValueError(f"{path} is not a readable CSV ({error})") from None
         if rows.empty or not {"env_steps", "eval_return"} <= set(rows.columns):
             raise ValueError(f"{path} has no evaluation rows (env_steps, eval_return)")
         frames.append(rows.assign(task=run.task, variant=run.variant, seed=run.seed))
     frame = pd.concat(frames, ignore_index=True)
-    return frame[KEYS + [c for c in frame.columns if c not in KEYS]]
+    frame = frame[KEYS + [c for c in frame.columns if c not in KEYS]]
+    frame.attrs["incomplete"] = incomplete
+    return frame

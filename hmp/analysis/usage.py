@@ -3,8 +3,9 @@
 Three measures from metrics.csv: ``eval_usage_i``, the share of evaluation steps on which
 component i was the most probable; ``train_usage_i``, the mean selector probability of component
 i in the learner's batch; and ``train_resp_i``, its responsibility, the share of the E-step weight
-that the M-step attributes to it (the learner columns are absent before learning starts; runs
-older than the responsibilities have no ``train_resp`` columns and get two panels).
+that the M-step attributes to it. A variant gets one panel per measure its rows have: the learner
+columns are absent or empty before learning starts (a short run may have none), and runs older
+than the responsibilities have no ``train_resp`` columns.
 """
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ def plot_usage(metrics: pd.DataFrame, runs: list[Run], out: Path) -> dict[tuple[
         labels = group[0].labels
         if len(labels) < 2:
             continue
-        measures = {m: t for m, t in MEASURES.items() if f"{m}_0" in metrics.columns}
+        rows = metrics[(metrics["task"] == task) & (metrics["variant"] == variant)]
+        measures = {m: t for m, t in MEASURES.items() if f"{m}_0" in rows and rows[f"{m}_0"].notna().any()}
         fig, axes = plt.subplots(len(measures), 1, figsize=(8, 2.5 * len(measures)), sharex=True, squeeze=False)
         axes = axes[:, 0]
         for ax, (measure, title) in zip(axes, measures.items()):
