@@ -24,6 +24,13 @@ The write is atomic (temp file, fsync, rename, run_dir.atomic_write), so a kill 
 leaves the previous checkpoint. A wrong magic, version, length or checksum is refused with one
 line (CheckpointError, a ValueError: exit status 2 on the command line), never half-loaded.
 
+Several seeds trained together (``--seeds``) checkpoint as one group, atomically (``save_all``):
+every seed's file is first written beside its checkpoint as ``checkpoint.next-<write id>.msgpack``,
+then the group is committed by one rename, that of ``<group>/checkpoints.json`` (which names the
+write id), and only then is each pending file renamed into place. A kill before the
+commit leaves the previous group (``recover_group`` deletes the pending files); a kill after it,
+the new one (``recover_group`` finishes the renames). ``hmp train --resume`` recovers first.
+
 Why flax.serialization and not orbax: the state is a few small pytrees plus a replay buffer on
 one host, which one msgpack file holds; flax is already a dependency, and a single byte string is
 easy to checksum and to write atomically. Orbax (tensorstore, async multi-host sharded saves)
@@ -39,6 +46,7 @@ import os
 import shlex
 import signal
 import threading
+import uuid
 from pathlib import Path
 
 import flax.serialization
@@ -110,6 +118,36 @@ def path(run: Path) -> Path:
 
 def save(run: Path, tree: dict) -> None:
     run_dir.atomic_write(path(run), encode(tree))
+
+
+def save_all(runs: list[Path], trees: list[dict]) -> None:
+    """Write the checkpoints of ``runs``: one run's directly, several as one group (module
+    docstring), so that a kill at any point leaves every seed at the previous group or at this one."""
+    if len(runs) == 1:
+        return save(runs[0], trees[0])
+    write = uuid.uuid4().hex  # names this group write's pending files
+    for run, tree in zip(runs, trees):
+        run_dir.atomic_write(Path(run) / run_dir.PENDING.format(write), encode(tree))
+    run_dir.atomic_write(Path(runs[0]).parent / run_dir.GROUP_MANIFEST, json.dumps({"write": write}).encode())
+    recover_group(runs)  # committed: rename the pending files into place
+
+
+def recover_group(runs: list[Path]) -> None:
+    """Finish or undo a group write that stopped part-way: the pending files of the committed
+    write (the one checkpoints.json names) are renamed into place, any others deleted."""
+    manifest = Path(runs[0]).parent / run_dir.GROUP_MANIFEST
+    try:
+        committed = run_dir.PENDING.format(json.loads(manifest.read_text())["write"])
+    except FileNotFoundError:
+        committed = None
+    except (ValueError, KeyError, TypeError) as error:
+        raise CheckpointError(f"{manifest} is not a readable checkpoint group ({error}); refusing to resume") from None
+    for run in runs:
+        for file in run_dir.pending_files(run):
+            if file.name == committed:
+                os.replace(file, path(run))
+            else:
+                file.unlink()
 
 
 @dataclasses.dataclass(frozen=True)

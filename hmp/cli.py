@@ -206,6 +206,8 @@ def _resume(args) -> int:
 
 def _resume_locked(folder: Path, runs: list[Path], args) -> int:
     from hmp import checkpoint, run_dir
+    if len(runs) > 1:  # a --seeds group: finish or undo a group checkpoint write cut short
+        checkpoint.recover_group(runs)
     configs, saved = [], []
     for run in runs:
         config, _ = run_dir.read_config(run)

@@ -30,6 +30,9 @@ from hmp.config import RunConfig, from_dict, to_dict
 
 CONFIG, METRICS, CURVE, PARAMS = "config.json", "metrics.csv", "learning_curve.png", "params.msgpack"
 CHECKPOINT, LOCK = "checkpoint.msgpack", "lock"
+# A --seeds group's checkpoint write (checkpoint.save_all): each seed's pending file, then the
+# manifest in the group folder that commits them by naming the write.
+PENDING, GROUP_MANIFEST = "checkpoint.next-{}.msgpack", "checkpoints.json"
 
 
 def slug(name: str) -> str:
@@ -154,9 +157,19 @@ def holds_run(run: Path) -> bool:
 
 
 def clear(run: Path) -> None:
-    """Remove an earlier run's files, so that none of them is taken for the new run's."""
+    """Remove an earlier run's files, so that none of them is taken for the new run's: those of
+    RUN_FILES, pending group checkpoints and the group manifest above a seed_<s> folder."""
     for name in RUN_FILES:
         (Path(run) / name).unlink(missing_ok=True)
+    for file in pending_files(run):
+        file.unlink()
+    if re.fullmatch(r"seed_\d+", Path(run).name):
+        (Path(run).parent / GROUP_MANIFEST).unlink(missing_ok=True)
+
+
+def pending_files(run: Path) -> list[Path]:
+    """The pending group checkpoints in ``run`` (PENDING), with any temporary file a kill left."""
+    return list(Path(run).glob(PENDING.format("*") + "*"))
 
 
 def write_config(run: Path, config: RunConfig, spec) -> None:

@@ -98,10 +98,12 @@ def check_sweep_file(out: Path, spec: Spec) -> None:
 
 
 def trial_state(folder: Path, seeds: tuple[int, ...]) -> str:
-    """FINISHED, RESUME or NEW, from the checkpoints of the trial's seed folders."""
-    from hmp import checkpoint
+    """FINISHED, RESUME or NEW, from the checkpoints of the trial's seed folders (and their group
+    manifest: a group write cut short is resumable, `hmp train --resume` finishes it)."""
+    from hmp import checkpoint, run_dir
     runs = [folder / f"seed_{s}" for s in seeds]
-    if not all(checkpoint.path(run).is_file() for run in runs):  # the seeds checkpoint together
+    committed = len(runs) > 1 and (folder / run_dir.GROUP_MANIFEST).is_file()
+    if not committed and not all(checkpoint.path(run).is_file() for run in runs):  # the seeds checkpoint together
         return NEW
 
     def finished(run: Path) -> bool:

@@ -178,8 +178,9 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                                                 seed.rng, seed.env, seed.eval_env, seed.loop, finished))
             except NonFiniteError as error:  # never a checkpoint of a broken state: the last ones stay
                 raise non_finite(f"{error}{where(seed)}") from None
-        for seed, tree in zip(seeds, trees):  # all captured first: a NaN in one seed writes none
-            checkpoint.save(seed.run, tree)
+        # All captured first: a NaN in one seed writes none. Several seeds are written as one group.
+        checkpoint.save_all([seed.run for seed in seeds], trees)
+        for seed in seeds:
             seed.loop.saved_at = loop.env_steps
 
     def where(seed: _Seed) -> str:
