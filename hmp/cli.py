@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -328,6 +329,11 @@ def main(argv: list[str] | None = None) -> int:
         return commands[args.command](args)
     except (_UsageError, ValueError, FileNotFoundError) as error:  # FileNotFoundError: e.g. no robot model
         print(f"hmp: error: {error}", file=sys.stderr)
+        return USAGE_ERROR
+    except OSError as error:  # outside training (which says what its checkpoint keeps): folders, eval, report, sweep
+        command = shlex.join(["hmp", *(sys.argv[1:] if argv is None else argv)])
+        print(f"hmp: error: {error.filename or 'a file'}: {error.strerror or error}; what was written before is kept; "
+              f"once that is fixed, run the command again: {command}", file=sys.stderr)
         return USAGE_ERROR
     except KeyboardInterrupt:  # outside training (which checkpoints first), e.g. while compiling
         print("hmp: interrupted", file=sys.stderr)

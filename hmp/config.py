@@ -358,7 +358,12 @@ def apply_overrides(config: RunConfig, overrides: list[str]) -> RunConfig:
 
 
 def parse_mixture(tokens: list[str]) -> tuple[HeadConfig, ...]:
-    """``["gaussian:sigma_ini=0.3", "categorical:n_bins=2,learning_rate=1e-3"]`` -> head configs."""
+    """``["gaussian:sigma_ini=0.3", "categorical:n_bins=2,layers=200x200"]`` -> head configs. A
+    list is written with ``x`` between its items (a comma separates options); each key of
+    HeadConfig but ``kind`` (given before the colon) at most once."""
+    import typing
+    types = typing.get_type_hints(HeadConfig)
+    keys = [field.name for field in dataclasses.fields(HeadConfig) if field.name != "kind"]
     heads = []
     for token in tokens:
         kind, _, options = token.partition(":")
@@ -366,8 +371,13 @@ def parse_mixture(tokens: list[str]) -> tuple[HeadConfig, ...]:
         for option in filter(None, options.split(",")):
             name, sep, text = option.partition("=")
             if not sep:
-                raise ValueError(f"mixture component {token!r}: options are key=value")
-            fields[name] = _parse_value(text)
+                raise ValueError(f"mixture component {token!r}: options are key=value (a list: layers=200x200)")
+            if name not in keys:
+                raise ValueError(f"mixture component {token!r}: unknown key {name!r}; keys: {', '.join(keys)}")
+            if name in fields:
+                raise ValueError(f"mixture component {token!r}: {name} given twice")
+            is_list = typing.get_origin(types[name]) is tuple
+            fields[name] = [_parse_value(item) for item in text.split("x")] if is_list else _parse_value(text)
         head = from_dict(HeadConfig, fields)
         head.validate()
         heads.append(head)

@@ -84,12 +84,24 @@ class Framing:
 PARAMS_FRAMING = Framing(b"HMPPARAM", 1, "parameters file")
 
 
+@contextlib.contextmanager
+def naming(path: Path):
+    """An OSError inside that names no file (a failed write() or fsync() names none) names ``path``,
+    so that the one line the command line prints says which file could not be written."""
+    try:
+        yield
+    except OSError as error:
+        if error.filename is None:
+            error.filename = str(path)
+        raise
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     """Write to a temporary file beside ``path``, fsync it and rename it into place: ``path`` holds
     either its old or its new contents, whenever the process dies."""
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as f:
+        with naming(tmp), open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -218,7 +230,7 @@ class MetricsWriter:
         if widened or len(self.rows) == 1:
             self._rewrite()
         else:
-            with open(self.path, "a", newline="") as f:
+            with naming(self.path), open(self.path, "a", newline="") as f:
                 csv.DictWriter(f, self.fields).writerow(row)
 
 
@@ -278,5 +290,6 @@ def plot_curve(run: Path, rows: list[dict], title: str) -> None:
     ax.set(xlabel="environment steps", ylabel="evaluation return", title=title)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(run / CURVE, dpi=100)
+    with naming(run / CURVE):
+        fig.savefig(run / CURVE, dpi=100)
     plt.close(fig)

@@ -9,7 +9,7 @@ one process, ``hmp train --seeds``) run into one sweep folder, locally or on a R
     SWEEP_DIR/ray/                             Ray Tune's storage (``--ray-address`` only)
 
 Re-running the same command resumes the sweep; a sweep.json written by another command is
-refused. Each trial's state is read from its seeds' checkpoints (the seeds train in lockstep and
+refused, and so is a second sweep process on the folder (its lock, run_dir.locked). Each trial's state is read from its seeds' checkpoints (the seeds train in lockstep and
 checkpoint together): finished when every seed's is marked finished (skipped), resumable when
 every seed has one (``hmp train --resume TRIAL_DIR``), new otherwise (started afresh with
 ``--overwrite``: before its first checkpoint a trial has nothing to keep).
@@ -260,6 +260,16 @@ def _ray_trial(config: dict, jobs: list[dict], threads: int, stop_file: str) -> 
     tune.report({"exit_code": process.returncode})
 
 
+def _import_ray():
+    """(ray, ray.tune), or ValueError saying how to install them."""
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        raise ValueError("Ray is not installed: pip install 'hmp[ray]'") from None
+    return ray, tune
+
+
 def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int | None, storage: Path,
             name: str) -> tuple[dict[str, int], int | None]:
     """Run the jobs as Ray Tune trials; returns each finished job's exit status and the signal that
@@ -270,11 +280,7 @@ def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int 
     process, which checkpoints, and trials not started yet do not start. Tune's own Ctrl-C handler
     is off: ending the workers would kill their processes before they checkpoint. A second signal
     stops at once (KeyboardInterrupt; the trials keep their previous checkpoints)."""
-    try:
-        import ray
-        from ray import tune
-    except ImportError:
-        raise ValueError("Ray is not installed: pip install 'hmp[ray]'") from None
+    ray, tune = _import_ray()
     for job in jobs:
         job.prepare()
     stop_file = storage / "stop"
@@ -340,7 +346,18 @@ def main(args: argparse.Namespace) -> int:
     spec = Spec(args.experiment, tuple(args.tasks), tuple(parse_seeds(args.seeds)), args.steps, tuple(args.overrides),
                 tuple(args.variants))
     out = Path(args.out or f"sweeps/{spec.experiment}")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
+    if args.ray_address is not None:
+        _import_ray()  # before sweep.json is written
     jobs = plan(spec, out)
+    from hmp import run_dir
+    with run_dir.locked([out]):  # one sweep process per sweep folder
+        return _run(spec, out, jobs, args)
+
+
+def _run(spec: Spec, out: Path, jobs: list[Job], args: argparse.Namespace) -> int:
+    """Write (or check) sweep.json, run the unfinished trials, say how the sweep ended."""
     check_sweep_file(out, spec)
     todo = [job for job in jobs if job.state != FINISHED]
     print(f"sweep {spec.experiment} in {out}: {len(jobs)} trials, {len(jobs) - len(todo)} finished, "

@@ -10,6 +10,7 @@ separate run with that seed up to float rounding. One seed is the case S = 1 (``
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -125,14 +126,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                      np.random.default_rng(config.seed), jax.random.fold_in(key, 1),
                      checkpoint.Loop(next_checkpoint=config.checkpoint_every))
         state = learner.init(key, spec.obs_dim)
-        if resume is None:
-            seed.run.mkdir(parents=True, exist_ok=True)
-            run_dir.clear(seed.run)
-            run_dir.write_config(seed.run, config, spec)
-            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS)
-        else:  # everything as it was at the checkpoint (the environments too), before anything is written
+        if resume is not None:  # everything as it was at the checkpoint (the environments too)
             state, seed.act_key, seed.loop = resume[i].restore(state, seed.replay, seed.rng, seed.env, seed.eval_env)
-            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, seed.loop.rows)
         seeds.append(seed)
         states.append(state)
     if len({s.loop.env_steps for s in seeds}) != 1:
@@ -191,12 +186,36 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                 if loop.saved_at is not None else f"no checkpoint was written yet; metrics so far are in {group_run}")
         return NonFiniteError(f"non-finite {what} (env step {loop.env_steps}); {kept}")
 
+    def open_folders():
+        """The first writes, once a signal checkpoints instead of killing the run: a new run's config
+        and metrics file, or a resumed run's metrics cut back to its checkpoint's rows."""
+        for seed in seeds:
+            if resume is None:
+                seed.run.mkdir(parents=True, exist_ok=True)
+                run_dir.clear(seed.run)
+                run_dir.write_config(seed.run, seed.config, spec)
+                seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS)
+            else:
+                seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, seed.loop.rows)
+
+    @contextlib.contextmanager
+    def storage_errors():
+        """A filesystem error (no space, read-only, ...) as one line: the file, what is kept, how to go on."""
+        try:
+            yield
+        except OSError as error:
+            kept = (f"the checkpoint at env step {loop.saved_at} is kept; continue with: "
+                    f"{checkpoint.resume_command(group_run)}" if loop.saved_at is not None else
+                    "no checkpoint was written yet; start again with --overwrite")
+            raise ValueError(f"cannot write {error.filename}: {error.strerror}; {kept}") from None
+
     def sync_counters():  # the other seeds' loops mirror seed 0's step counters
         for seed in seeds[1:]:
             seed.loop.env_steps, seed.loop.agent_steps = loop.env_steps, loop.agent_steps
             seed.loop.next_eval, seed.loop.next_checkpoint = loop.next_eval, loop.next_checkpoint
 
-    with checkpoint.StopOnSignal(group_run, loop) as stop, bar:
+    with checkpoint.StopOnSignal(group_run, loop) as stop, bar, storage_errors():
+        open_folders()
         while True:
             if all(seed.obs is None for seed in seeds):
                 # Between episodes the environments' state is their random generators alone: the one
@@ -225,6 +244,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
             observations = np.stack([seed.obs for seed in seeds])  # [S, O]
             actions, log_probs, _ = jax.device_get(act(state.target_policy, observations, act_keys, loop.agent_steps))
             for seed, action, log_prob in zip(seeds, actions, log_probs):
+                if not np.isfinite(action).all():  # e.g. a head's parameters overflowed: stop before acting
+                    raise non_finite(f"action from the policy at agent step {loop.agent_steps}{where(seed)}")
                 step = seed.env.step(action)
                 if not math.isfinite(step.reward):  # stop before it enters the replay
                     raise non_finite(f"reward from the environment{where(seed)}")
@@ -255,9 +276,9 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
             if loop.agent_steps % 250 == 0:
                 returns = "/".join(f"{seed.loop.recent_return:.0f}" for seed in seeds)
                 bar.set_postfix(ret=returns, sps=f"{loop.env_steps / (time.time() - start):.0f}", refresh=False)
-    for i, seed in enumerate(seeds):
-        run_dir.save_params(seed.run, seed_slice(state.target_policy, i), seed_slice(state.target_critic, i))
-    save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
+        for i, seed in enumerate(seeds):
+            run_dir.save_params(seed.run, seed_slice(state.target_policy, i), seed_slice(state.target_critic, i))
+        save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
     for seed in seeds:
         seed.env.close()
         seed.eval_env.close()
