@@ -195,8 +195,8 @@ class RunConfig:
                   "the run's agent steps, steps / action_repeat": agent_steps}
         name, bound = min(limits.items(), key=lambda item: item[1])
         if self.agent.critic.retrace_steps > bound:
-            raise ValueError(f"agent.critic.retrace_steps must be in [1, {bound}] (at most {name}: a Retrace sequence is "
-                             f"that many stored agent steps), got {self.agent.critic.retrace_steps}")
+            raise ValueError(f"agent.critic.retrace_steps must be in [1, {bound}] (at most {name}: a Retrace "
+                             f"sequence is that many stored agent steps), got {self.agent.critic.retrace_steps}")
 
 
 def check_ranges(node, where: str = "") -> None:

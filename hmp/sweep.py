@@ -9,10 +9,12 @@ one process, ``hmp train --seeds``) run into one sweep folder, locally or on a R
     SWEEP_DIR/ray/                             Ray Tune's storage (``--ray-address`` only)
 
 Re-running the same command resumes the sweep; a sweep.json written by another command is
-refused, and so is a second sweep process on the folder (its lock, run_dir.locked). Each trial's state is read from its seeds' checkpoints (the seeds train in lockstep and
-checkpoint together): finished when every seed's is marked finished (skipped), resumable when
-every seed has one (``hmp train --resume TRIAL_DIR``), new otherwise (started afresh with
-``--overwrite``: before its first checkpoint a trial has nothing to keep).
+refused, and so is a second sweep process on the folder (its lock, run_dir.locked). Each
+trial's state is read from its seeds' checkpoints (the seeds train in lockstep and checkpoint
+together): finished when every seed's is marked finished (skipped), resumable when every seed
+has one or a group write was cut short (``hmp train --resume TRIAL_DIR`` finishes it), new
+otherwise (started afresh with ``--overwrite``: before its first checkpoint a trial has nothing
+to keep).
 
 Locally at most ``--parallel`` trial processes run at once (default half the cores; OpenMP / BLAS
 pools share the cores out, XLA's are left alone), each in its own session, so a Ctrl-C reaches the
@@ -98,8 +100,8 @@ def check_sweep_file(out: Path, spec: Spec) -> None:
 
 
 def trial_state(folder: Path, seeds: tuple[int, ...]) -> str:
-    """FINISHED, RESUME or NEW, from the checkpoints of the trial's seed folders (and their group
-    manifest: a group write cut short is resumable, `hmp train --resume` finishes it)."""
+    """FINISHED, RESUME or NEW, from the checkpoints of the trial's seed folders and their group
+    manifest (a group write cut short is resumable: `hmp train --resume` finishes it)."""
     from hmp import checkpoint, run_dir
     runs = [folder / f"seed_{s}" for s in seeds]
     committed = len(runs) > 1 and (folder / run_dir.GROUP_MANIFEST).is_file()

@@ -57,7 +57,7 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
         print(f"hmp: warning: the last row of {path} is incomplete (cut off mid-write); left out", file=sys.stderr)
     scores, basis = normalize(final_returns(metrics, last_k), known_maxima(runs))
     final = Path(out_folder) if out_folder is not None else Path(folder) / REPORT
-    with tempfile.TemporaryDirectory(prefix=".report-", dir=folder) as staging:  # removed, whatever happens
+    with tempfile.TemporaryDirectory(prefix="hmp-report-") as staging:  # removed, whatever happens
         out = Path(staging)
         results = {
             "folder": str(folder), "last_k": last_k, "bootstrap_reps": reps,
