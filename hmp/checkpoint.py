@@ -256,7 +256,8 @@ class StopOnSignal:
         name = signal.Signals(signum).name
         if self.signum is not None:
             kept = (f"the checkpoint at env step {self.loop.saved_at} is kept: {resume_command(self.run)}"
-                    if self.loop.saved_at is not None else "no checkpoint was written yet")
+                    if self.loop.saved_at is not None else
+                    "no checkpoint was written yet; start again with --overwrite")
             raise Interrupted(f"stopped by a second {name} before the next checkpoint; {kept}", signum)
         self.signum = signum
         # os.write, not print: a handler may run while the main thread is printing (tqdm).

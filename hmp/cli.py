@@ -1,10 +1,12 @@
 """Command line: ``hmp train``, ``hmp eval``, ``hmp sweep``, ``hmp report``, ``hmp envs``, ``hmp presets``,
 ``hmp experiments``.
 
-Bad input (unknown environment, preset or config key, invalid head parameters, an --out folder
-holding another run, a missing or corrupt checkpoint to resume) prints one line on stderr and
-exits with status 2 before anything is written. A NaN or Inf during training exits with status 3,
-a run stopped by SIGINT / SIGTERM with 128 + the signal number, after writing a checkpoint.
+Bad input (unknown environment, preset or config key, a value outside its field's range, invalid
+head parameters, an --out folder holding another run or locked by another process, a missing or
+corrupt checkpoint or parameters file) prints one line on stderr and exits with status 2 before
+anything is written; so does a filesystem error (no space, read-only, ...), naming the file and
+how to go on. A NaN or Inf during training exits with status 3, a run stopped by SIGINT / SIGTERM
+with 128 + the signal number, after writing a checkpoint.
 """
 from __future__ import annotations
 
