@@ -181,7 +181,7 @@ def test_trials_default_to_every_variant():
     (dict(steps=1.5), "expected an integer"),
     (dict(overrides=["seed=3"]), "seed is set by the experiment"),
     (dict(overrides=["critic.nope=1"]), "unknown config key"),
-    (dict(overrides=["components.0.sigma_ini=0"]), "sigma_ini must be > 0"),
+    (dict(overrides=["components.0.sigma_ini=0"]), "agent.components.0.sigma_ini must be a finite number > 0, got 0.0"),
 ])
 def test_bad_trial_arguments_raise(kwargs, message):
     arguments = dict(tasks=["dmc:cartpole-swingup"], seeds=[0], steps=1000) | kwargs
