@@ -1,15 +1,18 @@
 """Command line: ``hmp train``, ``hmp eval``, ``hmp export``, ``hmp sweep``, ``hmp report``, ``hmp envs``, ``hmp presets``,
 ``hmp experiments``.
 
-Bad input (unknown environment, preset or config key, invalid head parameters, an --out folder
-holding another run, a missing or corrupt checkpoint to resume) prints one line on stderr and
-exits with status 2 before anything is written. A NaN or Inf during training exits with status 3,
-a run stopped by SIGINT / SIGTERM with 128 + the signal number, after writing a checkpoint.
+Bad input (unknown environment, preset or config key, a value outside its field's range, invalid
+head parameters, an --out folder holding another run or locked by another process, a missing or
+corrupt checkpoint or parameters file) prints one line on stderr and exits with status 2 before
+anything is written; so does a filesystem error (no space, read-only, ...), naming the file and
+how to go on. A NaN or Inf during training exits with status 3, a run stopped by SIGINT / SIGTERM
+with 128 + the signal number, after writing a checkpoint.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -21,8 +24,9 @@ EVAL_RULES = {"mode": "the mode of the most probable component", "mean": "the mi
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line instead of usage + message
-        raise _UsageError(f"{self.prog}: {message}")
+    def error(self, message):  # one line instead of usage + message; main adds the "hmp: error:" prefix
+        command = self.prog.partition(" ")[2]
+        raise _UsageError(f"{command}: {message}" if command else message)
 
 
 class _UsageError(Exception):
@@ -91,17 +95,30 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Seeds in one process: each holds its own environments and replay buffer in this process's memory,
+# and the vectorised learner's time grows linearly with them (README, Speed). More: more processes.
+MAX_SEEDS = 32
+
+
 def parse_seeds(spec: str) -> list[int]:
-    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine: ``"0-2,9"``."""
-    seeds = []
+    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine: ``"0-2,9"``.
+    At most MAX_SEEDS seeds, counted before any list is built (``0-10**12`` is refused at once)."""
+    from hmp.config import MAX_SEED
+    ranges = []
     for part in spec.split(","):
         low, dash, high = part.strip().partition("-")
         try:
-            seeds += list(range(int(low), int(high) + 1)) if dash else [int(low)]
+            ranges.append((int(low), int(high) if dash else int(low)))
         except ValueError:
             raise ValueError(f"--seeds {spec!r}: expected ranges and numbers like 0-4 or 0,3,7") from None
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ValueError(f"--seeds {spec!r}: expected distinct non-negative seeds, at least one")
+    count = sum(max(0, high - low + 1) for low, high in ranges)
+    if count > MAX_SEEDS:
+        raise ValueError(f"--seeds {spec!r}: {count} seeds, at most {MAX_SEEDS} train in one process (each keeps "
+                         "its environments and replay buffer in memory, and the learner's time grows with them); "
+                         "split them over several runs")
+    seeds = [seed for low, high in ranges for seed in range(low, high + 1)]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
+        raise ValueError(f"--seeds {spec!r}: expected distinct seeds in [0, {MAX_SEED}], at least one")
     return seeds
 
 
@@ -155,7 +172,7 @@ def _train(args) -> int:
     config, seeds = _resolve_train_config(args)
     if args.print_config:
         return _print_config(config)
-    from hmp import run_dir
+    from hmp import checkpoint, run_dir
     stamp = time.strftime("%Y%m%d-%H%M%S")
     env_slug, preset_slug = run_dir.slug(config.env), run_dir.slug(config.preset)
     if seeds is None:
@@ -168,11 +185,15 @@ def _train(args) -> int:
     for run in runs:
         if run.exists() and not run.is_dir():
             raise ValueError(f"--out {run} is a file, not a folder")
+        holder = run_dir.lock_holder(run)
+        if holder is not None:
+            raise run_dir.in_use(run, holder)
         if run_dir.holds_run(run) and not args.overwrite:
             where = run if seeds is None else run.parent
-            raise ValueError(f"{run} already holds a run; continue it with `hmp train --resume {where}` "
+            raise ValueError(f"{run} already holds a run; continue it with `{checkpoint.resume_command(where)}` "
                              "or start it again with --overwrite")
-    return _run_training(configs, runs, args)
+    with run_dir.locked(runs):
+        return _run_training(configs, runs, args)
 
 
 def seed_folders(folder: Path) -> list[Path]:
@@ -182,8 +203,9 @@ def seed_folders(folder: Path) -> list[Path]:
 
 
 def _resume(args) -> int:
-    """Checks, in order: no conflicting flags, the folder, its configs, their checkpoints (exit 2 each)."""
-    from hmp import checkpoint, run_dir
+    """Checks, in order: no conflicting flags, the folder, its lock, its configs, their checkpoints
+    (exit 2 each)."""
+    from hmp import run_dir
     flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
              "--seeds": args.seeds, "--config": args.config, "--steps": args.steps, "--out": args.out,
              "--set": args.overrides or None, "--overwrite": args.overwrite or None, "--log": args.log}
@@ -194,9 +216,18 @@ def _resume(args) -> int:
     if not folder.is_dir():
         raise ValueError(f"no run folder at {folder}")
     runs = [folder] if (folder / run_dir.CONFIG).exists() or not seed_folders(folder) else seed_folders(folder)
+    with run_dir.locked(runs):  # before reading: no other process may be writing the checkpoints
+        return _resume_locked(folder, runs, args)
+
+
+def _resume_locked(folder: Path, runs: list[Path], args) -> int:
+    from hmp import checkpoint, run_dir
+    if len(runs) > 1:  # a --seeds group: finish or undo a group checkpoint write cut short
+        checkpoint.recover_group(runs)
     configs, saved = [], []
     for run in runs:
         config, _ = run_dir.read_config(run)
+        config.validate()
         checkpoint_ = checkpoint.load(run)
         if checkpoint_.config != config:
             raise ValueError(f"{checkpoint.path(run)} was written with another config than "
@@ -210,7 +241,7 @@ def _resume(args) -> int:
         return 0
     if any(s.finished for s in saved) or len({s.env_steps for s in saved}) != 1:
         raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume them one by one "
-                         f"with `hmp train --resume {runs[0]}`")
+                         f"with `{checkpoint.resume_command(runs[0])}`")
     return _run_training(configs, runs, args, resume=saved)
 
 
@@ -245,9 +276,9 @@ def _eval(args) -> int:
         raise ValueError("--episodes must be >= 1")
     run = Path(args.run)
     config, _ = run_dir.read_config(run)
-    params = run_dir.load_params(run)["policy"]
     env = make_env(config.env, args.seed, config.action_repeat)
     mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
+    params = run_dir.load_policy_params(run, policy_net, env.spec.obs_dim)
     rule = args.action or config.eval_action
     policy = Actor(mixture, policy_net).make_policy(rule)
     if args.zero_action:
@@ -261,7 +292,7 @@ def _eval(args) -> int:
             raise ValueError("--video-frames must be >= 1")
         recorder = Recorder(env, policy, mixture.num_components, max_frames=args.video_frames)
         env, policy = recorder, recorder.policy
-    result = run_episodes(env, policy, jax.tree.map(np.asarray, params), args.episodes, mixture.num_components,
+    result = run_episodes(env, policy, params, args.episodes, mixture.num_components,
                           jax.random.PRNGKey(args.seed))
     if recorder is not None:
         print(f"wrote {args.video} ({recorder.write(args.video)} frames of {recorder.size[0]}x{recorder.size[1]})")
@@ -332,6 +363,11 @@ def main(argv: list[str] | None = None) -> int:
         return commands[args.command](args)
     except (_UsageError, ValueError, FileNotFoundError) as error:  # FileNotFoundError: e.g. no robot model
         print(f"hmp: error: {error}", file=sys.stderr)
+        return USAGE_ERROR
+    except OSError as error:  # outside training (which says what its checkpoint keeps): folders, eval, report, sweep
+        command = shlex.join(["hmp", *(sys.argv[1:] if argv is None else argv)])
+        print(f"hmp: error: {error.filename or 'a file'}: {error.strerror or error}; what was written before is kept; "
+              f"once that is fixed, run the command again: {command}", file=sys.stderr)
         return USAGE_ERROR
     except KeyboardInterrupt:  # outside training (which checkpoints first), e.g. while compiling
         print("hmp: interrupted", file=sys.stderr)

@@ -68,7 +68,7 @@ def load_policy(run, action: str | None = None) -> Policy:
         raise ValueError(f"deterministic action rule must be mode or mean, got {rule!r}")
     mixture, policy_net, _ = build_networks(config.agent, spec["action_dim"])
     actor = Actor(mixture, policy_net)
-    params = jax.tree.map(jnp.asarray, run_dir.load_params(run)["policy"])
+    params = jax.tree.map(jnp.asarray, run_dir.load_policy_params(run, policy_net, spec["obs_dim"]))
     return Policy(config, spec["obs_dim"], spec["action_dim"], rule, params, actor.make_policy(rule),
                   actor.make_policy("sample"))
 

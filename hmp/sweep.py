@@ -9,10 +9,12 @@ one process, ``hmp train --seeds``) run into one sweep folder, locally or on a R
     SWEEP_DIR/ray/                             Ray Tune's storage (``--ray-address`` only)
 
 Re-running the same command resumes the sweep; a sweep.json written by another command is
-refused. Each trial's state is read from its seeds' checkpoints (the seeds train in lockstep and
-checkpoint together): finished when every seed's is marked finished (skipped), resumable when
-every seed has one (``hmp train --resume TRIAL_DIR``), new otherwise (started afresh with
-``--overwrite``: before its first checkpoint a trial has nothing to keep).
+refused, and so is a second sweep process on the folder (its lock, run_dir.locked). Each
+trial's state is read from its seeds' checkpoints (the seeds train in lockstep and checkpoint
+together): finished when every seed's is marked finished (skipped), resumable when every seed
+has one or a group write was cut short (``hmp train --resume TRIAL_DIR`` finishes it), new
+otherwise (started afresh with ``--overwrite``: before its first checkpoint a trial has nothing
+to keep).
 
 Locally at most ``--parallel`` trial processes run at once (default half the cores; OpenMP / BLAS
 pools share the cores out, XLA's are left alone), each in its own session, so a Ctrl-C reaches the
@@ -100,10 +102,12 @@ def check_sweep_file(out: Path, spec: Spec) -> None:
 
 
 def trial_state(folder: Path, seeds: tuple[int, ...]) -> str:
-    """FINISHED, RESUME or NEW, from the checkpoints of the trial's seed folders."""
-    from hmp import checkpoint
+    """FINISHED, RESUME or NEW, from the checkpoints of the trial's seed folders and their group
+    manifest (a group write cut short is resumable: `hmp train --resume` finishes it)."""
+    from hmp import checkpoint, run_dir
     runs = [folder / f"seed_{s}" for s in seeds]
-    if not all(checkpoint.path(run).is_file() for run in runs):  # the seeds checkpoint together
+    committed = len(runs) > 1 and (folder / run_dir.GROUP_MANIFEST).is_file()
+    if not committed and not all(checkpoint.path(run).is_file() for run in runs):  # the seeds checkpoint together
         return NEW
 
     def finished(run: Path) -> bool:
@@ -260,6 +264,11 @@ def _ray_trial(config: dict, jobs: list[dict], threads: int, stop_file: str) -> 
     tune.report({"exit_code": process.returncode})
 
 
+def _import_ray():
+    """(ray, ray.tune), or ValueError saying how to install them."""
+    return require("ray", "ray", "hmp sweep --ray-address"), require("ray.tune", "ray", "hmp sweep --ray-address")
+
+
 def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int | None, storage: Path,
             name: str) -> tuple[dict[str, int], int | None]:
     """Run the jobs as Ray Tune trials; returns each finished job's exit status and the signal that
@@ -270,8 +279,7 @@ def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int 
     process, which checkpoints, and trials not started yet do not start. Tune's own Ctrl-C handler
     is off: ending the workers would kill their processes before they checkpoint. A second signal
     stops at once (KeyboardInterrupt; the trials keep their previous checkpoints)."""
-    ray = require("ray", "ray", "hmp sweep --ray-address")
-    tune = require("ray.tune", "ray", "hmp sweep --ray-address")
+    ray, tune = _import_ray()
     for job in jobs:
         job.prepare()
     stop_file = storage / "stop"
@@ -337,7 +345,18 @@ def main(args: argparse.Namespace) -> int:
     spec = Spec(args.experiment, tuple(args.tasks), tuple(parse_seeds(args.seeds)), args.steps, tuple(args.overrides),
                 tuple(args.variants))
     out = Path(args.out or f"sweeps/{spec.experiment}")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
+    if args.ray_address is not None:
+        _import_ray()  # before sweep.json is written
     jobs = plan(spec, out)
+    from hmp import run_dir
+    with run_dir.locked([out]):  # one sweep process per sweep folder
+        return _run(spec, out, jobs, args)
+
+
+def _run(spec: Spec, out: Path, jobs: list[Job], args: argparse.Namespace) -> int:
+    """Write (or check) sweep.json, run the unfinished trials, say how the sweep ended."""
     check_sweep_file(out, spec)
     todo = [job for job in jobs if job.state != FINISHED]
     print(f"sweep {spec.experiment} in {out}: {len(jobs)} trials, {len(jobs) - len(todo)} finished, "
