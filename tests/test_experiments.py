@@ -76,12 +76,15 @@ def test_learner_initialises_on_a_random_mixture():
     assert set(state.policy["params"]) == {"selector"} | {f"component_{i}" for i in range(5)}
     params = policy_net.apply(state.policy, np.ones((64, 3), np.float32))
     action, component = mixture.sample(jax.random.PRNGKey(1), params)
-    assert action.shape == (64, 2) and np.all(np.abs(action) <= 1.0)
+    assert action.shape == (64, 2) and np.isfinite(action).all()
     assert set(np.asarray(component)) <= set(range(5))
+    bounded = np.array([agent.components[c].kind != "gaussian" for c in np.asarray(component)])
+    assert np.all(np.abs(np.asarray(action)[bounded]) <= 1.0)  # only Gaussian samples are unbounded
 
 
 def test_distractors_start_as_documented():
-    """Random corners, wide clipped noise and the zero action (and they are frozen: learning rate 1e-7)."""
+    """Random corners, wide noise that the environment clips to the bounds and the zero action (and
+    they are frozen: learning rate 1e-7)."""
     agent = AgentConfig(components=experiments.DISTRACTORS)
     mixture, policy_net, _ = build_networks(agent, 3)
     params = policy_net.apply(policy_net.init(jax.random.PRNGKey(0), np.zeros((1, 4))),
@@ -89,7 +92,7 @@ def test_distractors_start_as_documented():
     keys = jax.random.split(jax.random.PRNGKey(2), 3)
     corners, noise, zero = (np.asarray(h.sample(k, p)) for h, k, p in zip(mixture.heads, keys, params["components"]))
     assert set(np.unique(corners)) == {-1.0, 1.0} and abs(corners.mean()) < 0.1
-    assert 0.65 < np.mean(np.abs(noise) == 1.0) < 0.85  # P(|N(0, 3^2)| > 1) = 0.74
+    assert 0.65 < np.mean(np.abs(noise) > 1.0) < 0.85  # P(|N(0, 3^2)| > 1) = 0.74: executed at a bound
     assert np.all(zero == 0.0)
     assert all(h.learning_rate <= 1e-7 for h in experiments.DISTRACTORS)
 
