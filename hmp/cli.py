@@ -287,7 +287,7 @@ def _eval(args) -> int:
     if args.video:
         from hmp.extras import require
         from hmp.video import Recorder
-        require("imageio_ffmpeg", "video", "hmp eval --video")  # before any episode runs
+        require("imageio_ffmpeg", "video", "--video")  # before any episode runs
         if args.video_frames < 1:
             raise ValueError("--video-frames must be >= 1")
         recorder = Recorder(env, policy, mixture.num_components, max_frames=args.video_frames)

@@ -18,9 +18,9 @@ POLICY_LOSSES = ("mpo", "ddpg")
 # acts at a time, the paper's Figure 2 view), or "mean", the mixture's expected action sum_i piH(i|s) E_i[a].
 EVAL_ACTIONS = ("mode", "mean")
 LOGGERS = ("tensorboard", "wandb")  # RunConfig.log; hmp/loggers.py writes them
-# The largest run seed: the evaluation environment is seeded 10_000 above it, and JAX's PRNGKey
-# and the environments' generators take 32-bit signed seeds.
-MAX_SEED = 2**31 - 1 - 10_000
+# The largest run seed: JAX's PRNGKey and the environments take 32-bit seeds, and the evaluation
+# environments' seeds (train.evaluation_seed) are drawn from [2^31, 2^32), above every run seed.
+MAX_SEED = 2**31 - 1
 
 
 @dataclasses.dataclass(frozen=True)

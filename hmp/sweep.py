@@ -266,7 +266,7 @@ def _ray_trial(config: dict, jobs: list[dict], threads: int, stop_file: str) -> 
 
 def _import_ray():
     """(ray, ray.tune), or ValueError saying how to install them."""
-    return require("ray", "ray", "hmp sweep --ray-address"), require("ray.tune", "ray", "hmp sweep --ray-address")
+    return require("ray", "ray", "--ray-address"), require("ray.tune", "ray", "--ray-address")
 
 
 def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int | None, storage: Path,

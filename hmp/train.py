@@ -51,6 +51,12 @@ def _scalar_metrics(metrics: dict) -> dict:
     return out
 
 
+def evaluation_seed(seed: int) -> int:
+    """The evaluation environment's seed for run seed ``seed``: from its own SeedSequence stream,
+    in [2^31, 2^32), so it never equals a run seed (all below 2^31) nor another run's training env."""
+    return 2**31 + int(np.random.SeedSequence(seed, spawn_key=(1,)).generate_state(1)[0] >> 1)
+
+
 def seed_slice(tree, i: int):
     """Seed i's part of a pytree stacked along a leading seed axis."""
     return jax.tree.map(lambda x: x[i], tree)
@@ -107,8 +113,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
     check_group(configs)
     first = configs[0]
     agent, repeat, lp = first.agent, first.action_repeat, first.agent.learner
-    # Per seed: the training environment, then the evaluation one (seeded 10_000 apart).
-    envs = [(make_env(c.env, c.seed, repeat), make_env(c.env, c.seed + 10_000, repeat)) for c in configs]
+    # Per seed: the training environment, then the evaluation one (its seed from its own stream).
+    envs = [(make_env(c.env, c.seed, repeat), make_env(c.env, evaluation_seed(c.seed), repeat)) for c in configs]
     spec = envs[0][0].spec
     mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
     learner = Learner(agent, mixture, policy_net, critic_net)

@@ -63,8 +63,8 @@ class Recorder:
 
     def write(self, path, fps: int = 30) -> int:
         """Encode the frames as H.264 (imageio's ffmpeg); returns the number of frames."""
-        imageio = require("imageio", "video", "hmp eval --video")
-        require("imageio_ffmpeg", "video", "hmp eval --video")
+        imageio = require("imageio", "video", "--video")
+        require("imageio_ffmpeg", "video", "--video")
         with imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=1) as writer:
             for frame in self.frames:
                 writer.append_data(frame)

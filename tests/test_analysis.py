@@ -51,7 +51,8 @@ def _write_run(run, task: str, variant: str, seed: int, params: tuple) -> None:
     writer = run_dir.MetricsWriter(run / run_dir.METRICS)
     usage = USAGE[task, variant][seed]
     for k, steps in enumerate(STEPS):
-        row = {"env_steps": steps, "eval_return": RETURNS[task, variant][seed, k], "eval_return_std": 1.0}
+        row = {"env_steps": steps, "eval_return": RETURNS[task, variant][seed, k], "eval_return_std": 1.0,
+               "eval_return_sample": 0.5 * RETURNS[task, variant][seed, k] + 3.0}
         row |= {f"eval_usage_{i}": u for i, u in enumerate(usage[k])}
         if k > 0:  # the learner's metrics start after the first evaluation
             row |= {f"train_usage_{i}": u / 2 + 0.25 for i, u in enumerate(usage[k])}
@@ -255,8 +256,11 @@ def test_write_report_files_and_numbers(sweep):
         assert entry["final_std"] == pytest.approx(final.std())
         assert (entry["best_mean"], entry["best_steps"]) == (pytest.approx(curve.max()), STEPS[curve.argmax()])
         assert entry["seeds"] == list(SEEDS) and entry["final_returns"] == pytest.approx(final.tolist())
-        assert (f"| {variant} | {final.mean():.1f} ± {final.std():.1f} | {curve.max():.1f} at "
-                f"{STEPS[curve.argmax()]} | 3 | {STEPS[-1]} | {final.mean() / 1000:.3f} |") in markdown
+        sampled = 0.5 * final + 3.0
+        assert (entry["sample_final_mean"], entry["sample_final_std"]) == (pytest.approx(sampled.mean()),
+                                                                           pytest.approx(sampled.std()))
+        assert (f"| {variant} | {final.mean():.1f} ± {final.std():.1f} | {sampled.mean():.1f} ± {sampled.std():.1f} | "
+                f"{curve.max():.1f} at {STEPS[curve.argmax()]} | 3 | {STEPS[-1]} | {final.mean() / 1000:.3f} |") in markdown
     for variant in VARIANTS:
         scores = np.concatenate([RETURNS[t, variant][:, -1] for t in TASKS]) / 1000
         assert results["aggregate"][variant]["iqm"] == pytest.approx(trim_mean(scores, 0.25))

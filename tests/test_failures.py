@@ -137,7 +137,7 @@ def test_a_sweep_onto_a_file_or_without_ray_is_refused_before_writing(tmp_path, 
     assert "--out" in one_error_line(capsys)
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
     assert main(sweep_args(tmp_path / "sweep") + ["--ray-address", "local"]) == 2
-    assert "Ray is not installed" in one_error_line(capsys)
+    assert '--ray-address needs ray: pip install "hmp-jax[ray]"' in one_error_line(capsys)
     assert not (tmp_path / "sweep").exists()  # no sweep.json
 
 

@@ -234,7 +234,7 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, mon
 
 def test_ray_mode_without_ray_says_how_to_install_it(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
-    with pytest.raises(ValueError, match=r'hmp sweep --ray-address needs ray: pip install "hmp-jax\[ray\]"'):
+    with pytest.raises(ValueError, match=r'--ray-address needs ray: pip install "hmp-jax\[ray\]"'):
         sweep.run_ray([], "local", 1.0, None, tmp_path, "smoke")
 
 

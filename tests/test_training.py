@@ -108,3 +108,14 @@ def test_unconditional_selector_ignores_the_state_and_still_learns_its_logits():
         state, metrics = step_fn(state, batch)
     assert np.isfinite(float(metrics["policy_loss"]))
     assert not np.allclose(np.asarray(state.policy["params"]["selector"]["logits"]), before)
+
+
+def test_evaluation_seeds_come_from_their_own_stream():
+    """An evaluation environment's seed is drawn above every run seed, so it is never any run's
+    training seed; it is fixed per run seed and differs between run seeds."""
+    from hmp.config import MAX_SEED
+    from hmp.train import evaluation_seed
+    seeds = [0, 1, 2, 3, 10_000, 12345, MAX_SEED]
+    drawn = [evaluation_seed(s) for s in seeds]
+    assert all(MAX_SEED < d < 2**32 for d in drawn)
+    assert len(set(drawn)) == len(seeds) and drawn == [evaluation_seed(s) for s in seeds]

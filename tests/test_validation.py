@@ -82,7 +82,7 @@ def test_config_file_with_nan_is_refused(tmp_path, capsys):
 @pytest.mark.parametrize("spec, message", [
     ("0-100000", f"100001 seeds, at most {MAX_SEEDS} train in one process (each keeps its environments"),
     ("0-1000000000000", f"1000000000001 seeds, at most {MAX_SEEDS}"),  # counted, never listed
-    ("2147483000", "expected distinct seeds in [0, 2147473647]"),
+    ("2147483648", "expected distinct seeds in [0, 2147483647]"),
 ])
 def test_seeds_per_process_and_seed_values_are_bounded(spec, message, tmp_path, capsys):
     err = refused(capsys, train_args(tmp_path / "run", extra=["--seeds", spec]), tmp_path / "run")

@@ -62,7 +62,7 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
         results = {
             "folder": str(folder), "last_k": last_k, "bootstrap_reps": reps,
             "tasks": {task: {"normalization": basis[task], "variants": summary}
-                      for task, summary in _task_summaries(metrics, scores).items()},
+                      for task, summary in _task_summaries(metrics, scores, last_k).items()},
             "aggregate": aggregate(scores, reps).to_dict(orient="index"),
             "figures": {"curves": {task: p.name for task, p in plot_curves(metrics, out).items()},
                         "usage": [{"task": task, "variant": variant, "png": p.name}
@@ -79,11 +79,15 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
     return final / MARKDOWN
 
 
-def _task_summaries(metrics, scores) -> dict[str, dict[str, dict]]:
+def _task_summaries(metrics, scores, last_k: int = 1) -> dict[str, dict[str, dict]]:
     """task -> variant -> final return mean and std over seeds, the best point of the
-    mean-over-seeds curve, the seeds, their final returns, scores and env steps."""
+    mean-over-seeds curve, the seeds, their final returns, scores and env steps; and where the runs
+    logged it, the final stochastic return (eval_return_sample) mean and std over seeds."""
     from hmp.analysis.curves import curve_stats
+    from hmp.analysis.scores import final_returns
     curves = curve_stats(metrics).groupby(["task", "variant"])
+    sampled = (final_returns(metrics.dropna(subset=["eval_return_sample"]), last_k, "eval_return_sample")
+               .groupby(["task", "variant"])["final_return"] if "eval_return_sample" in metrics else None)
     summaries: dict[str, dict[str, dict]] = {}
     for (task, variant), rows in scores.groupby(["task", "variant"]):
         curve = curves.get_group((task, variant))
@@ -94,6 +98,10 @@ def _task_summaries(metrics, scores) -> dict[str, dict[str, dict]]:
             "score_mean": float(rows["score"].mean()), "seeds": [int(s) for s in rows["seed"]],
             "final_returns": [float(r) for r in rows["final_return"]],
             "env_steps": [int(s) for s in rows["env_steps"]]}
+        if sampled is not None and (task, variant) in sampled.groups:
+            values = sampled.get_group((task, variant))
+            summaries[task][variant] |= {"sample_final_mean": float(values.mean()),
+                                         "sample_final_std": float(values.std(ddof=0))}
     return summaries
 
 
@@ -143,8 +151,9 @@ def _markdown(results: dict) -> str:
     k = results["last_k"]
     final = "final evaluation" if k == 1 else f"mean of the last {k} evaluations"
     lines = [f"# Results: {results['folder']}", "",
-             f"Final return: the {final} of each run; mean ± std over seeds (numpy std, ddof=0). Best: the "
-             "highest point of the mean-over-seeds learning curve. Score: the final return normalised per task "
+             f"Final return: the {final} of each run, acting by the run's deterministic rule (eval_action); "
+             "sampled: the same for the stochastic return (eval_return_sample); mean ± std over seeds (numpy std, "
+             "ddof=0). Best: the highest point of the mean-over-seeds learning curve. Score: the final return normalised per task "
              "(line under each task's heading).", ""]
     lines += [f"Still being trained ({holder}): {path}; its rows so far are reported." for path, holder in
               results["in_training"].items()]
@@ -155,10 +164,13 @@ def _markdown(results: dict) -> str:
     figures = results["figures"]
     for task, entry in results["tasks"].items():
         lines += [f"## {task}", "", f"Score normalisation: {entry['normalization']}.", "",
-                  "| variant | final return (mean ± std) | best | seeds | steps | score |", "|---" * 6 + "|"]
+                  "| variant | final return (mean ± std) | sampled (mean ± std) | best | seeds | steps | score |",
+                  "|---" * 7 + "|"]
         for variant, v in entry["variants"].items():
-            lines.append(f"| {variant} | {v['final_mean']:.1f} ± {v['final_std']:.1f} | {v['best_mean']:.1f} at "
-                         f"{v['best_steps']} | {len(v['seeds'])} | {_steps(v['env_steps'])} | {v['score_mean']:.3f} |")
+            sampled = (f"{v['sample_final_mean']:.1f} ± {v['sample_final_std']:.1f}" if "sample_final_mean" in v
+                       else "–")
+            lines.append(f"| {variant} | {v['final_mean']:.1f} ± {v['final_std']:.1f} | {sampled} | {v['best_mean']:.1f} "
+                         f"at {v['best_steps']} | {len(v['seeds'])} | {_steps(v['env_steps'])} | {v['score_mean']:.3f} |")
         lines += ["", f"![learning curves]({figures['curves'][task]})", ""]
         for f in (f for f in figures["usage"] if f["task"] == task):
             lines += [f"![usage {f['variant']}]({f['png']})", ""]
@@ -195,6 +207,6 @@ def main(args) -> int:
     """``hmp report``: write the report and print the path of results.md."""
     from hmp.extras import require
     for module in ("pandas", "matplotlib", "rliable", "sklearn"):
-        require(module, "report", "hmp report")
+        require(module, "report", "the report")
     print(write_report(args.folder, args.out, args.episode_variant, tsne=not args.no_tsne, last_k=args.last_k))
     return 0

@@ -19,13 +19,14 @@ from hmp.analysis.runs import KEYS, Run
 UNIT_REWARD_FAMILIES = ("dmc", "anymal")
 
 
-def final_returns(metrics: pd.DataFrame, last_k: int = 1) -> pd.DataFrame:
-    """One row per run: task, variant, seed, final_return, env_steps (of its last evaluation)."""
+def final_returns(metrics: pd.DataFrame, last_k: int = 1, column: str = "eval_return") -> pd.DataFrame:
+    """One row per run: task, variant, seed, final_return (of ``column``: the deterministic return,
+    or ``eval_return_sample``), env_steps (of its last evaluation)."""
     if last_k < 1:
         raise ValueError(f"last_k must be >= 1, got {last_k}")
     last = metrics.sort_values(KEYS + ["env_steps"]).groupby(KEYS, sort=True).tail(last_k)
     grouped = last.groupby(KEYS, sort=True)
-    return pd.DataFrame({"final_return": grouped["eval_return"].mean(),
+    return pd.DataFrame({"final_return": grouped[column].mean(),
                          "env_steps": grouped["env_steps"].max()}).reset_index()
 
 

@@ -61,7 +61,7 @@ def task_names() -> list[str]:
 def scene_path() -> Path:
     """The Menagerie scene (floor, lights, robot): from ``$MENAGERIE_ROOT`` when set, else the
     package's download cache, fetched on first use."""
-    menagerie = require("mujoco_menagerie", "anymal", "anymal environments")
+    menagerie = require("mujoco_menagerie", "anymal", "anymal:<task>")
     try:
         path = menagerie.get(ROBOT).xml("scene")
         problem = None if path.is_file() else f"{path} does not exist"

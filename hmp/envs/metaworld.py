@@ -16,7 +16,7 @@ from hmp.extras import require
 
 
 def task_names() -> list[str]:
-    metaworld = require("metaworld", "metaworld", "Meta-World environments")
+    metaworld = require("metaworld", "metaworld", "metaworld:<task>")
     return sorted(metaworld.ALL_V3_ENVIRONMENTS)
 
 
@@ -25,7 +25,7 @@ class MetaworldEnv:
 
     def __init__(self, task: str, seed: int):
         import gymnasium
-        require("metaworld", "metaworld", "Meta-World environments")  # registers the Meta-World/* ids
+        require("metaworld", "metaworld", "metaworld:<task>")  # registers the Meta-World/* ids
         # The checker only warns that Meta-World's observations leave their declared Box.
         self._env = gymnasium.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True)
         space = self._env.action_space
