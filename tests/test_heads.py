@@ -254,16 +254,20 @@ def test_discrete_density_options_and_gaussian_has_no_clipping_switch():
 
 
 # ----- sampling ------------------------------------------------------------------------------------
+def extreme_samples(kind, kw, dim, seed):
+    """(raw, samples [N_SAMPLE, D]) of raw outputs drawn at scale 3: extreme shapes / logits /
+    means far outside [-1, 1]; the samples checked finite and of the right shape."""
+    head = make_head(kind, dim, **kw)
+    raw = draw_raw(kind, head, np.random.default_rng(seed), N_SAMPLE, scale=3.0)
+    action = sample(head, key(seed), raw)
+    assert action.shape == (N_SAMPLE, dim) and np.all(np.isfinite(action))
+    return raw, action
+
+
 @cases("kumaraswamy", "categorical", "discrete_gaussian")
 def test_samples_lie_inside_action_box(kind, kw, dim):
-    head = make_head(kind, dim, **kw)
     for seed in SEEDS:
-        rng = np.random.default_rng(seed)
-        # Scale 3 gives extreme shapes / logits / discrete-Gaussian means far outside [-1, 1].
-        raw = draw_raw(kind, head, rng, N_SAMPLE, scale=3.0)
-        action = sample(head, key(seed), raw)
-        assert action.shape == (N_SAMPLE, dim)
-        assert np.all(np.isfinite(action))
+        _, action = extreme_samples(kind, kw, dim, seed)
         assert np.all(np.abs(action) <= 1.0)
         if kind in ("categorical", "discrete_gaussian"):
             # Discrete samples are exactly bin values.
@@ -274,13 +278,8 @@ def test_samples_lie_inside_action_box(kind, kw, dim):
 def test_gaussian_samples_are_unclipped(kind, kw, dim):
     """Samples are mean + scale * noise exactly as drawn: no clipping to the action box (only the
     environment and the critic clip), so means far outside [-1, 1] give samples far outside."""
-    head = make_head(kind, dim, **kw)
     for seed in SEEDS:
-        rng = np.random.default_rng(seed)
-        raw = draw_raw(kind, head, rng, N_SAMPLE, scale=3.0)
-        action = sample(head, key(seed), raw)
-        assert action.shape == (N_SAMPLE, dim)
-        assert np.all(np.isfinite(action))
+        raw, action = extreme_samples(kind, kw, dim, seed)
         assert np.mean(np.abs(action) > 1.0) > 0.2  # means ~ N(0, 3): most draws end up outside
         assert np.all(np.abs(action) != 1.0)  # no point mass on the bounds
         ref = ref_params(kind, kw, raw, dim)
