@@ -5,8 +5,9 @@
 
 Prints tables and writes JSON: learner updates/s per preset at the default sizes, the update's
 achieved GFLOP/s (XLA's FLOP count of the compiled update / measured time), a 2048x2048 float32
-matmul's GFLOP/s measured in the same run, and end-to-end environment steps/s while training.
-Then the cost of S seeds vectorised in one process (hmp train --seeds) against one seed: the
+matmul's GFLOP/s measured in the same run, end-to-end environment steps/s while training, and
+where a training second goes (environment, acting call, replay sampling, learner call, evaluation,
+checkpoints; train.PhaseTimer). Then the cost of S seeds vectorised in one process (hmp train --seeds) against one seed: the
 vmapped learner call and end-to-end training, each as time for S seeds / time for one.
 """
 from __future__ import annotations
@@ -28,7 +29,7 @@ from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import build_networks
 from hmp.replay import SequenceReplay
-from hmp.train import stack_seeds, train, train_seeds
+from hmp.train import PhaseTimer, stack_seeds, train_seeds
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 20) -> float:
@@ -77,16 +78,25 @@ def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None
             "batch": lp.batch_size, "sequence": T, "samples": agent.mpo.num_samples}
 
 
-def training_speed(name: str, env_name: str, steps: int, seeds: int = 1) -> float:
-    """End-to-end env steps/s of each seed, ``seeds`` of them trained together (train_seeds)."""
+def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdown: dict | None = None) -> float:
+    """End-to-end env steps/s of each seed, ``seeds`` of them trained together (train_seeds).
+
+    ``breakdown``: filled with the share of the measured time (after the step-0 evaluation and the
+    first compilations) spent in each phase of the loop (train.PhaseTimer), "other" the rest."""
     base = apply_overrides(RunConfig(env=env_name, preset=name, steps=steps, eval_every=10 * steps, eval_episodes=1,
                                      agent=preset(name)), ["learner.min_replay=500"])
     configs = [dataclasses.replace(base, seed=s) for s in range(seeds)]
+    timer = PhaseTimer()
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        results = train_seeds(configs, [Path(tmp) / f"seed_{s}" for s in range(seeds)], progress=False)
+        results = train_seeds(configs, [Path(tmp) / f"seed_{s}" for s in range(seeds)], progress=False, timer=timer)
         total = time.perf_counter() - start
     eval_time = results[0][0]["wall_time_s"]  # the step-0 evaluations and compilation happen before acting
+    if breakdown is not None:
+        measured = total - eval_time
+        phases = dict(timer.seconds, evaluation=timer.seconds["evaluation"] - eval_time)
+        breakdown |= {phase: seconds / measured for phase, seconds in sorted(phases.items())}
+        breakdown["other"] = 1.0 - sum(breakdown.values())
     return steps / (total - eval_time)
 
 
@@ -122,7 +132,9 @@ def main() -> None:
     rows = []
     for name in args.presets:
         row = learner_speed(name, args.env, args.calls)
-        row["train_env_steps_per_s"] = training_speed(name, args.env, args.train_steps) if args.train_steps else None
+        row["phases"] = {}
+        row["train_env_steps_per_s"] = (training_speed(name, args.env, args.train_steps, breakdown=row["phases"])
+                                        if args.train_steps else None)
         rows.append(row)
     print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, "
           f"{jax.device_count()} x {jax.devices()[0].device_kind}; env {args.env}")
@@ -132,6 +144,12 @@ def main() -> None:
         e2e = f"{r['train_env_steps_per_s']:.0f}" if r["train_env_steps_per_s"] else "-"
         print(f"{r['preset']:10} {r['updates_per_s']:10.1f} {r['ms_per_update']:10.1f} {r['gflop_per_update']:10.2f} "
               f"{r['gflops']:8.1f} {100 * r['gflops'] / ceiling:8.1f}% {e2e:>18}")
+    if args.train_steps:
+        phases = sorted({phase for r in rows for phase in r["phases"]})
+        print("\nwhere a training second goes (share of the end-to-end time, step-0 evaluation excluded):")
+        print(f"{'preset':10} " + " ".join(f"{p:>16}" for p in phases))
+        for r in rows:
+            print(f"{r['preset']:10} " + " ".join(f"{100 * r['phases'].get(p, 0.0):15.1f}%" for p in phases))
     seed_rows = []
     if args.seeds:
         counts = sorted(set(args.seeds) | {1})

@@ -10,6 +10,7 @@ separate run with that seed up to float rounding. One seed is the case S = 1 (``
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import math
@@ -102,15 +103,35 @@ def train(config: RunConfig, run: Path, progress: bool = True,
     return train_seeds([config], [run], progress, None if resume is None else [resume])[0]
 
 
+class PhaseTimer:
+    """Wall seconds spent in each phase of the training loop (``with timer("act"): ...``), for the
+    benchmark's breakdown of a training second. JAX dispatches asynchronously: a learner call's time
+    lands where its results are fetched (``jax.device_get``), which is inside the same phase."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = collections.defaultdict(float)
+
+    @contextlib.contextmanager
+    def __call__(self, phase: str):
+        begin = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[phase] += time.perf_counter() - begin
+
+
 def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = True,
-                resume: list[checkpoint.Checkpoint] | None = None) -> list[list[dict]]:
+                resume: list[checkpoint.Checkpoint] | None = None,
+                timer: PhaseTimer | None = None) -> list[list[dict]]:
     """Train the seeds of ``configs`` together, seed i into the folder ``runs[i]``; returns each
     seed's evaluation rows.
 
     ``resume``: each seed's checkpoint (``hmp train --resume``); the run continues from them exactly.
+    ``timer``: a PhaseTimer that collects the time per phase (benchmarks/learner_speed.py).
     Raises NonFiniteError for a NaN or Inf, checkpoint.Interrupted after SIGINT or SIGTERM.
     """
     check_group(configs)
+    timer = PhaseTimer() if timer is None else timer
     first = configs[0]
     agent, repeat, lp = first.agent, first.action_repeat, first.agent.learner
     # Per seed: the training environment, then the evaluation one (its seed from its own stream).
@@ -239,26 +260,32 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                     loop.next_checkpoint = (loop.env_steps // first.checkpoint_every + 1) * first.checkpoint_every
                     sync_counters()
                 if due or stop.signum:
-                    save_checkpoints()
+                    with timer("checkpoint"):
+                        save_checkpoints()
                 if stop.signum:  # SIGINT or SIGTERM came during the episode
                     raise stop.interrupted()
             for seed in seeds:
                 if seed.obs is None:
-                    seed.obs = seed.env.reset()
+                    with timer("environment"):
+                        seed.obs = seed.env.reset()
                     if not np.isfinite(seed.obs).all():
                         raise non_finite(f"observation from the environment's reset{where(seed)}")
             if loop.env_steps >= loop.next_eval:
-                evaluate()
+                with timer("evaluation"):
+                    evaluate()
                 loop.next_eval += first.eval_every
                 sync_counters()
             if loop.env_steps >= first.steps:
                 break
             observations = np.stack([seed.obs for seed in seeds])  # [S, O]
-            actions, log_probs, _ = jax.device_get(act(state.target_policy, observations, act_keys, loop.agent_steps))
+            with timer("acting"):
+                actions, log_probs, _ = jax.device_get(act(state.target_policy, observations, act_keys,
+                                                           loop.agent_steps))
             for seed, action, log_prob in zip(seeds, actions, log_probs):
                 if not np.isfinite(action).all():  # e.g. a head's parameters overflowed: stop before acting
                     raise non_finite(f"action from the policy at agent step {loop.agent_steps}{where(seed)}")
-                step = seed.env.step(action)
+                with timer("environment"):
+                    step = seed.env.step(action)
                 if not math.isfinite(step.reward):  # stop before it enters the replay
                     raise non_finite(f"reward from the environment{where(seed)}")
                 if not np.isfinite(step.obs).all():
@@ -275,10 +302,12 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
             sync_counters()
 
             if loop.agent_steps >= lp.min_replay and loop.agent_steps % call_period == 0:
-                batches = stack_seeds([seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call)
-                                       for seed in seeds])  # {field: [S, K, T, B, ...]}
-                state, metrics = learner_step(state, batches)
-                metrics = jax.device_get(metrics)
+                with timer("replay sampling"):
+                    batches = stack_seeds([seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call)
+                                           for seed in seeds])  # {field: [S, K, T, B, ...]}
+                with timer("learner"):  # the call, and waiting for its metrics (host <- device)
+                    state, metrics = learner_step(state, batches)
+                    metrics = jax.device_get(metrics)
                 for i, seed in enumerate(seeds):
                     seed.loop.train_metrics = _scalar_metrics(seed_slice(metrics, i))
                     bad = [k for k, v in seed.loop.train_metrics.items() if not np.isfinite(v)]
@@ -290,7 +319,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                 bar.set_postfix(ret=returns, sps=f"{loop.env_steps / (time.time() - start):.0f}", refresh=False)
         for i, seed in enumerate(seeds):
             run_dir.save_params(seed.run, seed_slice(state.target_policy, i), seed_slice(state.target_critic, i))
-        save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
+        with timer("checkpoint"):
+            save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
     for seed in seeds:
         seed.writer.close()
         seed.env.close()

@@ -119,3 +119,19 @@ def test_evaluation_seeds_come_from_their_own_stream():
     drawn = [evaluation_seed(s) for s in seeds]
     assert all(MAX_SEED < d < 2**32 for d in drawn)
     assert len(set(drawn)) == len(seeds) and drawn == [evaluation_seed(s) for s in seeds]
+
+
+def test_phase_timer_accounts_for_the_training_loop(tmp_path):
+    """Every phase of the loop is timed, and the phases add up to no more than the whole run."""
+    import time
+
+    from hmp.train import PhaseTimer, train
+    config = apply_overrides(RunConfig(env="dmc:cartpole-swingup", preset="mpo", steps=1200, agent=preset("mpo")),
+                             TINY + ["eval_every=600", "eval_episodes=1"])
+    timer = PhaseTimer()
+    begin = time.perf_counter()
+    train(config, tmp_path / "run", progress=False, timer=timer)
+    total = time.perf_counter() - begin
+    phases = {"environment", "acting", "replay sampling", "learner", "evaluation", "checkpoint"}
+    assert set(timer.seconds) == phases and all(timer.seconds[p] > 0 for p in phases)
+    assert sum(timer.seconds.values()) < total
