@@ -97,12 +97,6 @@ def check_group(configs: list[RunConfig]) -> None:
         raise ValueError(f"seeds must be distinct, got {seeds}")
 
 
-def train(config: RunConfig, run: Path, progress: bool = True,
-          resume: checkpoint.Checkpoint | None = None) -> list[dict]:
-    """Train one seed into the folder ``run``; returns its evaluation rows (see ``train_seeds``)."""
-    return train_seeds([config], [run], progress, None if resume is None else [resume])[0]
-
-
 class PhaseTimer:
     """Wall seconds spent in each phase of the training loop (``with timer("act"): ...``), for the
     benchmark's breakdown of a training second. JAX dispatches asynchronously: a learner call's time
@@ -118,6 +112,12 @@ class PhaseTimer:
             yield
         finally:
             self.seconds[phase] += time.perf_counter() - begin
+
+
+def train(config: RunConfig, run: Path, progress: bool = True,
+          resume: checkpoint.Checkpoint | None = None, timer: PhaseTimer | None = None) -> list[dict]:
+    """Train one seed into the folder ``run``; returns its evaluation rows (see ``train_seeds``)."""
+    return train_seeds([config], [run], progress, None if resume is None else [resume], timer)[0]
 
 
 def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = True,
