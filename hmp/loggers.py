@@ -23,12 +23,27 @@ def _scalars(row: dict) -> dict[str, float]:
             if k != "env_steps" and isinstance(v, (int, float, np.number)) and math.isfinite(float(v))}
 
 
+# Each sink's package, and the flag named when its extra is missing.
+_MODULES = {"tensorboard": ("tensorboardX", "--log tensorboard"), "wandb": ("wandb", "--log wandb")}
+
+
+def _import(name: str):
+    """The package of sink ``name``, or one line naming the pip install of its extra."""
+    module, feature = _MODULES[name]
+    return require(module, name, feature)
+
+
+def check_installed(names) -> None:
+    """Fail before anything is written when a sink's extra is missing."""
+    for name in names:
+        _import(name)
+
+
 class TensorBoard:
     """Event files in ``<run>/tensorboard``."""
 
     def __init__(self, run: Path, config):
-        self._writer = require("tensorboardX", "tensorboard", "--log tensorboard").SummaryWriter(
-            str(Path(run) / "tensorboard"))
+        self._writer = _import("tensorboard").SummaryWriter(str(Path(run) / "tensorboard"))
 
     def write(self, row: dict) -> None:
         step = int(row["env_steps"])
@@ -54,7 +69,7 @@ class WandB:
 
     def __init__(self, run: Path, config):
         from hmp.config import to_dict
-        wandb = require("wandb", "wandb", "--log wandb")
+        wandb = _import("wandb")
         self._run = wandb.init(project=os.environ.get("WANDB_PROJECT", "hmp"), dir=str(run),
                                name=f"{Path(run).name}", config=to_dict(config),
                                mode=os.environ.get("WANDB_MODE", "offline"), reinit="create_new")
@@ -64,16 +79,6 @@ class WandB:
 
     def close(self) -> None:
         self._run.finish()
-
-
-_MODULES = {"tensorboard": ("tensorboardX", "--log tensorboard"), "wandb": ("wandb", "--log wandb")}
-
-
-def check_installed(names) -> None:
-    """One line naming the pip install, before anything is written, for a sink whose extra is missing."""
-    for name in names:
-        module, feature = _MODULES[name]
-        require(module, name, feature)
 
 
 def open_loggers(names, run: Path, config) -> list:

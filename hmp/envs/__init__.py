@@ -49,11 +49,8 @@ def _adapt(made, name: str, seed: int) -> Env:
     if isinstance(made, gymnasium.Env):
         from hmp.envs.gym import GymEnv
         return GymEnv.wrap(made, name, seed)
-    try:
-        import dm_env
-    except ImportError:
-        dm_env = None
-    if dm_env is not None and isinstance(made, dm_env.Environment):
+    import dm_env  # a dependency of dm-control, in the core
+    if isinstance(made, dm_env.Environment):
         from hmp.envs.dmenv import DMEnv
         return DMEnv(made, name)
     if all(hasattr(made, attr) for attr in ("spec", "reset", "step", "get_state", "set_state", "close")):
