@@ -111,16 +111,16 @@ class Learner:
         T, B = batch["reward"].shape
         mask = valid_mask(batch["end"])  # [T, B]
 
-        # 1. Target policy samples on s'_t, scored by the target critic.
-        target_next = self.policy_net.apply(state.target_policy, batch["next_obs"])  # [T, B] params
+        # 1. Target policy samples on s'_t, scored by the target critic. One target-policy call
+        # serves both the states s_t and s'_t: [2, T, B] observations, half as many kernels.
+        both = self.policy_net.apply(state.target_policy, jnp.stack([batch["obs"], batch["next_obs"]]))
+        target_here, target_next = (jax.tree.map(lambda x: x[k], both) for k in (0, 1))  # [T, B] params
         sample_keys = jax.random.split(key, mpo.num_samples)
         actions = jax.vmap(lambda k: self.mixture.sample(k, target_next)[0])(sample_keys)  # [N, T, B, D]
-        next_obs_n = jnp.broadcast_to(batch["next_obs"], (mpo.num_samples,) + batch["next_obs"].shape)
-        sampled_q = self.critic_net.apply(state.target_critic, next_obs_n, actions)  # [N, T, B]
+        sampled_q = self.critic_net.apply(state.target_critic, batch["next_obs"], actions)  # [N, T, B]
         next_value = sampled_q.mean(axis=0)  # [T, B]
 
         # 2. Retrace targets.
-        target_here = self.policy_net.apply(state.target_policy, batch["obs"])
         log_rho = self.mixture.log_prob(target_here, batch["action"]) - batch["behaviour_log_prob"]  # [T, B]
         target_q = self.critic_net.apply(state.target_critic, batch["obs"], batch["action"])  # [T, B]
         returns = retrace_targets(batch["reward"], batch["discount"], batch["end"], next_value, target_q, log_rho,

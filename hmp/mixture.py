@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from hmp.heads import Head
+from hmp.heads.base import sample_categorical
 
 MixtureParams = dict
 
@@ -34,7 +35,7 @@ class Mixture:
     def sample(self, key: jax.Array, params: MixtureParams) -> tuple[jax.Array, jax.Array]:
         """Draw component i ~ piH, then a ~ piL(.|s, i). Returns action [..., D] and i [...]."""
         key_select, *keys = jax.random.split(key, self.num_components + 1)
-        component = jax.random.categorical(key_select, params["selector"], axis=-1)  # [...]
+        component = sample_categorical(key_select, params["selector"])  # [...]
         actions = jnp.stack([head.sample(k, p) for head, k, p in zip(self.heads, keys, params["components"])],
                             axis=-2)  # [..., M, D]
         action = jnp.take_along_axis(actions, component[..., None, None], axis=-2)[..., 0, :]

@@ -165,7 +165,7 @@ def test_sample_rule_draws_a_component_from_the_selector_then_an_action_from_it(
     assert selector[most_even].min() > 0.03  # every component is drawn often enough to be checked
     one = obs[most_even:most_even + 1]
     key = jax.random.PRNGKey(7)
-    draws = [policy(params, one, key, t) for t in range(4000)]
+    draws = [policy(params, one, key, t) for t in range(8000)]
     components = np.array([int(c[0]) for _, c in draws])
     actions = np.array([np.asarray(a[0]) for a, _ in draws])
     probs = np.exp(numpy_dist(policy_net, params, one)["selector"][0])

@@ -24,6 +24,7 @@ from scipy import integrate, special, stats
 
 from hmp.heads import (DELTA, DISCRETE_DENSITIES, CategoricalHead, DiscreteGaussianHead, GaussianHead,
                        KumaraswamyHead, make_head)
+from hmp.heads.base import sample_categorical
 
 LN2 = np.log(2.0)
 KUMA_EPS = 1e-6  # the documented clip of the Kumaraswamy into the open interval (kumaraswamy._EPS)
@@ -359,6 +360,26 @@ def test_discrete_sample_frequencies_match_bin_probabilities(kind, kw, dim):
         freq = (index[..., None] == np.arange(kw["n_bins"])).mean(0)  # [D, K]
         p = ref_params(kind, kw, raw, dim)["probs"]
         assert np.all(np.abs(freq - p) <= 5 * np.sqrt(p * (1 - p) / n) + 1e-4)
+
+
+def test_sample_categorical_draws_each_index_with_its_probability():
+    """The inverse-CDF sampler (selector and discrete heads) against fresh random probabilities, one
+    of them zero; chi-square over 100k draws per row."""
+    for seed in SEEDS:
+        rng = np.random.default_rng(200 + seed)
+        probs = rng.dirichlet(np.ones(6), size=3)
+        probs[0, rng.integers(6)] = 0.0
+        probs /= probs.sum(-1, keepdims=True)
+        with np.errstate(divide="ignore"):
+            log_probs = jnp.asarray(np.log(probs), jnp.float32)  # [3, K], -inf where a probability is 0
+        n = 100_000
+        index = np.asarray(sample_categorical(jax.random.PRNGKey(seed), jnp.broadcast_to(log_probs, (n, 3, 6))))
+        for row in range(3):
+            counts = np.bincount(index[:, row], minlength=6)  # [K]
+            seen = probs[row] > 0
+            assert counts[~seen].sum() == 0
+            expected = probs[row][seen] / probs[row][seen].sum() * n
+            assert stats.chisquare(counts[seen], expected).pvalue > 1e-4, (seed, row, counts, probs[row])
 
 
 # ----- densities -----------------------------------------------------------------------------------

@@ -94,10 +94,20 @@ def pseudo_log_density(log_probs: jax.Array, action: jax.Array, density: str = "
     return jnp.sum(picked, axis=-1)
 
 
+def sample_categorical(key: jax.Array, log_probs: jax.Array) -> jax.Array:
+    """Index [...] drawn from log_probs [..., K], by inverting the CDF at one uniform per draw.
+
+    The same law as jax.random.categorical, which draws K Gumbel variates per draw: with one
+    uniform, the learner's E-step sampling (N x T x B draws per head, every update) costs less.
+    """
+    cdf = jnp.cumsum(jnp.exp(log_probs), axis=-1)  # [..., K]
+    u = jax.random.uniform(key, log_probs.shape[:-1]) * cdf[..., -1]  # [...], in [0, total mass)
+    return jnp.minimum(jnp.sum(cdf <= u[..., None], axis=-1), log_probs.shape[-1] - 1)
+
+
 def sample_bins(key: jax.Array, log_probs: jax.Array) -> jax.Array:
     """Sample a bin per dimension from log_probs [..., D, K] and return its value [..., D]."""
-    index = jax.random.categorical(key, log_probs, axis=-1)
-    return bin_centres(log_probs.shape[-1])[index]
+    return bin_centres(log_probs.shape[-1])[sample_categorical(key, log_probs)]
 
 
 def mean_bins(log_probs: jax.Array) -> jax.Array:
