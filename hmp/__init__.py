@@ -4,7 +4,17 @@ A mixture of diverse heads with a learned selector, trained by MPO with decouple
 constraints and a Retrace critic. Entry points: the ``hmp`` command, ``hmp.train.train``,
 ``hmp.envs.register`` for your own environments and ``hmp.load_policy`` for a trained policy.
 """
+import os as _os
+
 __version__ = "0.1.0"
+
+# Two host (CPU) devices: the training loop runs the actor's small forward passes on the second
+# while a learner call occupies the first (XLA runs one computation at a time per device; see
+# learner.actor_lag). Read when JAX starts its backend, so it must be set before any JAX work;
+# HMP_HOST_DEVICES=1 leaves XLA_FLAGS alone.
+if _os.environ.get("HMP_HOST_DEVICES", "2") != "1" and \
+        "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
 
 
 def __getattr__(name: str):

@@ -129,9 +129,13 @@ class LearnerConfig:
     steps_per_update: int = 2  # agent steps collected per learner update
     replay_capacity: int = 1_000_000  # transitions
     min_replay: int = 1000  # agent steps before learning starts
+    # Learner calls by which the actor's parameters trail: 1 lets the actor step the environments
+    # while a call runs (its parameters are the target policy that call began with, as distributed
+    # actors see a learner's); 0 waits for every call and acts with its result.
+    actor_lag: int = 1
     RANGES: ClassVar[dict] = {"batch_size": COUNT, "target_update_period": COUNT, "grad_clip": POSITIVE,
                               "updates_per_call": COUNT, "steps_per_update": COUNT, "replay_capacity": COUNT,
-                              "min_replay": COUNT}
+                              "min_replay": COUNT, "actor_lag": Range(0, 1)}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,6 +34,9 @@ _DUAL_FLOOR = -18.0
 class LearnerState(NamedTuple):
     policy: dict
     target_policy: dict
+    # The parameters the actors run until the next learner call: the target policy as it was when
+    # the last call began (learner.actor_lag = 1, acting overlaps that call) or as it ended (0).
+    actor_policy: dict
     critic: dict
     target_critic: dict
     duals: dict  # {"temperature", "penalty_temperature", "multipliers": {group: raw}}
@@ -99,7 +102,7 @@ class Learner:
         duals = {"temperature": jnp.float32(mpo.init_temperature),
                  "penalty_temperature": jnp.float32(mpo.init_temperature), "multipliers": multipliers}
         copy = lambda tree: jax.tree.map(jnp.copy, tree)  # distinct buffers: the state is donated
-        return LearnerState(policy, copy(policy), critic, copy(critic), duals,
+        return LearnerState(policy, copy(policy), copy(policy), critic, copy(critic), duals,
                             self._policy_optimizer(policy).init(policy), self._critic_optimizer().init(critic),
                             self._dual_optimizer().init(duals), jnp.int32(0), key)
 
@@ -181,19 +184,23 @@ class Learner:
         period = self.config.learner.target_update_period
         target_policy = optax.periodic_update(policy, state.target_policy, updates, period)
         target_critic = optax.periodic_update(critic, state.target_critic, updates, period)
-        new_state = LearnerState(policy, target_policy, critic, target_critic, duals,
+        new_state = LearnerState(policy, target_policy, state.actor_policy, critic, target_critic, duals,
                                  policy_opt, critic_opt, dual_opt, updates, key)
         return new_state, metrics
 
     def make_step(self, vectorised: bool = False):
-        """Jitted ``(state, batches [K, T, B, ...]) -> (state, metrics averaged over K)``.
+        """Jitted ``(state, batches [K, T, B, ...]) -> (state, metrics averaged over K)``. The new
+        state's ``actor_policy`` is the target policy the call began with (``actor_lag`` 1) or ended
+        with (0).
 
         ``vectorised``: the same over a leading seed axis S of the state and batches
         ([S, K, T, B, ...]), one vmapped call training several seeds at once.
         """
 
         def run(state, batches):
+            start = state.target_policy
             state, metrics = jax.lax.scan(self.update, state, batches)
-            return state, jax.tree.map(lambda m: m.mean(axis=0), metrics)
+            actor_policy = start if self.config.learner.actor_lag else state.target_policy
+            return state._replace(actor_policy=actor_policy), jax.tree.map(lambda m: m.mean(axis=0), metrics)
 
         return jax.jit(jax.vmap(run) if vectorised else run, donate_argnums=0)

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -97,6 +98,18 @@ def check_group(configs: list[RunConfig]) -> None:
         raise ValueError(f"seeds must be distinct, got {seeds}")
 
 
+def actor_copier():
+    """``tree -> a copy of it on the actor's device``, a device the learner does not use, so that
+    acting need not wait for a learner call in flight (XLA runs one computation at a time per
+    device): the host CPU when the learner runs on an accelerator, the second CPU device when it
+    runs on the first (hmp/__init__.py asks XLA for two). Else the learner's own device."""
+    learner_device, cpus = jax.devices()[0], jax.devices("cpu")
+    spare = [d for d in cpus if d != learner_device]
+    if spare:
+        return lambda tree: jax.device_put(tree, spare[0])
+    return lambda tree: jax.tree.map(jnp.copy, tree)  # a copy: the learner call donates the original
+
+
 class PhaseTimer:
     """Wall seconds spent in each phase of the training loop (``with timer("act"): ...``), for the
     benchmark's breakdown of a training second. JAX dispatches asynchronously: a learner call's time
@@ -166,12 +179,31 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
     act_keys = stack_seeds([seed.act_key for seed in seeds], jax.numpy)  # [S, 2]
     del states
     loop = seeds[0].loop  # the step counters, equal for all seeds
+    # The actor's parameters [S, ...]: a copy of the state's actor_policy (every learner call donates
+    # the state) on the actor's device. With learner.actor_lag 1 the actor steps the environments
+    # with them while the next call runs, and that call's metrics are fetched (and checked) only
+    # when needed.
+    to_actor = actor_copier()
+    acting, pending = to_actor(state.actor_policy), None
+    act_keys = to_actor(act_keys)
     group_run = seeds[0].run if len(seeds) == 1 else seeds[0].run.parent
 
     call_period = lp.steps_per_update * lp.updates_per_call  # agent steps between learner calls
     start = time.time() - loop.elapsed_s
     bar = tqdm(total=first.steps, initial=loop.env_steps, unit="env step", disable=not progress,
                dynamic_ncols=True)
+
+    def fetch_metrics():
+        """Wait for the learner call in flight, if any, and check its metrics before its parameters act."""
+        nonlocal pending
+        if pending is None:
+            return
+        metrics, pending = jax.device_get(pending), None
+        for i, seed in enumerate(seeds):
+            seed.loop.train_metrics = _scalar_metrics(seed_slice(metrics, i))
+            bad = [k for k, v in seed.loop.train_metrics.items() if not np.isfinite(v)]
+            if bad:
+                raise non_finite(f"{', '.join(bad)} at learner update {int(state.updates[i])}{where(seed)}")
 
     def evaluate():
         for i, seed in enumerate(seeds):
@@ -260,6 +292,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                     loop.next_checkpoint = (loop.env_steps // first.checkpoint_every + 1) * first.checkpoint_every
                     sync_counters()
                 if due or stop.signum:
+                    with timer("learner"):
+                        fetch_metrics()
                     with timer("checkpoint"):
                         save_checkpoints()
                 if stop.signum:  # SIGINT or SIGTERM came during the episode
@@ -271,6 +305,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                     if not np.isfinite(seed.obs).all():
                         raise non_finite(f"observation from the environment's reset{where(seed)}")
             if loop.env_steps >= loop.next_eval:
+                with timer("learner"):
+                    fetch_metrics()
                 with timer("evaluation"):
                     evaluate()
                 loop.next_eval += first.eval_every
@@ -279,8 +315,7 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                 break
             observations = np.stack([seed.obs for seed in seeds])  # [S, O]
             with timer("acting"):
-                actions, log_probs, _ = jax.device_get(act(state.target_policy, observations, act_keys,
-                                                           loop.agent_steps))
+                actions, log_probs, _ = jax.device_get(act(acting, observations, act_keys, loop.agent_steps))
             for seed, action, log_prob in zip(seeds, actions, log_probs):
                 if not np.isfinite(action).all():  # e.g. a head's parameters overflowed: stop before acting
                     raise non_finite(f"action from the policy at agent step {loop.agent_steps}{where(seed)}")
@@ -305,18 +340,19 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
                 with timer("replay sampling"):
                     batches = stack_seeds([seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call)
                                            for seed in seeds])  # {field: [S, K, T, B, ...]}
-                with timer("learner"):  # the call, and waiting for its metrics (host <- device)
-                    state, metrics = learner_step(state, batches)
-                    metrics = jax.device_get(metrics)
-                for i, seed in enumerate(seeds):
-                    seed.loop.train_metrics = _scalar_metrics(seed_slice(metrics, i))
-                    bad = [k for k, v in seed.loop.train_metrics.items() if not np.isfinite(v)]
-                    if bad:
-                        raise non_finite(f"{', '.join(bad)} at learner update {int(state.updates[i])}{where(seed)}")
+                with timer("learner"):  # waiting for the previous call, then starting this one
+                    fetch_metrics()
+                    if lp.actor_lag:  # the actor runs this call's starting point while the call runs
+                        acting = to_actor(state.target_policy)
+                    state, pending = learner_step(state, batches)
+                    if not lp.actor_lag:  # wait for it and act with its result
+                        fetch_metrics()
+                        acting = to_actor(state.actor_policy)
             bar.update(repeat)
             if loop.agent_steps % 250 == 0:
                 returns = "/".join(f"{seed.loop.recent_return:.0f}" for seed in seeds)
                 bar.set_postfix(ret=returns, sps=f"{loop.env_steps / (time.time() - start):.0f}", refresh=False)
+        fetch_metrics()
         for i, seed in enumerate(seeds):
             run_dir.save_params(seed.run, seed_slice(state.target_policy, i), seed_slice(state.target_critic, i))
         with timer("checkpoint"):

@@ -33,7 +33,7 @@ from hmp.replay import FIELDS, SequenceReplay
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = TINY + ["eval_every=1500", "eval_episodes=1", "action_repeat=8", "learner.min_replay=50",
-                   "checkpoint_every=1000"]
+                   "checkpoint_every=1000", "learner.target_update_period=5"]  # targets (and so the actor) change often
 ARGS = ["--env", "dmc:cartpole-swingup", "--preset", "mpo", "--steps", "3000", "--no-progress"]
 for _item in SETTINGS:
     ARGS += ["--set", _item]

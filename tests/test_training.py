@@ -33,6 +33,28 @@ def test_critic_loss_decreases_on_fixed_data():
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
 
 
+@pytest.mark.parametrize("lag", [0, 1])
+def test_actor_policy_is_the_target_a_call_began_with_or_ended_with(lag):
+    """learner.actor_lag: after a call the actor's parameters are the target policy at the call's
+    start (1) or its end (0); with the target copied every update the two differ."""
+    cfg = apply_overrides(RunConfig(agent=preset("hmp-nkcd")),
+                          TINY + ["learner.target_update_period=1", f"learner.actor_lag={lag}"]).agent
+    env = make_env("dmc:cartpole-swingup", 0, 2)
+    mixture, policy_net, critic_net = build_networks(cfg, env.spec.action_dim)
+    learner = Learner(cfg, mixture, policy_net, critic_net)
+    rng = np.random.default_rng(1)
+    replay = uniform_replay(env, 300, cfg.critic.retrace_steps, rng)
+    state = learner.init(jax.random.PRNGKey(1), env.spec.obs_dim)
+    step_fn = learner.make_step()
+    for _ in range(2):
+        start = jax.tree.map(np.asarray, state.target_policy)
+        state, _ = step_fn(state, replay.sample(rng, cfg.learner.batch_size, cfg.learner.updates_per_call))
+        end = jax.tree.map(np.asarray, state.target_policy)
+        want, other = (start, end) if lag else (end, start)
+        jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, state.actor_policy), want)
+        assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(other)))
+
+
 def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
     run = tmp_path / "run"
     args = ["train", "--env", "dmc:cartpole-swingup", "--preset", "hmp-nkcd", "--steps", "3000", "--out", str(run),
