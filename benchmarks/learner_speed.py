@@ -81,23 +81,32 @@ def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None
 def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdown: dict | None = None) -> float:
     """End-to-end env steps/s of each seed, ``seeds`` of them trained together (train_seeds).
 
-    ``breakdown``: filled with the share of the measured time (after the step-0 evaluation and the
-    first compilations) spent in each phase of the loop (train.PhaseTimer), "other" the rest."""
-    base = apply_overrides(RunConfig(env=env_name, preset=name, steps=steps, eval_every=10 * steps, eval_episodes=1,
-                                     agent=preset(name)), ["learner.min_replay=500"])
-    configs = [dataclasses.replace(base, seed=s) for s in range(seeds)]
-    timer = PhaseTimer()
-    with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        results = train_seeds(configs, [Path(tmp) / f"seed_{s}" for s in range(seeds)], progress=False, timer=timer)
-        total = time.perf_counter() - start
-    eval_time = results[0][0]["wall_time_s"]  # the step-0 evaluations and compilation happen before acting
+    Compilation is left out: a short run first fills a persistent compilation cache, from which the
+    measured run loads its programs. ``breakdown``: filled with the share of the measured time (after
+    the step-0 evaluation) spent in each phase of the loop (train.PhaseTimer), "other" the rest."""
+    def run(steps: int, timer: PhaseTimer) -> float:
+        base = apply_overrides(RunConfig(env=env_name, preset=name, steps=steps, eval_every=10 * steps,
+                                         eval_episodes=1, agent=preset(name)), ["learner.min_replay=500"])
+        configs = [dataclasses.replace(base, seed=s) for s in range(seeds)]
+        with tempfile.TemporaryDirectory() as tmp:
+            start = time.perf_counter()
+            results = train_seeds(configs, [Path(tmp) / f"seed_{s}" for s in range(seeds)], progress=False,
+                                  timer=timer)
+            total = time.perf_counter() - start
+        return total - results[0][0]["wall_time_s"]  # less the step-0 evaluations (and what came before)
+
+    with tempfile.TemporaryDirectory() as cache:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        run(1200, PhaseTimer())  # compiles the loop's programs (learning starts at agent step 500)
+        timer = PhaseTimer()
+        measured = run(steps, timer)
+        jax.config.update("jax_compilation_cache_dir", None)
     if breakdown is not None:
-        measured = total - eval_time
-        phases = dict(timer.seconds, evaluation=timer.seconds["evaluation"] - eval_time)
+        phases = {phase: seconds for phase, seconds in timer.seconds.items() if phase != "evaluation"}
         breakdown |= {phase: seconds / measured for phase, seconds in sorted(phases.items())}
         breakdown["other"] = 1.0 - sum(breakdown.values())
-    return steps / (total - eval_time)
+    return steps / measured
 
 
 def seeds_cost(name: str, env_name: str, calls: int, counts: list[int], train_steps: int) -> list[dict]:

@@ -337,11 +337,32 @@ def _parse_value(text: str):
         return text
 
 
+# Named sets of overrides, applied by ``profile=<name>`` among the overrides (``--set profile=paper``)
+# where it stands, so later items win. "paper": the reference MPO's sizes (critic (512, 512, 256),
+# batch 256), for a GPU; the defaults are sized for a 2-core CPU.
+PROFILES = {"paper": ("critic.layers=[512,512,256]", "learner.batch_size=256")}
+
+
+def expand_profiles(overrides: list[str]) -> list[str]:
+    """The overrides with each ``profile=<name>`` replaced by that profile's items."""
+    out = []
+    for item in overrides:
+        key, sep, name = item.partition("=")
+        if key.strip() != "profile":
+            out.append(item)
+        elif name.strip() in PROFILES:
+            out.extend(PROFILES[name.strip()])
+        else:
+            raise ValueError(f"unknown profile {name.strip()!r}; choose from {', '.join(PROFILES)}")
+    return out
+
+
 def apply_overrides(config: RunConfig, overrides: list[str]) -> RunConfig:
     """Apply ``key=value`` overrides, e.g. ``agent.critic.learning_rate=1e-4`` or
-    ``components.0.sigma_ini=0.5`` (paths not found on the run resolve under ``agent``)."""
+    ``components.0.sigma_ini=0.5`` (paths not found on the run resolve under ``agent``), and
+    ``profile=<name>`` (PROFILES)."""
     data = to_dict(config)
-    for item in overrides:
+    for item in expand_profiles(overrides):
         key, sep, text = item.partition("=")
         if not sep:
             raise ValueError(f"override {item!r} is not of the form key=value")

@@ -203,3 +203,14 @@ def test_describe_lists_every_experiment_and_variant():
     text = experiments.describe()
     for experiment in experiments.EXPERIMENTS.values():
         assert f"{experiment.name}: {experiment.description}\n    {', '.join(experiment.variants)}" in text
+
+
+def test_paper_profile_sets_the_reference_sizes_and_later_overrides_win(capsys):
+    config = apply_overrides(RunConfig(agent=preset("hmp-nkcd")), ["profile=paper"])
+    assert config.agent.critic.layers == (512, 512, 256) and config.agent.learner.batch_size == 256
+    assert config.agent.components == preset("hmp-nkcd").components  # nothing else changes
+    later = apply_overrides(RunConfig(agent=preset("hmp-nkcd")), ["profile=paper", "learner.batch_size=64"])
+    assert later.agent.learner.batch_size == 64 and later.agent.critic.layers == (512, 512, 256)
+    from hmp.cli import main
+    assert main(["train", "--env", "dmc:cartpole-swingup", "--set", "profile=cpu", "--steps", "10"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "hmp: error: unknown profile 'cpu'; choose from paper"
