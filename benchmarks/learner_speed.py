@@ -1,7 +1,7 @@
 """Learner and training throughput, next to the machine's float32 matmul ceiling.
 
     python benchmarks/learner_speed.py [--presets mpo hmp-nkcd] [--env dmc:cartpole-swingup] [--json out.json]
-                                       [--seeds 1 4 8] [--seeds-preset hmp-nkcd]
+                                       [--seeds 1 4 8] [--seeds-preset hmp-nkcd] [--set profile=paper]
 
 Prints tables and writes JSON: learner updates/s per preset at the default sizes, the update's
 achieved GFLOP/s (XLA's FLOP count of the compiled update / measured time), a 2048x2048 float32
@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental.compilation_cache import compilation_cache
 
 from hmp.config import PRESETS, RunConfig, apply_overrides, preset
 from hmp.envs import make_env
@@ -42,10 +43,10 @@ def matmul_gflops(n: int = 2048, repeats: int = 20) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None) -> dict:
+def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None, overrides: tuple = ()) -> dict:
     """Learner updates/s; ``seeds``: the vectorised call over that many stacked seed states."""
     spec = make_env(env_name).spec
-    agent = preset(name)
+    agent = apply_overrides(RunConfig(agent=preset(name)), list(overrides)).agent
     mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
     learner = Learner(agent, mixture, policy_net, critic_net)
     lp, T = agent.learner, agent.critic.retrace_steps
@@ -78,7 +79,8 @@ def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None
             "batch": lp.batch_size, "sequence": T, "samples": agent.mpo.num_samples}
 
 
-def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdown: dict | None = None) -> float:
+def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdown: dict | None = None,
+                   overrides: tuple = ()) -> float:
     """End-to-end env steps/s of each seed, ``seeds`` of them trained together (train_seeds).
 
     Compilation is left out: a short run first fills a persistent compilation cache, from which the
@@ -86,7 +88,8 @@ def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdo
     the step-0 evaluation) spent in each phase of the loop (train.PhaseTimer), "other" the rest."""
     def run(steps: int, timer: PhaseTimer) -> float:
         base = apply_overrides(RunConfig(env=env_name, preset=name, steps=steps, eval_every=10 * steps,
-                                         eval_episodes=1, agent=preset(name)), ["learner.min_replay=500"])
+                                         eval_episodes=1, agent=preset(name)),
+                               ["learner.min_replay=500", *overrides])
         configs = [dataclasses.replace(base, seed=s) for s in range(seeds)]
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
@@ -96,12 +99,14 @@ def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdo
         return total - results[0][0]["wall_time_s"]  # less the step-0 evaluations (and what came before)
 
     with tempfile.TemporaryDirectory() as cache:
+        compilation_cache.reset_cache()  # JAX keeps the first cache it opened: point it at this one
         jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
         run(1200, PhaseTimer())  # compiles the loop's programs (learning starts at agent step 500)
         timer = PhaseTimer()
         measured = run(steps, timer)
         jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()
     if breakdown is not None:
         phases = {phase: seconds for phase, seconds in timer.seconds.items() if phase != "evaluation"}
         breakdown |= {phase: seconds / measured for phase, seconds in sorted(phases.items())}
@@ -109,12 +114,14 @@ def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdo
     return steps / measured
 
 
-def seeds_cost(name: str, env_name: str, calls: int, counts: list[int], train_steps: int) -> list[dict]:
+def seeds_cost(name: str, env_name: str, calls: int, counts: list[int], train_steps: int,
+               overrides: tuple = ()) -> list[dict]:
     """Time for S vectorised seeds / time for one seed (the same vectorised path with S = 1)."""
     rows = []
     for count in counts:
-        row = learner_speed(name, env_name, calls, seeds=count)
-        row["train_env_steps_per_s"] = training_speed(name, env_name, train_steps, count) if train_steps else None
+        row = learner_speed(name, env_name, calls, seeds=count, overrides=overrides)
+        row["train_env_steps_per_s"] = (training_speed(name, env_name, train_steps, count, overrides=overrides)
+                                        if train_steps else None)
         rows.append(row)
     one = next(r for r in rows if r["seeds"] == 1)
     for r in rows:
@@ -134,15 +141,18 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="*", type=int, default=[1, 4, 8],
                         help="seed counts for the vectorised-seeds cost (1 is always added); none: skip")
     parser.add_argument("--seeds-preset", default="hmp-nkcd")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config overrides for every measurement, e.g. --set profile=paper")
     parser.add_argument("--seeds-train-steps", type=int, default=2000, help="env steps of each end-to-end run")
     args = parser.parse_args()
 
     ceiling = matmul_gflops()
     rows = []
     for name in args.presets:
-        row = learner_speed(name, args.env, args.calls)
+        row = learner_speed(name, args.env, args.calls, overrides=args.overrides)
         row["phases"] = {}
-        row["train_env_steps_per_s"] = (training_speed(name, args.env, args.train_steps, breakdown=row["phases"])
+        row["train_env_steps_per_s"] = (training_speed(name, args.env, args.train_steps, breakdown=row["phases"],
+                                                                       overrides=args.overrides)
                                         if args.train_steps else None)
         rows.append(row)
     print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, "
@@ -162,7 +172,8 @@ def main() -> None:
     seed_rows = []
     if args.seeds:
         counts = sorted(set(args.seeds) | {1})
-        seed_rows = seeds_cost(args.seeds_preset, args.env, args.calls, counts, args.seeds_train_steps)
+        seed_rows = seeds_cost(args.seeds_preset, args.env, args.calls, counts, args.seeds_train_steps,
+                               args.overrides)
         print(f"\nvectorised seeds ({args.seeds_preset}): cost of S seeds in one process / one seed "
               f"(S separate runs would cost S)")
         print(f"{'seeds':>5} {'updates/s':>10} {'learner cost':>13} {'train env steps/s/seed':>23} {'train cost':>11}")
@@ -172,7 +183,8 @@ def main() -> None:
             print(f"{r['seeds']:5d} {r['updates_per_s']:10.1f} {r['learner_cost_vs_one_seed']:12.2f}x {e2e:>23} {cost:>11}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"env": args.env, "machine": platform.node(), "matmul_gflops": ceiling,
+    out.write_text(json.dumps({"env": args.env, "machine": platform.node(), "overrides": args.overrides,
+                               "devices": [str(d) for d in jax.devices()], "matmul_gflops": ceiling,
                                "presets": rows, "vectorised_seeds": seed_rows}, indent=2))
     print(f"wrote {out}")
 
