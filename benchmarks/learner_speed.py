@@ -137,7 +137,7 @@ def main() -> None:
     parser.add_argument("--env", default="dmc:cartpole-swingup")
     parser.add_argument("--calls", type=int, default=10)
     parser.add_argument("--train-steps", type=int, default=6000, help="env steps of the end-to-end measurement")
-    parser.add_argument("--json", default="benchmarks/results/learner_speed.json")
+    parser.add_argument("--json", default="benchmarks/results/learner_speed.json", help="where to write the figures")
     parser.add_argument("--seeds", nargs="*", type=int, default=[1, 4, 8],
                         help="seed counts for the vectorised-seeds cost (1 is always added); none: skip")
     parser.add_argument("--seeds-preset", default="hmp-nkcd")
