@@ -157,3 +157,28 @@ def test_phase_timer_accounts_for_the_training_loop(tmp_path):
     phases = {"environment", "acting", "replay sampling", "learner", "evaluation", "checkpoint"}
     assert set(timer.seconds) == phases and all(timer.seconds[p] > 0 for p in phases)
     assert sum(timer.seconds.values()) < total
+
+
+def test_actor_on_its_own_host_device_or_on_the_learners_gives_the_same_run(tmp_path):
+    """HMP_HOST_DEVICES=1 (one CPU device: the actor shares the learner's) and the default (the
+    actor on a second host device) train the same run: metrics equal, wall time apart."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    args = ["train", "--env", "dmc:cartpole-swingup", "--preset", "hmp-nc", "--steps", "1600", "--no-progress",
+            "--set", "eval_every=800", "--set", "eval_episodes=1", "--set", "learner.target_update_period=2"]
+    args += [a for item in TINY for a in ("--set", item)]
+    rows = {}
+    for devices in ("1", "2"):
+        run = tmp_path / f"devices-{devices}"
+        env = dict(os.environ, HMP_HOST_DEVICES=devices)
+        env.pop("XLA_FLAGS", None)
+        code = ("import sys, jax, hmp.cli; n = len(jax.devices('cpu')); "
+                f"assert n == {devices}, n; sys.exit(hmp.cli.main(sys.argv[1:]))")
+        subprocess.run([sys.executable, "-c", code, *args, "--out", str(run)], check=True, env=env,
+                       cwd=Path(__file__).resolve().parents[1])
+        with open(run / "metrics.csv") as f:
+            rows[devices] = [{k: v for k, v in row.items() if k != "wall_time_s"} for row in csv.DictReader(f)]
+    assert len(rows["1"]) == 3 and rows["1"] == rows["2"]
