@@ -1,8 +1,9 @@
 """Checkpoints: everything a run needs to continue as if it had never stopped.
 
 ``<run>/checkpoint.msgpack`` holds
-    learner   the whole LearnerState: online and target policy and critic, temperature and every
-              KL multiplier, all three optimiser states, the update counter, the learner's JAX key
+    learner   the whole LearnerState: online, target and acting policy, online and target critic,
+              temperature and every KL multiplier, all three optimiser states, the update
+              counter, the learner's JAX key
     replay    SequenceReplay.state(): the filled part of the buffer, its size and cursor
     meta      (JSON text) the config, the loop's counters and bookkeeping (env and agent steps,
               next evaluation and checkpoint, last training return, latest learner metrics, the
@@ -58,7 +59,7 @@ from hmp import run_dir
 from hmp.config import RunConfig, from_dict, to_dict
 
 FILENAME = run_dir.CHECKPOINT
-FORMAT_VERSION = 2  # 2: per-dimension KL multipliers ([D] per component group)
+FORMAT_VERSION = 3  # 2: per-dimension KL multipliers ([D] per component group); 3: the actor's parameters (actor_policy)
 
 
 class CheckpointError(run_dir.FileFormatError):
