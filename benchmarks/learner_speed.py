@@ -6,9 +6,10 @@
 Prints tables and writes JSON: learner updates/s per preset at the default sizes, the update's
 achieved GFLOP/s (XLA's FLOP count of the compiled update / measured time), a 2048x2048 float32
 matmul's GFLOP/s measured in the same run, end-to-end environment steps/s while training, and
-where a training second goes (environment, acting call, replay sampling, learner call, evaluation,
-checkpoints; train.PhaseTimer). Then the cost of S seeds vectorised in one process (hmp train --seeds) against one seed: the
-vmapped learner call and end-to-end training, each as time for S seeds / time for one.
+where a training second goes (environment, acting call, replay sampling, learner call,
+checkpoints; train.PhaseTimer). Then the cost of S seeds vectorised in one process
+(hmp train --seeds) against one seed: the vmapped learner call and end-to-end training, each as
+time for S seeds / time for one.
 """
 from __future__ import annotations
 
@@ -152,7 +153,7 @@ def main() -> None:
         row = learner_speed(name, args.env, args.calls, overrides=args.overrides)
         row["phases"] = {}
         row["train_env_steps_per_s"] = (training_speed(name, args.env, args.train_steps, breakdown=row["phases"],
-                                                                       overrides=args.overrides)
+                                                       overrides=args.overrides)
                                         if args.train_steps else None)
         rows.append(row)
     print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, "

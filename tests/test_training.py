@@ -14,15 +14,22 @@ from hmp.learner import Learner
 from hmp.networks import build_networks
 
 
-def test_critic_loss_decreases_on_fixed_data():
-    """With the targets frozen, repeated updates fit the Retrace targets: the critic loss falls."""
-    cfg = apply_overrides(RunConfig(agent=preset("hmp-nc")), TINY + ["learner.target_update_period=100000"]).agent
+def learner_on_random_data(name: str, overrides: list[str], seed: int, transitions: int):
+    """A learner of preset ``name`` at TINY sizes with ``overrides``, its initial state (key
+    ``seed``), and a replay of ``transitions`` uniform-random cartpole steps with the numpy
+    generator (seeded ``seed``) that filled it: (config, learner, state, replay, rng)."""
+    cfg = apply_overrides(RunConfig(agent=preset(name)), TINY + overrides).agent
     env = make_env("dmc:cartpole-swingup", 0, 2)
     mixture, policy_net, critic_net = build_networks(cfg, env.spec.action_dim)
     learner = Learner(cfg, mixture, policy_net, critic_net)
-    rng = np.random.default_rng(0)
-    replay = uniform_replay(env, 600, cfg.critic.retrace_steps, rng)
-    state = learner.init(jax.random.PRNGKey(0), env.spec.obs_dim)
+    rng = np.random.default_rng(seed)
+    replay = uniform_replay(env, transitions, cfg.critic.retrace_steps, rng)
+    return cfg, learner, learner.init(jax.random.PRNGKey(seed), env.spec.obs_dim), replay, rng
+
+
+def test_critic_loss_decreases_on_fixed_data():
+    """With the targets frozen, repeated updates fit the Retrace targets: the critic loss falls."""
+    cfg, learner, state, replay, rng = learner_on_random_data("hmp-nc", ["learner.target_update_period=100000"], 0, 600)
     step_fn = learner.make_step()
     batches = replay.sample(rng, cfg.learner.batch_size, cfg.learner.updates_per_call)
     losses = []
@@ -37,14 +44,8 @@ def test_critic_loss_decreases_on_fixed_data():
 def test_actor_policy_is_the_target_a_call_began_with_or_ended_with(lag):
     """learner.actor_lag: after a call the actor's parameters are the target policy at the call's
     start (1) or its end (0); with the target copied every update the two differ."""
-    cfg = apply_overrides(RunConfig(agent=preset("hmp-nkcd")),
-                          TINY + ["learner.target_update_period=1", f"learner.actor_lag={lag}"]).agent
-    env = make_env("dmc:cartpole-swingup", 0, 2)
-    mixture, policy_net, critic_net = build_networks(cfg, env.spec.action_dim)
-    learner = Learner(cfg, mixture, policy_net, critic_net)
-    rng = np.random.default_rng(1)
-    replay = uniform_replay(env, 300, cfg.critic.retrace_steps, rng)
-    state = learner.init(jax.random.PRNGKey(1), env.spec.obs_dim)
+    cfg, learner, state, replay, rng = learner_on_random_data(
+        "hmp-nkcd", ["learner.target_update_period=1", f"learner.actor_lag={lag}"], 1, 300)
     step_fn = learner.make_step()
     for _ in range(2):
         start = jax.tree.map(np.asarray, state.target_policy)
