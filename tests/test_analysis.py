@@ -16,12 +16,13 @@ import pytest
 from scipy.stats import trim_mean
 
 from hmp import run_dir
-from hmp.analysis.aggregate import aggregate
+from hmp.analysis.aggregate import aggregate, improvement
 from hmp.analysis.curves import curve_stats, plot_curves
 from hmp.analysis.episode import EVAL_SEED, record_episodes
 from hmp.analysis.report import add_arguments, main, write_report
 from hmp.analysis.runs import find_runs, read_metrics
 from hmp.analysis.scores import final_returns, known_maxima, normalize
+from hmp.analysis.study import write_study
 from hmp.analysis.usage import mean_usage
 from hmp.config import AgentConfig, CriticConfig, HeadConfig, RunConfig, SelectorConfig
 from hmp.envs import EnvSpec, make_env
@@ -286,3 +287,103 @@ def test_cli_reports_one_task_with_the_named_variant(sweep, tmp_path, capsys):
     assert list(results["tasks"]) == ["dmc:cartpole-swingup"]
     entry = results["tasks"]["dmc:cartpole-swingup"]["variants"]["mix"]
     assert entry["final_mean"] == pytest.approx(RETURNS["dmc:cartpole-swingup", "mix"][:, -2:].mean())
+
+
+def test_improvement_is_rliables_probability_of_improvement():
+    from rliable.metrics import probability_of_improvement
+    rng = np.random.default_rng(2)
+    x, y = rng.uniform(size=(4, 3)), rng.uniform(size=(4, 3)) + 0.2  # [runs, tasks]
+    y[:, 1] = x[:, 1]  # a task where the two are equal: 1/2
+    rows = [{"task": f"t{t}", "variant": name, "seed": s, "score": a[s, t]}
+            for name, a in (("x", x), ("y", y)) for s in range(4) for t in range(3)]
+    p = improvement(pd.DataFrame(rows), "x", "y", reps=300)
+    assert p["point"] == pytest.approx(probability_of_improvement(x, y))
+    assert p["low"] <= p["point"] <= p["high"] and p["tasks"] == 3
+    unequal = pd.DataFrame([{"task": "t", "variant": "x", "seed": s, "score": v} for s, v in enumerate([1.0, 3.0])]
+                           + [{"task": "t", "variant": "y", "seed": s, "score": v} for s, v in enumerate([0.0, 2.0, 3.0])])
+    assert improvement(unequal, "x", "y", reps=50)["point"] == pytest.approx((1 + 0 + 0 + 1 + 1 + 0.5) / 6)
+    with pytest.raises(ValueError, match="share no task"):
+        improvement(unequal.assign(task=["a", "a", "b", "b", "b"]), "x", "y", reps=10)
+
+
+STUDY = """
+title = "A test study"
+runs = "runs"
+commit = "abc1234"
+[commits]
+later = "def5678"
+[[figures]]
+name = "fig-a"
+title = "Figure A"
+sweeps = ["sweep-a", "later"]
+mixture = "mix"
+against = ["single", "nope"]
+[[episodes]]
+sweep = "sweep-a"
+task = "dmc:cartpole-swingup"
+variant = "mix"
+seed = 1
+[[episodes]]
+sweep = "later"
+task = "dmc:cartpole-swingup"
+variant = "mix"
+seed = 0
+"""
+
+
+def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
+    from rliable.metrics import probability_of_improvement
+    from hmp.sweep import SWEEP_FILE
+    runs = tmp_path / "runs"
+    shutil.copytree(sweep, runs / "sweep-a", ignore=shutil.ignore_patterns("report"))
+    (runs / "sweep-a" / SWEEP_FILE).write_text(json.dumps(
+        {"experiment": "x", "tasks": list(TASKS), "seeds": list(SEEDS), "steps": STEPS[-1], "overrides": [],
+         "variants": list(VARIANTS)}))
+    unfinished = runs / "sweep-a" / "dmc-cartpole-balance" / "single" / "seed_2"
+    (unfinished / run_dir.PARAMS).unlink()  # still training: tabled, left out of the comparisons
+    (tmp_path / "study.toml").write_text(STUDY)
+    path = write_study(tmp_path / "study.toml", tmp_path / "out", reps=300, max_steps=10)
+    results, markdown = json.loads((tmp_path / "out" / "study.json").read_text()), path.read_text()
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "episode_dmc-cartpole-swingup_mix.png", "fig-a.png", "study.json", "study.md"]
+    figure, = results["figures"]
+    assert [(s["sweep"], s["commit"], s["started"]) for s in figure["sweeps"]] == [
+        ("sweep-a", "abc1234", True), ("later", "def5678", False)]
+    assert figure["sweeps"][0]["trials_finished"] == 3 and figure["sweeps"][0]["trials"] == 4
+    assert "| later | `def5678` | not started | |" in markdown
+    assert "hmp sweep x --tasks dmc:cartpole-swingup dmc:cartpole-balance --seeds 0,1,2 --steps 2000" in markdown
+    for (task, variant), returns in RETURNS.items():
+        entry = figure["tasks"][task]["variants"][variant]
+        assert entry["final_mean"] == pytest.approx(returns[:, -1].mean())
+        assert entry["seeds_finished"] == (2 if (task, variant) == ("dmc:cartpole-balance", "single") else 3)
+    assert list(figure["tasks"]["dmc:cartpole-swingup"]["variants"]) == ["mix", "single"]  # the mixture first
+    single, nope = figure["comparisons"]
+    assert nope == {"mixture": "mix", "other": "nope", "tasks": []}
+    assert "| nope | none with finished runs of both |" in markdown
+    mix_scores = np.stack([RETURNS[t, "mix"][:, -1] for t in TASKS], 1) / 1000  # [seeds, tasks]
+    single_scores = np.stack([RETURNS[t, "single"][:, -1] for t in TASKS], 1) / 1000
+    assert single["mixture"]["iqm"] == pytest.approx(trim_mean(mix_scores.ravel(), 0.25))
+    kept = np.concatenate([single_scores[:, 0], single_scores[:2, 1]])  # TASKS[1]'s seed 2 unfinished
+    assert (single["other"]["iqm"], single["other"]["runs"]) == (pytest.approx(trim_mean(kept, 0.25)), 5)
+    by_task = [probability_of_improvement(mix_scores[:, [0]], single_scores[:, [0]]),
+               probability_of_improvement(mix_scores[:, [1]], single_scores[:2, [1]])]
+    assert single["improvement"]["point"] == pytest.approx(np.mean(by_task))
+    episode, missing = results["episodes"]
+    assert (episode["run"], episode["steps"]) == ("sweep-a/dmc-cartpole-swingup/mix/seed_1", 10)
+    assert missing["run"] is None and "hmp-nc" not in markdown
+    assert "mix on dmc:cartpole-swingup, seed 0 (later): not finished yet." in markdown
+
+
+def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
+    from hmp.cli import main as hmp
+    cases = {"title = 1\n": "title must be a string",
+             'title = "t"\nruns = "r"\ncommit = "c"\n': "no [[figures]]",
+             'title = "t"\nruns = "r"\ncommit = "c"\ncolour = 1\n': "unknown key 'colour'",
+             'title = "t"\nruns = "r"\ncommit = "c"\n[[figures]]\nname = "a"\n': "each [[figures]] needs exactly",
+             "title = [": "is not a readable study file"}
+    for k, (text, message) in enumerate(cases.items()):
+        (tmp_path / f"s{k}.toml").write_text(text)
+        assert hmp(["report", str(tmp_path / f"s{k}.toml")]) == 2
+        error = capsys.readouterr().err
+        assert message in error and error.count("\n") == 1
+    assert not any(p.is_dir() for p in tmp_path.iterdir())  # nothing written

@@ -10,6 +10,7 @@ Read top to bottom:
     embedding.py  t-SNE of the visited states, coloured by the most probable component
     aggregate.py  IQM / median / mean across tasks with stratified-bootstrap CIs (rliable)
     report.py     everything above into SWEEP/report/ (``hmp report``)
+    study.py      several sweeps as the paper's figures, from a study file (``hmp report STUDY.toml``)
     plotting.py   matplotlib on the Agg backend, one colour per component
 
 Nothing is imported here: the command line builds its parser from ``report.add_arguments``

@@ -8,6 +8,11 @@
 The bootstrap resamples runs (seeds) within each task, independently per task (stratified by
 task), so tasks may hold different numbers of seeds. A variant is aggregated over the tasks it
 was run on: ``tasks`` says how many.
+
+``improvement``: the probability that a run of one variant scores above a run of another on the
+same task (ties count half), averaged over tasks, with a bootstrap CI that resamples each
+variant's runs within each task independently (rliable's probability_of_improvement, which takes
+equal run counts; this one takes any).
 """
 from __future__ import annotations
 
@@ -47,3 +52,29 @@ def aggregate(scores: pd.DataFrame, reps: int = 10_000, confidence: float = 0.95
                     f"{name}_high": intervals[variant][1, k]}
         table.append(row)
     return pd.DataFrame(table).set_index("variant")
+
+
+def _improvement(*tasks: np.ndarray) -> float:
+    """Score arrays, the first half x's tasks and the second half y's in the same order ->
+    P(X > Y) averaged over tasks (the Mann-Whitney U statistic over the pairs, ties half)."""
+    half = len(tasks) // 2
+    probabilities = [np.mean((x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :]))
+                     for x, y in zip(tasks[:half], tasks[half:])]
+    return float(np.mean(probabilities))
+
+
+def improvement(scores: pd.DataFrame, x: str, y: str, reps: int = 10_000, confidence: float = 0.95,
+                seed: int = 0) -> dict:
+    """P(variant ``x`` > variant ``y``) on the tasks both have rows for: point, low, high."""
+    tasks = sorted(set(scores.loc[scores["variant"] == x, "task"]) & set(scores.loc[scores["variant"] == y, "task"]))
+    if not tasks:
+        raise ValueError(f"{x} and {y} share no task")
+    arrays = [scores.loc[(scores["variant"] == v) & (scores["task"] == t), "score"].to_numpy(np.float64)
+              for v in (x, y) for t in tasks]
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        points, intervals = library.get_interval_estimates(
+            {"pair": arrays}, _improvement, reps=reps, confidence_interval_size=confidence,
+            random_state=np.random.RandomState(seed))
+    low, high = np.ravel(intervals["pair"])  # [2, 1]: the interval of the one statistic
+    return {"point": float(points["pair"]), "low": float(low), "high": float(high), "tasks": len(tasks)}

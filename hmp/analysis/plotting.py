@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 
 def component_colors(count: int) -> list:
-    """The same colour for component i in every figure."""
+    """The same colour for component (or variant) i in every figure."""
     cycle = plt.get_cmap("tab10").colors
     return [cycle[i % len(cycle)] for i in range(count)]
 

@@ -62,12 +62,12 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
         results = {
             "folder": str(folder), "last_k": last_k, "bootstrap_reps": reps,
             "tasks": {task: {"normalization": basis[task], "variants": summary}
-                      for task, summary in _task_summaries(metrics, scores, last_k).items()},
+                      for task, summary in task_summaries(metrics, scores, last_k).items()},
             "aggregate": aggregate(scores, reps).to_dict(orient="index"),
             "figures": {"curves": {task: p.name for task, p in plot_curves(metrics, out).items()},
                         "usage": [{"task": task, "variant": variant, "png": p.name}
                                   for (task, variant), p in plot_usage(metrics, runs, out).items()],
-                        "episodes": _episode_figures(episode_runs, Path(folder), out, tsne, tsne_episodes,
+                        "episodes": episode_figures(episode_runs, Path(folder), out, tsne, tsne_episodes,
                                                      max_steps)},
             "in_training": in_training, "incomplete_last_rows": metrics.attrs["incomplete"],
         }
@@ -79,7 +79,7 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
     return final / MARKDOWN
 
 
-def _task_summaries(metrics, scores, last_k: int = 1) -> dict[str, dict[str, dict]]:
+def task_summaries(metrics, scores, last_k: int = 1) -> dict[str, dict[str, dict]]:
     """task -> variant -> final return mean and std over seeds, the best point of the
     mean-over-seeds curve, the seeds, their final returns, scores and env steps; and where the runs
     logged it, the final stochastic return (eval_return_sample) mean and std over seeds."""
@@ -122,7 +122,7 @@ def _episode_runs(groups, variant: str | None) -> dict:
     return chosen
 
 
-def _episode_figures(episode_runs: dict, folder: Path, out: Path, tsne: bool, tsne_episodes: int,
+def episode_figures(episode_runs: dict, folder: Path, out: Path, tsne: bool, tsne_episodes: int,
                      max_steps) -> list[dict]:
     """Figure 2 (and t-SNE) of each chosen run."""
     from hmp.analysis.embedding import plot_embedding
@@ -194,19 +194,28 @@ def _markdown(results: dict) -> str:
 
 def add_arguments(parser) -> None:
     """The arguments of ``hmp report``."""
-    parser.add_argument("folder", help="a sweep folder (TASK/VARIANT/seed_S/), a folder of seed_* runs, or one run")
-    parser.add_argument("--out", help=f"report folder (default FOLDER/{REPORT})")
+    parser.add_argument("folder", help="a sweep folder (TASK/VARIANT/seed_S/), a folder of seed_* runs, one run, or a "
+                                       "study file (*.toml, hmp/analysis/study.py: several sweeps as the paper's figures)")
+    parser.add_argument("--out", help=f"report folder (default FOLDER/{REPORT}; for a study file, the file's path "
+                                      "without .toml)")
     parser.add_argument("--episode-variant", metavar="NAME",
-                        help="draw the episode figures for this variant only (default: every mixture variant)")
-    parser.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figures")
+                        help="draw the episode figures for this variant only (default: every mixture variant; "
+                             "a study file names its own)")
+    parser.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figures (a study draws none)")
     parser.add_argument("--last-k", type=int, default=1,
                         help="final return = mean of the last K evaluations of a run (default 1)")
 
 
 def main(args) -> int:
-    """``hmp report``: write the report and print the path of results.md."""
+    """``hmp report``: write the report, or a study's, and print the path of its markdown."""
     from hmp.extras import require
     for module in ("pandas", "matplotlib", "rliable", "sklearn"):
         require(module, "report", "the report")
+    if args.folder.endswith(".toml"):
+        from hmp.analysis.study import write_study
+        if args.episode_variant is not None:
+            raise ValueError("--episode-variant applies to a sweep folder; a study file lists its [[episodes]]")
+        print(write_study(args.folder, args.out or args.folder.removesuffix(".toml"), last_k=args.last_k))
+        return 0
     print(write_report(args.folder, args.out, args.episode_variant, tsne=not args.no_tsne, last_k=args.last_k))
     return 0

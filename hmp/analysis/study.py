@@ -1,0 +1,291 @@
+"""A study: several sweeps read together as the paper's figures (``hmp report STUDY.toml``).
+
+A study file (TOML) says which sweep folders make each figure, which variant is the mixture and
+which variants it is compared with, and the code version the sweeps ran on:
+
+    title = "The paper's Figures 2, 3, 4 and 7 (row 1)"
+    runs = "/work/runs/i13"        # the folder holding the sweep folders (relative: to this file)
+    commit = "dccfde8"             # the code the sweeps ran on
+    queue = "docs/results/queue-issue13.sh"   # optional: the script that ran them
+
+    [commits]                      # optional: sweep -> commit, where one differs from `commit`
+    fig2-cheetah = "0123abc"
+
+    [[figures]]
+    name = "figure-3"              # file stem of its figure
+    title = "Figure 3: N+C against its components"
+    sweeps = ["fig3-dmc", "fig3-anymal"]
+    mixture = "hmp-nc"
+    against = ["gaussian-0.3", "categorical-2"]
+
+    [[episodes]]                   # the Figure 2 view: one deterministic episode of a run
+    sweep = "fig3-dmc"
+    task = "dmc:cartpole-swingup"
+    variant = "hmp-nc"
+    seed = 0
+
+``write_study`` writes into the output folder:
+
+    <figure>.png                    one panel per task: every variant's mean +- std curve
+    episode_<task>_<variant>.png    the Figure 2 view of each [[episodes]] entry
+    study.md, study.json            per figure: per task a table (final return mean +- std,
+                                    sampled, best, seeds finished, steps reached); the mixture
+                                    against each compared variant (IQM of normalised scores with
+                                    95% CIs, probability of improvement); per sweep its command,
+                                    commit and trials finished
+
+A sweep folder that does not exist yet is listed as not started, and a run still training is
+drawn and tabled with the steps it has reached; the comparisons use finished runs only (those
+that saved their parameters, ``run_dir.PARAMS``), on the tasks where both variants have some.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import tempfile
+import tomllib
+from pathlib import Path
+
+MARKDOWN, JSON = "study.md", "study.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Figure:
+    name: str
+    title: str
+    sweeps: tuple[str, ...]
+    mixture: str
+    against: tuple[str, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeView:
+    sweep: str
+    task: str
+    variant: str
+    seed: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    title: str
+    runs: Path  # the folder holding the sweep folders
+    commit: str
+    commits: dict  # sweep -> commit, where it differs from ``commit``
+    queue: str | None
+    figures: tuple[Figure, ...]
+    episodes: tuple[EpisodeView, ...]
+
+    def commit_of(self, sweep: str) -> str:
+        return self.commits.get(sweep, self.commit)
+
+
+def read_study(path) -> Study:
+    """Parse a study file (module docstring); ValueError, naming the file, for anything malformed."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+        raise ValueError(f"{path} is not a readable study file ({error})") from None
+    known = {"title", "runs", "commit", "commits", "queue", "figures", "episodes"}
+    if unknown := sorted(set(data) - known):
+        raise ValueError(f"{path}: unknown key {unknown[0]!r}; keys: {', '.join(sorted(known))}")
+
+    def table(entry, cls, where, types):
+        fields = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(entry, dict) or set(entry) != fields:
+            raise ValueError(f"{path}: each {where} needs exactly the keys {', '.join(sorted(fields))}")
+        for key, kind in types.items():
+            if not isinstance(entry[key], kind) or (kind is list and not all(isinstance(x, str) for x in entry[key])):
+                raise ValueError(f"{path}: {where} {key} must be a {'list of strings' if kind is list else kind.__name__}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in entry.items()})
+
+    for key in ("title", "runs", "commit"):
+        if not isinstance(data.get(key), str):
+            raise ValueError(f"{path}: {key} must be a string")
+    figures = tuple(table(f, Figure, "[[figures]]", {"name": str, "title": str, "sweeps": list, "mixture": str,
+                                                      "against": list}) for f in data.get("figures", []))
+    if not figures:
+        raise ValueError(f"{path}: no [[figures]]")
+    if len({f.name for f in figures}) < len(figures):
+        raise ValueError(f"{path}: two figures share a name")
+    episodes = tuple(table(e, EpisodeView, "[[episodes]]", {"sweep": str, "task": str, "variant": str, "seed": int})
+                     for e in data.get("episodes", []))
+    commits = data.get("commits", {})
+    if not isinstance(commits, dict) or not all(isinstance(v, str) for v in commits.values()):
+        raise ValueError(f"{path}: [commits] maps sweep names to commit strings")
+    return Study(data["title"], path.parent / data["runs"], data["commit"], commits, data.get("queue"), figures,
+                 episodes)
+
+
+def write_study(study_file, out, *, last_k: int = 1, reps: int = 10_000, max_steps: int | None = None) -> Path:
+    """Write the study's figures, study.md and study.json into ``out`` (staged, so that a study
+    that fails writes nothing) and return the path of study.md."""
+    study = read_study(study_file)
+    with tempfile.TemporaryDirectory(prefix="hmp-study-") as staging:
+        stage = Path(staging)
+        results = {"title": study.title, "runs": str(study.runs), "commit": study.commit, "queue": study.queue,
+                   "last_k": last_k, "bootstrap_reps": reps,
+                   "figures": [_figure(study, figure, stage, last_k, reps) for figure in study.figures],
+                   "episodes": _episodes(study, stage, max_steps)}
+        (stage / JSON).write_text(json.dumps(results, indent=2))
+        (stage / MARKDOWN).write_text(_markdown(results))
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        for file in stage.iterdir():
+            shutil.move(file, out / file.name)
+    return out / MARKDOWN
+
+
+def _sweep_record(study: Study, name: str) -> dict:
+    """A sweep's provenance and progress: its command, commit and trials finished."""
+    from hmp.sweep import SWEEP_FILE, Spec
+    folder = study.runs / name
+    record = {"sweep": name, "commit": study.commit_of(name), "started": (folder / SWEEP_FILE).is_file()}
+    if record["started"]:
+        spec = json.loads((folder / SWEEP_FILE).read_text())
+        spec = Spec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()})
+        record |= {"command": spec.command(Path(name)), "steps": spec.steps,
+                   "trials": len(spec.tasks) * max(len(spec.variants), 1)}
+    return record
+
+
+def _figure(study: Study, figure: Figure, out: Path, last_k: int, reps: int) -> dict:
+    """One figure's panels, task tables, comparisons and sweep records."""
+    from hmp import run_dir
+    from hmp.analysis.curves import plot_panels
+    from hmp.analysis.report import task_summaries
+    from hmp.analysis.runs import by_variant, find_runs, read_metrics
+    from hmp.analysis.scores import final_returns, known_maxima, normalize
+
+    sweeps = [_sweep_record(study, name) for name in figure.sweeps]
+    by_sweep = {s["sweep"]: find_runs(study.runs / s["sweep"]) for s in sweeps if s["started"]}
+    runs = [run for sweep_runs in by_sweep.values() for run in sweep_runs]
+    entry = {"name": figure.name, "title": figure.title, "mixture": figure.mixture, "against": list(figure.against),
+             "sweeps": sweeps, "tasks": {}, "comparisons": [], "png": None}
+    if not runs:
+        return entry
+    finished = {(r.task, r.variant, r.seed) for r in runs if (r.path / run_dir.PARAMS).is_file()}
+    for s in sweeps:
+        if s["started"]:
+            s["trials_finished"] = sum(all((r.task, r.variant, r.seed) in finished for r in group)
+                                       for group in by_variant(by_sweep[s["sweep"]]).values())
+    metrics = read_metrics(runs)
+    maxima = known_maxima(runs)
+    scores, basis = normalize(final_returns(metrics, last_k), maxima)
+    order = [figure.mixture, *figure.against]
+    for task, variants in task_summaries(metrics, scores, last_k).items():
+        variants = {v: variants[v] for v in sorted(variants, key=lambda v: (order.index(v) if v in order
+                                                                              else len(order), v))}
+        for variant, summary in variants.items():
+            summary["seeds_finished"] = sum((task, variant, s) in finished for s in summary["seeds"])
+            summary["target_steps"] = max(r.config.steps for r in runs if (r.task, r.variant) == (task, variant))
+        entry["tasks"][task] = {"normalization": basis[task], "variants": variants}
+    entry["png"] = plot_panels(metrics, out / f"{figure.name}.png", figure.title, order).name
+    done = metrics[[key in finished for key in zip(metrics["task"], metrics["variant"], metrics["seed"])]]
+    if not done.empty:
+        done_scores, _ = normalize(final_returns(done, last_k), maxima)
+        entry["comparisons"] = [_compare(done_scores, figure.mixture, other, reps) for other in figure.against]
+    return entry
+
+
+def _compare(scores, mixture: str, other: str, reps: int) -> dict:
+    """The mixture against ``other`` on the tasks where both have finished runs: each one's IQM
+    with its 95% CI (aggregate.py) and the probability of improvement P(mixture > other)."""
+    from hmp.analysis.aggregate import aggregate, improvement
+    pair = scores[scores["variant"].isin([mixture, other])]
+    tasks = sorted(set(pair.loc[pair["variant"] == mixture, "task"]) & set(pair.loc[pair["variant"] == other, "task"]))
+    result = {"mixture": mixture, "other": other, "tasks": tasks}
+    if not tasks:
+        return result
+    pair = pair[pair["task"].isin(tasks)]
+    table = aggregate(pair, reps)
+    for name, variant in (("mixture", mixture), ("other", other)):
+        row = table.loc[variant]
+        result[name] = {"runs": int(row["runs"]), "iqm": float(row["iqm"]), "iqm_low": float(row["iqm_low"]),
+                        "iqm_high": float(row["iqm_high"])}
+    result["improvement"] = improvement(pair, mixture, other, reps)
+    return result
+
+
+def _episodes(study: Study, out: Path, max_steps) -> list[dict]:
+    """The Figure 2 view of each [[episodes]] entry whose run has finished."""
+    from hmp import run_dir
+    from hmp.analysis.report import episode_figures
+    from hmp.analysis.runs import find_runs
+
+    chosen, missing = {}, []
+    for view in study.episodes:
+        folder = study.runs / view.sweep
+        runs = find_runs(folder) if folder.is_dir() else []
+        run = next((r for r in runs if (r.task, r.variant, r.seed) == (view.task, view.variant, view.seed)), None)
+        if run is not None and (run.path / run_dir.PARAMS).is_file():
+            chosen[view.task, view.variant] = run
+        else:
+            missing.append({"task": view.task, "variant": view.variant, "run": None,
+                            "sweep": view.sweep, "seed": view.seed})
+    return episode_figures(chosen, study.runs, out, tsne=False, tsne_episodes=1, max_steps=max_steps) + missing
+
+
+def _markdown(results: dict) -> str:
+    k = results["last_k"]
+    final = "final evaluation" if k == 1 else f"mean of the last {k} evaluations"
+    lines = [f"# {results['title']}", "",
+             f"Runs under `{results['runs']}`, code at commit `{results['commit']}` unless a sweep's line says "
+             f"otherwise" + (f"; run by `{results['queue']}`" if results["queue"] else "") + ".", "",
+             f"Final return: the {final} of each run by its deterministic rule (eval_action); sampled: the same for "
+             "eval_return_sample; mean ± std over the seeds there are (ddof=0). Best: the highest point of the "
+             "mean-over-seeds curve. Finished: seeds that reached their step count; a row with fewer is still "
+             "training, at the steps shown. Comparisons use finished runs only: the IQM of normalised scores "
+             f"(dmc and anymal: return / 1000; others: / the best variant's mean) with 95% stratified-bootstrap "
+             f"CIs ({results['bootstrap_reps']} replications, rliable), and the probability that a run of the "
+             "mixture beats a run of the other variant on the same task, averaged over tasks.", ""]
+    for figure in results["figures"]:
+        lines += [f"## {figure['title']}", ""]
+        lines += ["| sweep | commit | trials finished | command |", "|---|---|---|---|"]
+        for s in figure["sweeps"]:
+            if s["started"]:
+                lines.append(f"| {s['sweep']} | `{s['commit']}` | {s.get('trials_finished', 0)} of {s['trials']} | "
+                             f"`{s['command']}` |")
+            else:
+                lines.append(f"| {s['sweep']} | `{s['commit']}` | not started | |")
+        lines.append("")
+        if figure["png"] is None:
+            lines += ["No runs yet.", ""]
+            continue
+        lines += [f"![{figure['name']}]({figure['png']})", ""]
+        for task, entry in figure["tasks"].items():
+            lines += [f"### {task}", "", f"Score normalisation: {entry['normalization']}.", "",
+                      "| variant | final return (mean ± std) | sampled (mean ± std) | best | finished | steps |",
+                      "|---" * 6 + "|"]
+            for variant, v in entry["variants"].items():
+                sampled = (f"{v['sample_final_mean']:.1f} ± {v['sample_final_std']:.1f}" if "sample_final_mean" in v
+                           else "–")
+                steps = min(v["env_steps"])
+                lines.append(f"| {variant} | {v['final_mean']:.1f} ± {v['final_std']:.1f} | {sampled} | "
+                             f"{v['best_mean']:.1f} at {v['best_steps']} | {v['seeds_finished']} of {len(v['seeds'])} | "
+                             f"{steps if steps < v['target_steps'] else v['target_steps']} of {v['target_steps']} |")
+            lines.append("")
+        lines += [f"### {figure['mixture']} against each variant (finished runs)", "",
+                  "| against | tasks | runs | IQM mixture [95% CI] | IQM other [95% CI] | P(mixture > other) [95% CI] |",
+                  "|---" * 6 + "|"]
+        for c in figure["comparisons"] or [{"other": o, "tasks": []} for o in figure["against"]]:
+            if not c["tasks"]:
+                lines.append(f"| {c['other']} | none with finished runs of both | | | | |")
+                continue
+            m, o, p = c["mixture"], c["other"], c["improvement"]
+            lines.append(f"| {c['other']} | {', '.join(c['tasks'])} | {m['runs']} / {o['runs']} | "
+                         f"{m['iqm']:.3f} [{m['iqm_low']:.3f}, {m['iqm_high']:.3f}] | "
+                         f"{o['iqm']:.3f} [{o['iqm_low']:.3f}, {o['iqm_high']:.3f}] | "
+                         f"{p['point']:.2f} [{p['low']:.2f}, {p['high']:.2f}] |")
+        lines.append("")
+    if results["episodes"]:
+        lines += ["## Figure 2: one deterministic episode", ""]
+        for e in results["episodes"]:
+            if e["run"] is None:
+                lines += [f"{e['variant']} on {e['task']}, seed {e['seed']} ({e['sweep']}): not finished yet.", ""]
+            else:
+                lines += [f"{e['run']} ({e['steps']} agent steps, return {e['return']:.1f}):", "",
+                          f"![episode {e['variant']} {e['task']}]({e['png']})", ""]
+    return "\n".join(lines) + "\n"
