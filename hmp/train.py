@@ -144,221 +144,270 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
     Raises NonFiniteError for a NaN or Inf, checkpoint.Interrupted after SIGINT or SIGTERM.
     """
     check_group(configs)
-    timer = PhaseTimer() if timer is None else timer
-    first = configs[0]
-    agent, repeat, lp = first.agent, first.action_repeat, first.agent.learner
-    # Per seed: the training environment, then the evaluation one (its seed from its own stream).
-    envs = [(make_env(c.env, c.seed, repeat), make_env(c.env, evaluation_seed(c.seed), repeat)) for c in configs]
-    spec = envs[0][0].spec
-    mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
-    learner = Learner(agent, mixture, policy_net, critic_net)
-    actor = Actor(mixture, policy_net)
-    learner_step, act_one = learner.make_step(vectorised=True), actor.make_act()
-    deterministic, sampled = actor.make_policy(first.eval_action), actor.make_policy("sample")
-    # [S] params, [S, O] observations, [S] actor keys, the agent step -> [S, D] actions, [S] log-densities
-    act = jax.jit(jax.vmap(lambda params, obs, key, step: act_one(params, obs, jax.random.fold_in(key, step)),
-                           in_axes=(0, 0, 0, None)))
+    return _Training(configs, runs, resume, PhaseTimer() if timer is None else timer).run(progress)
 
-    seeds, states = [], []
-    for i, (config, run, (env, eval_env)) in enumerate(zip(configs, runs, envs)):
-        key = jax.random.PRNGKey(config.seed)
-        seed = _Seed(config, Path(run), env, eval_env,
-                     SequenceReplay(min(lp.replay_capacity, math.ceil(config.steps / repeat)),
-                                    spec.obs_dim, spec.action_dim, agent.critic.retrace_steps),
-                     np.random.default_rng(config.seed), jax.random.fold_in(key, 1),
-                     checkpoint.Loop(next_checkpoint=config.checkpoint_every))
-        state = learner.init(key, spec.obs_dim)
-        if resume is not None:  # everything as it was at the checkpoint (the environments too)
-            state, seed.act_key, seed.loop = resume[i].restore(state, seed.replay, seed.rng, seed.env, seed.eval_env)
-        seeds.append(seed)
-        states.append(state)
-    if len({s.loop.env_steps for s in seeds}) != 1:
-        raise checkpoint.CheckpointError("the seeds' checkpoints were written at different env steps; "
-                                         "refusing to resume them together")
-    state = stack_seeds(states, jax.numpy)  # every leaf [S, ...]
-    act_keys = stack_seeds([seed.act_key for seed in seeds], jax.numpy)  # [S, 2]
-    del states
-    loop = seeds[0].loop  # the step counters, equal for all seeds
-    # The actor's parameters [S, ...]: a copy of the state's actor_policy (every learner call donates
-    # the state) on the actor's device. With learner.actor_lag 1 the actor steps the environments
-    # with them while the next call runs, and that call's metrics are fetched (and checked) only
-    # when needed.
-    to_actor = actor_copier()
-    acting, pending = to_actor(state.actor_policy), None
-    act_keys = to_actor(act_keys)
-    group_run = seeds[0].run if len(seeds) == 1 else seeds[0].run.parent
 
-    call_period = lp.steps_per_update * lp.updates_per_call  # agent steps between learner calls
-    start = time.time() - loop.elapsed_s
-    bar = tqdm(total=first.steps, initial=loop.env_steps, unit="env step", disable=not progress,
-               dynamic_ncols=True)
+class _Training:
+    """One ``train_seeds`` call: the seeds, their stacked learner state and the loop's phases.
 
-    def fetch_metrics():
-        """Wait for the learner call in flight, if any, and check its metrics before its parameters act."""
-        nonlocal pending
-        if pending is None:
+    ``run`` is the loop; each phase is a method: between episodes ``checkpoint_if_due`` and
+    ``reset_episodes``, then ``evaluate_if_due``, ``act`` (one agent step of every seed),
+    ``learn_if_due`` (a learner call every ``call_period`` agent steps), and ``finish``.
+    """
+
+    def __init__(self, configs: list[RunConfig], runs: list[Path], resume, timer: PhaseTimer):
+        self.first, self.resume, self.timer = configs[0], resume, timer
+        agent, repeat, self.lp = self.first.agent, self.first.action_repeat, self.first.agent.learner
+        # Per seed: the training environment, then the evaluation one (its seed from its own stream).
+        envs = [(make_env(c.env, c.seed, repeat), make_env(c.env, evaluation_seed(c.seed), repeat)) for c in configs]
+        self.spec = spec = envs[0][0].spec
+        self.mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
+        learner = Learner(agent, self.mixture, policy_net, critic_net)
+        actor = Actor(self.mixture, policy_net)
+        self.learner_step, act_one = learner.make_step(vectorised=True), actor.make_act()
+        self.deterministic, self.sampled = actor.make_policy(self.first.eval_action), actor.make_policy("sample")
+        # [S] params, [S, O] observations, [S] actor keys, the agent step -> [S, D] actions, [S] log-densities
+        self.act_call = jax.jit(jax.vmap(
+            lambda params, obs, key, step: act_one(params, obs, jax.random.fold_in(key, step)), in_axes=(0, 0, 0, None)))
+
+        self.seeds, states = [], []
+        for i, (config, run, (env, eval_env)) in enumerate(zip(configs, runs, envs)):
+            key = jax.random.PRNGKey(config.seed)
+            seed = _Seed(config, Path(run), env, eval_env,
+                         SequenceReplay(min(self.lp.replay_capacity, math.ceil(config.steps / repeat)),
+                                        spec.obs_dim, spec.action_dim, agent.critic.retrace_steps),
+                         np.random.default_rng(config.seed), jax.random.fold_in(key, 1),
+                         checkpoint.Loop(next_checkpoint=config.checkpoint_every))
+            state = learner.init(key, spec.obs_dim)
+            if resume is not None:  # everything as it was at the checkpoint (the environments too)
+                state, seed.act_key, seed.loop = resume[i].restore(state, seed.replay, seed.rng, seed.env,
+                                                                   seed.eval_env)
+            self.seeds.append(seed)
+            states.append(state)
+        if len({s.loop.env_steps for s in self.seeds}) != 1:
+            raise checkpoint.CheckpointError("the seeds' checkpoints were written at different env steps; "
+                                             "refusing to resume them together")
+        self.state = stack_seeds(states, jax.numpy)  # every leaf [S, ...]
+        self.loop = self.seeds[0].loop  # the step counters, equal for all seeds
+        # The actor's parameters [S, ...]: a copy of the state's actor_policy (every learner call
+        # donates the state) on the actor's device. With learner.actor_lag 1 the actor steps the
+        # environments with them while the next call runs, and that call's metrics are fetched (and
+        # checked) only when needed (``pending``).
+        self.to_actor = actor_copier()
+        self.acting, self.pending = self.to_actor(self.state.actor_policy), None
+        self.act_keys = self.to_actor(stack_seeds([seed.act_key for seed in self.seeds], jax.numpy))  # [S, 2]
+        self.group_run = self.seeds[0].run if len(self.seeds) == 1 else self.seeds[0].run.parent
+        self.call_period = self.lp.steps_per_update * self.lp.updates_per_call  # agent steps between learner calls
+        self.start = time.time() - self.loop.elapsed_s
+
+    def run(self, progress: bool) -> list[list[dict]]:
+        first, loop = self.first, self.loop
+        bar = tqdm(total=first.steps, initial=loop.env_steps, unit="env step", disable=not progress,
+                   dynamic_ncols=True)
+        with checkpoint.StopOnSignal(self.group_run, loop) as stop, bar, self.storage_errors():
+            self.open_folders()
+            while True:
+                if all(seed.obs is None for seed in self.seeds):
+                    self.checkpoint_if_due(stop)
+                self.reset_episodes()
+                self.evaluate_if_due()
+                if loop.env_steps >= first.steps:
+                    break
+                self.act()
+                self.learn_if_due()
+                bar.update(first.action_repeat)
+                if loop.agent_steps % 250 == 0:
+                    returns = "/".join(f"{seed.loop.recent_return:.0f}" for seed in self.seeds)
+                    bar.set_postfix(ret=returns, sps=f"{loop.env_steps / (time.time() - self.start):.0f}",
+                                    refresh=False)
+            self.finish()
+        for seed in self.seeds:
+            seed.writer.close()
+            seed.env.close()
+            seed.eval_env.close()
+        return [seed.loop.rows for seed in self.seeds]
+
+    # The loop's phases, in the order they run.
+
+    def open_folders(self):
+        """The first writes, once a signal checkpoints instead of killing the run: a new run's config
+        and metrics file, or a resumed run's metrics cut back to its checkpoint's rows."""
+        for seed in self.seeds:
+            if self.resume is None:
+                seed.run.mkdir(parents=True, exist_ok=True)
+                run_dir.clear(seed.run)
+                run_dir.write_config(seed.run, seed.config, self.spec)
+            loggers = open_loggers(seed.config.log, seed.run, seed.config)  # after the clear: they write files
+            rows = seed.loop.rows if self.resume is not None else None
+            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, rows, loggers)
+        if self.resume is not None and not getattr(self.seeds[0].env, "exact_resume", True):
+            print(f"hmp: note: {self.spec.name} does not let its random state be captured; the run continues from "
+                  "its checkpoint, but not bit-for-bit as the uninterrupted run would have", file=sys.stderr)
+
+    def checkpoint_if_due(self, stop):
+        """Between episodes the environments' state is their random generators alone: the one place
+        where a checkpoint captures the run exactly (hmp/checkpoint.py). With several seeds, the
+        moments when every seed is between episodes (every episode on fixed-length tasks; rarer
+        where episodes end early). A SIGINT or SIGTERM that came during the episode checkpoints and
+        stops here."""
+        loop, every = self.loop, self.first.checkpoint_every
+        due = loop.env_steps >= loop.next_checkpoint
+        if due:
+            loop.next_checkpoint = (loop.env_steps // every + 1) * every
+            self.sync_counters()
+        if due or stop.signum:
+            with self.timer("learner"):
+                self.fetch_metrics()
+            with self.timer("checkpoint"):
+                self.save_checkpoints()
+        if stop.signum:
+            raise stop.interrupted()
+
+    def reset_episodes(self):
+        for seed in self.seeds:
+            if seed.obs is None:
+                with self.timer("environment"):
+                    seed.obs = seed.env.reset()
+                if not np.isfinite(seed.obs).all():
+                    raise self.non_finite(f"observation from the environment's reset{self.where(seed)}")
+
+    def evaluate_if_due(self):
+        if self.loop.env_steps < self.loop.next_eval:
             return
-        metrics, pending = jax.device_get(pending), None
-        for i, seed in enumerate(seeds):
-            seed.loop.train_metrics = _scalar_metrics(seed_slice(metrics, i))
-            bad = [k for k, v in seed.loop.train_metrics.items() if not np.isfinite(v)]
-            if bad:
-                raise non_finite(f"{', '.join(bad)} at learner update {int(state.updates[i])}{where(seed)}")
+        with self.timer("learner"):
+            self.fetch_metrics()
+        with self.timer("evaluation"):
+            self.evaluate()
+        self.loop.next_eval += self.first.eval_every
+        self.sync_counters()
 
-    def evaluate():
-        for i, seed in enumerate(seeds):
-            params = seed_slice(state.target_policy, i)
-            result = run_episodes(seed.eval_env, deterministic, params, first.eval_episodes, mixture.num_components)
+    def evaluate(self):
+        """One row per seed: the target policy's deterministic and stochastic returns, usage, and
+        the latest learner metrics."""
+        first, loop, components = self.first, self.loop, self.mixture.num_components
+        for i, seed in enumerate(self.seeds):
+            params = seed_slice(self.state.target_policy, i)
+            result = run_episodes(seed.eval_env, self.deterministic, params, first.eval_episodes, components)
             # The stochastic return: its own key stream per seed and evaluation, so resumes repeat it.
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed.config.seed), 2), loop.env_steps)
-            stochastic = run_episodes(seed.eval_env, sampled, params, first.eval_episodes, mixture.num_components, key)
+            stochastic = run_episodes(seed.eval_env, self.sampled, params, first.eval_episodes, components, key)
             row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
                    "eval_return_sample": stochastic.mean, "eval_return_sample_std": stochastic.std,
                    **({"eval_success": result.success} if result.success is not None else {}),
                    **{f"eval_info/{name}": value for name, value in result.info.items()},
                    **{f"eval_usage_{c}": u for c, u in enumerate(result.usage)},
-                   "train_return": seed.loop.recent_return, "updates": int(state.updates[i]),
-                   "wall_time_s": time.time() - start, **seed.loop.train_metrics}
+                   "train_return": seed.loop.recent_return, "updates": int(self.state.updates[i]),
+                   "wall_time_s": time.time() - self.start, **seed.loop.train_metrics}
             seed.loop.rows.append(row)
             seed.writer.write(row)
             run_dir.plot_curve(seed.run, seed.loop.rows,
                                f"{seed.config.preset} on {seed.config.env} (seed {seed.config.seed})")
 
-    def save_checkpoints(finished: bool = False):
+    def act(self):
+        """One agent step of every seed: the actor's call, the environments' steps, the replay."""
+        loop = self.loop
+        observations = np.stack([seed.obs for seed in self.seeds])  # [S, O]
+        with self.timer("acting"):
+            actions, log_probs, _ = jax.device_get(self.act_call(self.acting, observations, self.act_keys,
+                                                                 loop.agent_steps))
+        for seed, action, log_prob in zip(self.seeds, actions, log_probs):
+            if not np.isfinite(action).all():  # e.g. a head's parameters overflowed: stop before acting
+                raise self.non_finite(f"action from the policy at agent step {loop.agent_steps}{self.where(seed)}")
+            with self.timer("environment"):
+                step = seed.env.step(action)
+            if not math.isfinite(step.reward):  # stop before it enters the replay
+                raise self.non_finite(f"reward from the environment{self.where(seed)}")
+            if not np.isfinite(step.obs).all():
+                raise self.non_finite(f"observation from the environment{self.where(seed)}")
+            seed.replay.add(obs=seed.obs, action=action, reward=step.reward,
+                            discount=0.0 if step.terminated else 1.0, end=float(step.terminated or step.truncated),
+                            next_obs=step.obs, behaviour_log_prob=float(log_prob))
+            seed.loop.episode_return += step.reward
+            if step.terminated or step.truncated:
+                seed.loop.recent_return, seed.loop.episode_return, seed.obs = seed.loop.episode_return, 0.0, None
+            else:
+                seed.obs = step.obs
+        loop.agent_steps, loop.env_steps = loop.agent_steps + 1, loop.env_steps + self.first.action_repeat
+        self.sync_counters()
+
+    def learn_if_due(self):
+        """Every ``call_period`` agent steps once the replay holds ``min_replay``: one learner call
+        of ``updates_per_call`` scanned updates for all seeds."""
+        lp = self.lp
+        if self.loop.agent_steps < lp.min_replay or self.loop.agent_steps % self.call_period:
+            return
+        with self.timer("replay sampling"):
+            batches = stack_seeds([seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call)
+                                   for seed in self.seeds])  # {field: [S, K, T, B, ...]}
+        with self.timer("learner"):  # waiting for the previous call, then starting this one
+            self.fetch_metrics()
+            if lp.actor_lag:  # the actor runs this call's starting point while the call runs
+                self.acting = self.to_actor(self.state.target_policy)
+            self.state, self.pending = self.learner_step(self.state, batches)
+            if not lp.actor_lag:  # wait for it and act with its result
+                self.fetch_metrics()
+                self.acting = self.to_actor(self.state.actor_policy)
+
+    def finish(self):
+        self.fetch_metrics()
+        for i, seed in enumerate(self.seeds):
+            run_dir.save_params(seed.run, seed_slice(self.state.target_policy, i),
+                                seed_slice(self.state.target_critic, i))
+        with self.timer("checkpoint"):
+            self.save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
+
+    # What the phases share.
+
+    def fetch_metrics(self):
+        """Wait for the learner call in flight, if any, and check its metrics before its parameters act."""
+        if self.pending is None:
+            return
+        metrics, self.pending = jax.device_get(self.pending), None
+        for i, seed in enumerate(self.seeds):
+            seed.loop.train_metrics = _scalar_metrics(seed_slice(metrics, i))
+            bad = [k for k, v in seed.loop.train_metrics.items() if not np.isfinite(v)]
+            if bad:
+                raise self.non_finite(f"{', '.join(bad)} at learner update {int(self.state.updates[i])}"
+                                      f"{self.where(seed)}")
+
+    def save_checkpoints(self, finished: bool = False):
         trees = []
-        for i, seed in enumerate(seeds):
-            seed.loop.elapsed_s = time.time() - start
+        for i, seed in enumerate(self.seeds):
+            seed.loop.elapsed_s = time.time() - self.start
             try:
-                trees.append(checkpoint.capture(seed.config, seed_slice(state, i), seed.act_key, seed.replay,
+                trees.append(checkpoint.capture(seed.config, seed_slice(self.state, i), seed.act_key, seed.replay,
                                                 seed.rng, seed.env, seed.eval_env, seed.loop, finished))
             except NonFiniteError as error:  # never a checkpoint of a broken state: the last ones stay
-                raise non_finite(f"{error}{where(seed)}") from None
+                raise self.non_finite(f"{error}{self.where(seed)}") from None
         # All captured first: a NaN in one seed writes none. Several seeds are written as one group.
-        checkpoint.save_all([seed.run for seed in seeds], trees)
-        for seed in seeds:
-            seed.loop.saved_at = loop.env_steps
+        checkpoint.save_all([seed.run for seed in self.seeds], trees)
+        for seed in self.seeds:
+            seed.loop.saved_at = self.loop.env_steps
 
-    def where(seed: _Seed) -> str:
-        return f" in seed {seed.config.seed}" if len(seeds) > 1 else ""
+    def sync_counters(self):
+        """The other seeds' loops mirror seed 0's step counters."""
+        loop = self.loop
+        for seed in self.seeds[1:]:
+            seed.loop.env_steps, seed.loop.agent_steps = loop.env_steps, loop.agent_steps
+            seed.loop.next_eval, seed.loop.next_checkpoint = loop.next_eval, loop.next_checkpoint
 
-    def non_finite(what: str) -> NonFiniteError:
-        kept = (f"the last good checkpoint (env step {loop.saved_at}) is kept in {group_run}"
-                if loop.saved_at is not None else f"no checkpoint was written yet; metrics so far are in {group_run}")
+    def where(self, seed: _Seed) -> str:
+        return f" in seed {seed.config.seed}" if len(self.seeds) > 1 else ""
+
+    def non_finite(self, what: str) -> NonFiniteError:
+        loop = self.loop
+        kept = (f"the last good checkpoint (env step {loop.saved_at}) is kept in {self.group_run}"
+                if loop.saved_at is not None else f"no checkpoint was written yet; metrics so far are in {self.group_run}")
         return NonFiniteError(f"non-finite {what} (env step {loop.env_steps}); {kept}")
 
-    def open_folders():
-        """The first writes, once a signal checkpoints instead of killing the run: a new run's config
-        and metrics file, or a resumed run's metrics cut back to its checkpoint's rows."""
-        for seed in seeds:
-            if resume is None:
-                seed.run.mkdir(parents=True, exist_ok=True)
-                run_dir.clear(seed.run)
-                run_dir.write_config(seed.run, seed.config, spec)
-                seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS,
-                                                    loggers=open_loggers(seed.config.log, seed.run, seed.config))
-            else:
-                seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, seed.loop.rows,
-                                                    open_loggers(seed.config.log, seed.run, seed.config))
-        if resume is not None and not getattr(seeds[0].env, "exact_resume", True):
-            print(f"hmp: note: {spec.name} does not let its random state be captured; the run continues from its "
-                  "checkpoint, but not bit-for-bit as the uninterrupted run would have", file=sys.stderr)
-
     @contextlib.contextmanager
-    def storage_errors():
+    def storage_errors(self):
         """A filesystem error (no space, read-only, ...) as one line: the file, what is kept, how to go on."""
         try:
             yield
         except OSError as error:
+            loop = self.loop
             kept = (f"the checkpoint at env step {loop.saved_at} is kept; continue with: "
-                    f"{checkpoint.resume_command(group_run)}" if loop.saved_at is not None else
+                    f"{checkpoint.resume_command(self.group_run)}" if loop.saved_at is not None else
                     "no checkpoint was written yet; start again with --overwrite")
             raise ValueError(f"cannot write {error.filename}: {error.strerror}; {kept}") from None
-
-    def sync_counters():  # the other seeds' loops mirror seed 0's step counters
-        for seed in seeds[1:]:
-            seed.loop.env_steps, seed.loop.agent_steps = loop.env_steps, loop.agent_steps
-            seed.loop.next_eval, seed.loop.next_checkpoint = loop.next_eval, loop.next_checkpoint
-
-    with checkpoint.StopOnSignal(group_run, loop) as stop, bar, storage_errors():
-        open_folders()
-        while True:
-            if all(seed.obs is None for seed in seeds):
-                # Between episodes the environments' state is their random generators alone: the one
-                # place where a checkpoint captures the run exactly (hmp/checkpoint.py). With several
-                # seeds, the moments when every seed is between episodes (every episode on fixed-length
-                # tasks; rarer where episodes end early).
-                due = loop.env_steps >= loop.next_checkpoint
-                if due:
-                    loop.next_checkpoint = (loop.env_steps // first.checkpoint_every + 1) * first.checkpoint_every
-                    sync_counters()
-                if due or stop.signum:
-                    with timer("learner"):
-                        fetch_metrics()
-                    with timer("checkpoint"):
-                        save_checkpoints()
-                if stop.signum:  # SIGINT or SIGTERM came during the episode
-                    raise stop.interrupted()
-            for seed in seeds:
-                if seed.obs is None:
-                    with timer("environment"):
-                        seed.obs = seed.env.reset()
-                    if not np.isfinite(seed.obs).all():
-                        raise non_finite(f"observation from the environment's reset{where(seed)}")
-            if loop.env_steps >= loop.next_eval:
-                with timer("learner"):
-                    fetch_metrics()
-                with timer("evaluation"):
-                    evaluate()
-                loop.next_eval += first.eval_every
-                sync_counters()
-            if loop.env_steps >= first.steps:
-                break
-            observations = np.stack([seed.obs for seed in seeds])  # [S, O]
-            with timer("acting"):
-                actions, log_probs, _ = jax.device_get(act(acting, observations, act_keys, loop.agent_steps))
-            for seed, action, log_prob in zip(seeds, actions, log_probs):
-                if not np.isfinite(action).all():  # e.g. a head's parameters overflowed: stop before acting
-                    raise non_finite(f"action from the policy at agent step {loop.agent_steps}{where(seed)}")
-                with timer("environment"):
-                    step = seed.env.step(action)
-                if not math.isfinite(step.reward):  # stop before it enters the replay
-                    raise non_finite(f"reward from the environment{where(seed)}")
-                if not np.isfinite(step.obs).all():
-                    raise non_finite(f"observation from the environment{where(seed)}")
-                seed.replay.add(obs=seed.obs, action=action, reward=step.reward,
-                                discount=0.0 if step.terminated else 1.0, end=float(step.terminated or step.truncated),
-                                next_obs=step.obs, behaviour_log_prob=float(log_prob))
-                seed.loop.episode_return += step.reward
-                if step.terminated or step.truncated:
-                    seed.loop.recent_return, seed.loop.episode_return, seed.obs = seed.loop.episode_return, 0.0, None
-                else:
-                    seed.obs = step.obs
-            loop.agent_steps, loop.env_steps = loop.agent_steps + 1, loop.env_steps + repeat
-            sync_counters()
-
-            if loop.agent_steps >= lp.min_replay and loop.agent_steps % call_period == 0:
-                with timer("replay sampling"):
-                    batches = stack_seeds([seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call)
-                                           for seed in seeds])  # {field: [S, K, T, B, ...]}
-                with timer("learner"):  # waiting for the previous call, then starting this one
-                    fetch_metrics()
-                    if lp.actor_lag:  # the actor runs this call's starting point while the call runs
-                        acting = to_actor(state.target_policy)
-                    state, pending = learner_step(state, batches)
-                    if not lp.actor_lag:  # wait for it and act with its result
-                        fetch_metrics()
-                        acting = to_actor(state.actor_policy)
-            bar.update(repeat)
-            if loop.agent_steps % 250 == 0:
-                returns = "/".join(f"{seed.loop.recent_return:.0f}" for seed in seeds)
-                bar.set_postfix(ret=returns, sps=f"{loop.env_steps / (time.time() - start):.0f}", refresh=False)
-        fetch_metrics()
-        for i, seed in enumerate(seeds):
-            run_dir.save_params(seed.run, seed_slice(state.target_policy, i), seed_slice(state.target_critic, i))
-        with timer("checkpoint"):
-            save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
-    for seed in seeds:
-        seed.writer.close()
-        seed.env.close()
-        seed.eval_env.close()
-    return [seed.loop.rows for seed in seeds]
