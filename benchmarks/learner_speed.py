@@ -26,7 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental.compilation_cache import compilation_cache
 
-from hmp.config import PRESETS, RunConfig, apply_overrides, preset
+from hmp.config import RunConfig, apply_overrides
+from hmp.presets import PRESETS, preset
 from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import build_networks

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 import hmp.train
-from hmp.config import RunConfig, preset
+from hmp.config import RunConfig
+from hmp.presets import preset
 from hmp.envs import make_env
 from hmp.extras import require
 

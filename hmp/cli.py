@@ -95,33 +95,6 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# Seeds in one process: each holds its own environments and replay buffer in this process's memory,
-# and the vectorised learner's time grows linearly with them (README, Speed). More: more processes.
-MAX_SEEDS = 32
-
-
-def parse_seeds(spec: str) -> list[int]:
-    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine: ``"0-2,9"``.
-    At most MAX_SEEDS seeds, counted before any list is built (``0-10**12`` is refused at once)."""
-    from hmp.config import MAX_SEED
-    ranges = []
-    for part in spec.split(","):
-        low, dash, high = part.strip().partition("-")
-        try:
-            ranges.append((int(low), int(high) if dash else int(low)))
-        except ValueError:
-            raise ValueError(f"--seeds {spec!r}: expected ranges and numbers like 0-4 or 0,3,7") from None
-    count = sum(max(0, high - low + 1) for low, high in ranges)
-    if count > MAX_SEEDS:
-        raise ValueError(f"--seeds {spec!r}: {count} seeds, at most {MAX_SEEDS} train in one process (each keeps "
-                         "its environments and replay buffer in memory, and the learner's time grows with them); "
-                         "split them over several runs")
-    seeds = [seed for low, high in ranges for seed in range(low, high + 1)]
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
-        raise ValueError(f"--seeds {spec!r}: expected distinct seeds in [0, {MAX_SEED}], at least one")
-    return seeds
-
-
 def _read_config_file(file: str):
     import json
     from hmp.config import RunConfig, from_dict
@@ -137,8 +110,9 @@ def _read_config_file(file: str):
 
 
 def _resolve_train_config(args):
-    from hmp.config import RunConfig, apply_overrides, parse_mixture, preset
+    from hmp.config import RunConfig, apply_overrides, parse_seeds
     from hmp.envs import make_env
+    from hmp.presets import parse_mixture, preset
     if args.seed is not None and args.seeds is not None:
         raise ValueError("give --seed or --seeds, not both")
     config = _read_config_file(args.config) if args.config else RunConfig()
@@ -328,7 +302,7 @@ def _envs(args) -> int:
 
 
 def _presets(args) -> int:
-    from hmp.config import PRESET_POLICY_LOSS, PRESETS, RANDOM_PRESET
+    from hmp.presets import PRESET_POLICY_LOSS, PRESETS, RANDOM_PRESET
     shown = {"gaussian": "sigma_ini", "deterministic": "sigma_ini", "kumaraswamy": "c_ini"}
     for name, heads in PRESETS.items():
         parts = [f"{h.kind}({shown.get(h.kind, 'n_bins')}={getattr(h, shown.get(h.kind, 'n_bins'))})" for h in heads]
@@ -346,6 +320,9 @@ def _experiments(args) -> int:
 
 
 def _report(args) -> int:
+    if args.folder.endswith(".toml"):  # a study file: several sweeps as figures
+        from hmp.analysis import study
+        return study.main(args)
     from hmp.analysis import report
     return report.main(args)
 

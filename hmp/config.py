@@ -1,4 +1,6 @@
-"""Typed, frozen configuration of an agent and a run, and the named presets.
+"""Typed, frozen configuration of an agent and a run, and the ``--set`` overrides that change it.
+
+The named presets and the ``--mixture`` parser are in hmp/presets.py.
 
 Where the paper is silent the values are the reference MPO defaults (../shared/REFERENCE.md §2);
 each deviation says why next to the field. ``docs/CONFIG.md`` lists the choices in one place.
@@ -233,45 +235,30 @@ def _check_activation(what: str, activation: str) -> None:
         raise ValueError(f"{what}: unknown activation {activation!r}; choose from {', '.join(ACTIVATIONS)}")
 
 
-PRESETS: dict[str, tuple[HeadConfig, ...]] = {
-    "mpo": (HeadConfig("gaussian", sigma_ini=1.0),),
-    "rhpo": tuple(HeadConfig("gaussian", sigma_ini=1.0) for _ in range(4)),
-    "hmp-nc": (HeadConfig("gaussian", sigma_ini=0.3), HeadConfig("categorical", n_bins=2)),
-    "hmp-nkcd": (HeadConfig("gaussian", sigma_ini=1.0), HeadConfig("kumaraswamy", c_ini=1.0),
-                 HeadConfig("categorical", n_bins=5), HeadConfig("discrete_gaussian", n_bins=5)),
-    # DDPG: a deterministic actor with N(0, 0.2^2) exploration noise (the usual DDPG/TD3 scale).
-    "ddpg": (HeadConfig("deterministic", sigma_ini=0.2),),
-}
-PRESET_POLICY_LOSS = {"ddpg": "ddpg"}  # presets trained with another policy loss than "mpo"
+# Seeds in one process (--seeds): each holds its own environments and replay buffer in this process's
+# memory, and the vectorised learner's time grows linearly with them (README, Speed). More: more processes.
+MAX_SEEDS = 32
 
 
-RANDOM_PRESET = "hmp-random"  # k random components (hmp/random_mixture.py), not a fixed PRESETS entry
-_RANDOM_OPTIONS = {"seed": 0, "k": 10}  # defaults: the paper's mixtures have 10 random components
-
-
-def preset(name: str) -> AgentConfig:
-    """A named mixture, or ``hmp-random[:seed=S,k=K]``: K components sampled with seed S."""
-    if name.partition(":")[0] == RANDOM_PRESET:
-        from hmp.random_mixture import sample_components  # imported here: that module imports this one
-        return AgentConfig(components=sample_components(**_random_options(name)))
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}, "
-                         f"{RANDOM_PRESET}[:seed=S,k=K]")
-    return AgentConfig(components=PRESETS[name], policy_loss=PRESET_POLICY_LOSS.get(name, "mpo"))
-
-
-def _random_options(name: str) -> dict:
-    """``"hmp-random:seed=3,k=5"`` -> {"seed": 3, "k": 5}; missing keys take their defaults."""
-    _, sep, options = name.partition(":")
-    values, given = dict(_RANDOM_OPTIONS), set()
-    for option in options.split(",") if sep else ():
-        key, eq, text = (part.strip() for part in option.partition("="))
-        if not eq or key not in values or key in given or not text.isdecimal():
-            raise ValueError(f"preset {name!r}: options must be seed=INT,k=INT (each at most once, "
-                             f"integers >= 0), got {option!r}")
-        given.add(key)
-        values[key] = int(text)
-    return values
+def parse_seeds(spec: str) -> list[int]:
+    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine: ``"0-2,9"``.
+    At most MAX_SEEDS seeds, counted before any list is built (``0-10**12`` is refused at once)."""
+    ranges = []
+    for part in spec.split(","):
+        low, dash, high = part.strip().partition("-")
+        try:
+            ranges.append((int(low), int(high) if dash else int(low)))
+        except ValueError:
+            raise ValueError(f"--seeds {spec!r}: expected ranges and numbers like 0-4 or 0,3,7") from None
+    count = sum(max(0, high - low + 1) for low, high in ranges)
+    if count > MAX_SEEDS:
+        raise ValueError(f"--seeds {spec!r}: {count} seeds, at most {MAX_SEEDS} train in one process (each keeps "
+                         "its environments and replay buffer in memory, and the learner's time grows with them); "
+                         "split them over several runs")
+    seeds = [seed for low, high in ranges for seed in range(low, high + 1)]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
+        raise ValueError(f"--seeds {spec!r}: expected distinct seeds in [0, {MAX_SEED}], at least one")
+    return seeds
 
 
 # ----- (de)serialisation and command-line overrides ---------------------------------------------
@@ -324,7 +311,7 @@ def _coerce(tp, value, where: str):
     raise TypeError(f"{where}: unsupported config type {tp}")
 
 
-def _parse_value(text: str):
+def parse_value(text: str):
     import ast
     lowered = text.strip().lower()
     if lowered in ("true", "false"):
@@ -379,36 +366,9 @@ def apply_overrides(config: RunConfig, overrides: list[str]) -> RunConfig:
                 raise ValueError(f"unknown config key {key.strip()}")
         last = path[-1]
         if isinstance(node, list) and last.isdigit() and int(last) < len(node):
-            node[int(last)] = _parse_value(text)
+            node[int(last)] = parse_value(text)
         elif isinstance(node, dict) and last in node:
-            node[last] = _parse_value(text)
+            node[last] = parse_value(text)
         else:
             raise ValueError(f"unknown config key {key.strip()}")
     return from_dict(RunConfig, data)
-
-
-def parse_mixture(tokens: list[str]) -> tuple[HeadConfig, ...]:
-    """``["gaussian:sigma_ini=0.3", "categorical:n_bins=2,layers=200x200"]`` -> head configs. A
-    list is written with ``x`` between its items (a comma separates options); each key of
-    HeadConfig but ``kind`` (given before the colon) at most once."""
-    import typing
-    types = typing.get_type_hints(HeadConfig)
-    keys = [field.name for field in dataclasses.fields(HeadConfig) if field.name != "kind"]
-    heads = []
-    for token in tokens:
-        kind, _, options = token.partition(":")
-        fields = {"kind": kind}
-        for option in filter(None, options.split(",")):
-            name, sep, text = option.partition("=")
-            if not sep:
-                raise ValueError(f"mixture component {token!r}: options are key=value (a list: layers=200x200)")
-            if name not in keys:
-                raise ValueError(f"mixture component {token!r}: unknown key {name!r}; keys: {', '.join(keys)}")
-            if name in fields:
-                raise ValueError(f"mixture component {token!r}: {name} given twice")
-            is_list = typing.get_origin(types[name]) is tuple
-            fields[name] = [_parse_value(item) for item in text.split("x")] if is_list else _parse_value(text)
-        head = from_dict(HeadConfig, fields)
-        head.validate()
-        heads.append(head)
-    return tuple(heads)

@@ -15,8 +15,9 @@ import dataclasses
 import difflib
 from typing import Callable, Mapping, Optional, Sequence, Union
 
-from hmp.config import (PRESETS, AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, RunConfig,
-                        SelectorConfig, apply_overrides, preset)
+from hmp.config import (AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, RunConfig, SelectorConfig,
+                        apply_overrides)
+from hmp.presets import PRESETS, preset
 from hmp.run_dir import slug
 
 Variant = Union[AgentConfig, Callable[[], AgentConfig]]

@@ -341,7 +341,7 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--parallel must be >= 1, got {args.parallel}")
     if args.cpus_per_trial is not None and (args.ray_address is None or not args.cpus_per_trial > 0):
         raise ValueError("--cpus-per-trial needs --ray-address and a value > 0")
-    from hmp.cli import parse_seeds
+    from hmp.config import parse_seeds
     spec = Spec(args.experiment, tuple(args.tasks), tuple(parse_seeds(args.seeds)), args.steps, tuple(args.overrides),
                 tuple(args.variants))
     out = Path(args.out or f"sweeps/{spec.experiment}")

@@ -13,7 +13,8 @@ import hmp.train
 from conftest import TINY
 from hmp import checkpoint
 from hmp.actor import Actor
-from hmp.config import RunConfig, apply_overrides, preset
+from hmp.config import RunConfig, apply_overrides
+from hmp.presets import preset
 from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import Critic, build_networks

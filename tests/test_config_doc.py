@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from hmp import config as hmp_config
+from hmp import presets as hmp_presets
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "CONFIG.md"
 HEADER = ["field", "default", "meaning", "paper symbol"]
@@ -129,9 +130,9 @@ def test_one_table_per_dataclass(doc):
 
 
 def test_presets_listed(doc):
-    for name in hmp_config.PRESETS:
+    for name in hmp_presets.PRESETS:
         assert f"`{name}`" in doc, f"preset {name} not in docs/CONFIG.md"
-    assert hmp_config.RANDOM_PRESET in doc
+    assert hmp_presets.RANDOM_PRESET in doc
     assert "--mixture" in doc and "--config" in doc
 
 

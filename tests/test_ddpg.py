@@ -11,7 +11,8 @@ import pytest
 from scipy import stats
 
 from conftest import TINY, uniform_replay
-from hmp.config import RunConfig, apply_overrides, preset
+from hmp.config import RunConfig, apply_overrides
+from hmp.presets import preset
 from hmp.envs import make_env
 from hmp.heads import make_head
 from hmp.learner import Learner

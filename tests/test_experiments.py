@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from hmp import experiments, random_mixture
-from hmp.config import ACTIVATIONS, AgentConfig, HeadConfig, RunConfig, apply_overrides, from_dict, preset, to_dict
+from hmp.config import ACTIVATIONS, AgentConfig, HeadConfig, RunConfig, apply_overrides, from_dict, to_dict
+from hmp.presets import preset
 from hmp.learner import Learner
 from hmp.networks import build_networks
 

@@ -18,7 +18,7 @@ import hmp.train
 from conftest import TINY
 from hmp import checkpoint, run_dir, sweep
 from hmp.cli import main
-from hmp.config import parse_mixture
+from hmp.presets import parse_mixture
 
 SETTINGS = TINY + ["learner.min_replay=1000", "action_repeat=8", "eval_every=1000", "eval_episodes=1",
                    "checkpoint_every=1000"]

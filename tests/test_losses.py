@@ -380,7 +380,7 @@ def test_narrow_gaussian_keeps_its_own_samples_under_eq9_as_printed(dim):
     bang-bang head takes them (0.74 at D = 1, 0.997 at D = 6), which starved the Gaussian."""
     import dataclasses
 
-    from hmp.config import preset
+    from hmp.presets import preset
     from hmp.networks import build_networks
     shares = {}
     for density in ("paper", "ball"):

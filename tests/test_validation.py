@@ -14,8 +14,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import TINY
-from hmp.cli import MAX_SEEDS, main
-from hmp.config import RunConfig, check_ranges, preset
+from hmp.cli import main
+from hmp.config import MAX_SEEDS, RunConfig, check_ranges
+from hmp.presets import preset
 
 # 400 env steps at action repeat 4: 100 agent steps, learning from agent step 20 (20 learner calls).
 SHORT = TINY + ["learner.min_replay=20", "learner.updates_per_call=2", "action_repeat=4", "eval_every=400",

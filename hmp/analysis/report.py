@@ -206,16 +206,15 @@ def add_arguments(parser) -> None:
                         help="final return = mean of the last K evaluations of a run (default 1)")
 
 
-def main(args) -> int:
-    """``hmp report``: write the report, or a study's, and print the path of its markdown."""
+def require_extras() -> None:
+    """One line naming the pip install when a library of the report is missing."""
     from hmp.extras import require
     for module in ("pandas", "matplotlib", "rliable", "sklearn"):
         require(module, "report", "the report")
-    if args.folder.endswith(".toml"):
-        from hmp.analysis.study import write_study
-        if args.episode_variant is not None:
-            raise ValueError("--episode-variant applies to a sweep folder; a study file lists its [[episodes]]")
-        print(write_study(args.folder, args.out or args.folder.removesuffix(".toml"), last_k=args.last_k))
-        return 0
+
+
+def main(args) -> int:
+    """``hmp report FOLDER``: write the report and print the path of results.md."""
+    require_extras()
     print(write_report(args.folder, args.out, args.episode_variant, tsne=not args.no_tsne, last_k=args.last_k))
     return 0

@@ -289,3 +289,14 @@ def _markdown(results: dict) -> str:
                 lines += [f"{e['run']} ({e['steps']} agent steps, return {e['return']:.1f}):", "",
                           f"![episode {e['variant']} {e['task']}]({e['png']})", ""]
     return "\n".join(lines) + "\n"
+
+
+def main(args) -> int:
+    """``hmp report STUDY.toml`` (the arguments of report.add_arguments): write the study and print
+    the path of study.md."""
+    from hmp.analysis.report import require_extras
+    require_extras()
+    if args.episode_variant is not None:
+        raise ValueError("--episode-variant applies to a sweep folder; a study file lists its [[episodes]]")
+    print(write_study(args.folder, args.out or args.folder.removesuffix(".toml"), last_k=args.last_k))
+    return 0
