@@ -45,8 +45,11 @@ def matmul_gflops(n: int = 2048, repeats: int = 20) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None, overrides: tuple = ()) -> dict:
-    """Learner updates/s; ``seeds``: the vectorised call over that many stacked seed states."""
+def update_inputs(name: str, env_name: str, seeds: int | None = None, overrides: tuple = ()):
+    """The jitted learner call of preset ``name`` at the default sizes, a learner state and a call's
+    batches drawn from a replay of random transitions (the cost of an update does not depend on the
+    data); ``seeds``: the vectorised call over that many stacked seed states. Returns (step, state,
+    batches, agent config)."""
     spec = make_env(env_name).spec
     agent = apply_overrides(RunConfig(agent=preset(name)), list(overrides)).agent
     mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
@@ -54,7 +57,7 @@ def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None
     lp, T = agent.learner, agent.critic.retrace_steps
     replay = SequenceReplay(5000, spec.obs_dim, spec.action_dim, T)
     rng = np.random.default_rng(0)
-    for _ in range(5000):  # random transitions: the cost of an update does not depend on the data
+    for _ in range(5000):
         replay.add(obs=rng.normal(size=spec.obs_dim), action=rng.uniform(-1, 1, spec.action_dim),
                    reward=rng.uniform(), discount=1.0, end=float(rng.uniform() < 0.01),
                    next_obs=rng.normal(size=spec.obs_dim), behaviour_log_prob=0.0)
@@ -65,7 +68,13 @@ def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None
         state = stack_seeds([learner.init(jax.random.PRNGKey(s), spec.obs_dim) for s in range(seeds)], jnp)
         batches = jax.tree.map(jnp.asarray, stack_seeds(
             [replay.sample(rng, lp.batch_size, lp.updates_per_call) for _ in range(seeds)]))
-    step = learner.make_step(vectorised=seeds is not None)
+    return learner.make_step(vectorised=seeds is not None), state, batches, agent
+
+
+def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None, overrides: tuple = ()) -> dict:
+    """Learner updates/s; ``seeds``: the vectorised call over that many stacked seed states."""
+    step, state, batches, agent = update_inputs(name, env_name, seeds, overrides)
+    lp, T = agent.learner, agent.critic.retrace_steps
     flops = step.lower(state, batches).compile().cost_analysis()
     # XLA counts the body of the scanned loop once: this is the cost of one update (of all seeds).
     flops = (flops[0] if isinstance(flops, list) else flops).get("flops", float("nan"))
