@@ -16,26 +16,22 @@ those). Writes the same as JSON.
 """
 from __future__ import annotations
 
+import argparse
+import collections
+import glob
+import gzip
+import json
 import os
+import platform
+import re
+import tempfile
+import time
+from pathlib import Path
 
-# Per-operation trace events, before JAX starts XLA.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_xprof_traceme=true").strip()
+import jax
+import numpy as np
 
-import argparse  # noqa: E402
-import collections  # noqa: E402
-import glob  # noqa: E402
-import gzip  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import re  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-from learner_speed import update_inputs  # noqa: E402  (benchmarks/ is on the path when run as a script)
+from learner_speed import update_inputs  # benchmarks/ is on the path when this runs as a script
 
 # Trace events that are not XLA operations: the executor, Python, the thread pool, loop wrappers.
 _NOT_OPERATIONS = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "while")
@@ -87,6 +83,8 @@ def main() -> None:
     parser.add_argument("--top", type=int, default=15)
     parser.add_argument("--json", default="benchmarks/results/learner_profile.json")
     args = parser.parse_args()
+    # Per-operation trace events: read when JAX starts XLA's CPU backend, which nothing has used yet.
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_xprof_traceme=true").strip()
 
     step, state, batches, agent = update_inputs(args.preset, args.env)
     names = op_names(step.lower(state, batches).compile().as_text())

@@ -1,0 +1,41 @@
+"""The parsing in benchmarks/learner_profile.py, against hand computations (the benchmarks
+themselves print speeds and are not run here)."""
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from learner_profile import op_names, thread_occupancy  # noqa: E402
+
+
+def test_thread_occupancy_against_a_per_microsecond_count():
+    rng = np.random.default_rng(0)
+    events = [{"tid": tid, "ts": float(rng.integers(0, 400)), "dur": float(rng.integers(1, 30))}
+              for tid in (7, 7, 7, 9, 9, 9, 9) for _ in range(3)]
+    events.append({"tid": 5, "ts": 0.0, "dur": 1000.0})  # a third, rarer thread: not counted
+    result = thread_occupancy(events)
+    begin, end = 0.0, 1000.0
+    assert result["wall_us"] == end - begin
+    busy = {tid: np.zeros(1001, bool) for tid in (7, 9)}
+    for e in events:
+        if e["tid"] in busy:
+            busy[e["tid"]][int(e["ts"]):int(e["ts"] + e["dur"]) + 1] = True
+    count = busy[7].astype(int) + busy[9]
+    assert (result["both_us"], result["one_us"], result["none_us"]) == (
+        (count == 2).sum(), (count == 1).sum(), (count == 0).sum())
+
+
+def test_op_names_map_instructions_to_their_jax_source():
+    def f(x, w):
+        return jnp.tanh(x @ w).sum()
+
+    x, w = jnp.ones((8, 4)), jnp.ones((4, 3))
+    text = jax.jit(f).lower(x, w).compile().as_text()
+    names = op_names(text)
+    assert names and all(isinstance(v, str) for v in names.values())
+    assert any(v.endswith("dot_general") for v in names.values())
+    assert any("tanh" in v for v in names.values())
+    assert all(f"{name} = " in text for name in names)
