@@ -147,6 +147,12 @@ def _steps(steps: list[int]) -> str:
     return str(steps[0]) if min(steps) == max(steps) else f"{min(steps)}–{max(steps)}"
 
 
+def return_cells(v: dict) -> str:
+    """A task_summaries entry's final return, sampled return and best, as markdown table cells."""
+    sampled = f"{v['sample_final_mean']:.1f} ± {v['sample_final_std']:.1f}" if "sample_final_mean" in v else "–"
+    return f"{v['final_mean']:.1f} ± {v['final_std']:.1f} | {sampled} | {v['best_mean']:.1f} at {v['best_steps']}"
+
+
 def _markdown(results: dict) -> str:
     k = results["last_k"]
     final = "final evaluation" if k == 1 else f"mean of the last {k} evaluations"
@@ -167,10 +173,8 @@ def _markdown(results: dict) -> str:
                   "| variant | final return (mean ± std) | sampled (mean ± std) | best | seeds | steps | score |",
                   "|---" * 7 + "|"]
         for variant, v in entry["variants"].items():
-            sampled = (f"{v['sample_final_mean']:.1f} ± {v['sample_final_std']:.1f}" if "sample_final_mean" in v
-                       else "–")
-            lines.append(f"| {variant} | {v['final_mean']:.1f} ± {v['final_std']:.1f} | {sampled} | {v['best_mean']:.1f} "
-                         f"at {v['best_steps']} | {len(v['seeds'])} | {_steps(v['env_steps'])} | {v['score_mean']:.3f} |")
+            lines.append(f"| {variant} | {return_cells(v)} | {len(v['seeds'])} | {_steps(v['env_steps'])} | "
+                         f"{v['score_mean']:.3f} |")
         lines += ["", f"![learning curves]({figures['curves'][task]})", ""]
         for f in (f for f in figures["usage"] if f["task"] == task):
             lines += [f"![usage {f['variant']}]({f['png']})", ""]

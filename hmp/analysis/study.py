@@ -229,6 +229,7 @@ def _episodes(study: Study, out: Path, max_steps) -> list[dict]:
 
 
 def _markdown(results: dict) -> str:
+    from hmp.analysis.report import return_cells
     k = results["last_k"]
     final = "final evaluation" if k == 1 else f"mean of the last {k} evaluations"
     lines = [f"# {results['title']}", "",
@@ -260,12 +261,9 @@ def _markdown(results: dict) -> str:
                       "| variant | final return (mean ± std) | sampled (mean ± std) | best | finished | steps |",
                       "|---" * 6 + "|"]
             for variant, v in entry["variants"].items():
-                sampled = (f"{v['sample_final_mean']:.1f} ± {v['sample_final_std']:.1f}" if "sample_final_mean" in v
-                           else "–")
-                steps = min(v["env_steps"])
-                lines.append(f"| {variant} | {v['final_mean']:.1f} ± {v['final_std']:.1f} | {sampled} | "
-                             f"{v['best_mean']:.1f} at {v['best_steps']} | {v['seeds_finished']} of {len(v['seeds'])} | "
-                             f"{steps if steps < v['target_steps'] else v['target_steps']} of {v['target_steps']} |")
+                steps = min(min(v["env_steps"]), v["target_steps"])
+                lines.append(f"| {variant} | {return_cells(v)} | {v['seeds_finished']} of {len(v['seeds'])} | "
+                             f"{steps} of {v['target_steps']} |")
             lines.append("")
         lines += [f"### {figure['mixture']} against each variant (finished runs)", "",
                   "| against | tasks | runs | IQM mixture [95% CI] | IQM other [95% CI] | P(mixture > other) [95% CI] |",
