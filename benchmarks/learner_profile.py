@@ -1,7 +1,7 @@
 """Where a learner update's time goes, operation by operation (XLA:CPU), from a jax.profiler trace.
 
     python benchmarks/learner_profile.py [--preset hmp-nkcd] [--env dmc:cartpole-swingup] [--calls 5]
-                                         [--top 15] [--json benchmarks/results/learner_profile.json]
+                                         [--top 15] [--seeds S] [--json benchmarks/results/learner_profile.json]
 
 Times the jitted learner call (benchmarks/learner_speed.py builds it), then traces ``--calls``
 calls with XLA's per-operation trace events on and prints, per update:
@@ -81,12 +81,13 @@ def main() -> None:
     parser.add_argument("--env", default="dmc:cartpole-swingup")
     parser.add_argument("--calls", type=int, default=5, help="learner calls to time, then to trace")
     parser.add_argument("--top", type=int, default=15)
+    parser.add_argument("--seeds", type=int, help="profile the vectorised call of this many seeds (hmp train --seeds)")
     parser.add_argument("--json", default="benchmarks/results/learner_profile.json")
     args = parser.parse_args()
     # Per-operation trace events: read when JAX starts XLA's CPU backend, which nothing has used yet.
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_xprof_traceme=true").strip()
 
-    step, state, batches, agent = update_inputs(args.preset, args.env)
+    step, state, batches, agent = update_inputs(args.preset, args.env, args.seeds)
     names = op_names(step.lower(state, batches).compile().as_text())
     updates = args.calls * agent.learner.updates_per_call
     state, metrics = step(state, batches)
@@ -106,7 +107,7 @@ def main() -> None:
     short = sum(e["dur"] for e in events if e["dur"] < SHORT_US) / updates / 1e3
     top = [{"operation": name, "ms": us / 1e3, "per_update": launches[name], "source": names.get(name, "?")}
            for name, us in per_op.most_common(args.top)]
-    result = {"preset": args.preset, "env": args.env, "machine": platform.node(),
+    result = {"preset": args.preset, "env": args.env, "seeds": args.seeds, "machine": platform.node(),
               "devices": [str(d) for d in jax.devices()], "batch": agent.learner.batch_size,
               "sequence": agent.critic.retrace_steps, "samples": agent.mpo.num_samples,
               "ms_per_update": ms_per_update, "traced_ms_per_update": occupancy["wall_us"],
@@ -116,7 +117,7 @@ def main() -> None:
                                         "none": occupancy["none_us"]},
               "top": top}
 
-    print(f"{args.preset} on {args.env} ({platform.node()}, {jax.device_count()} x {jax.devices()[0].device_kind}): "
+    print(f"{args.preset}{f' x {args.seeds} seeds' if args.seeds else ''} on {args.env} ({platform.node()}, {jax.device_count()} x {jax.devices()[0].device_kind}): "
           f"{ms_per_update:.1f} ms per update untraced, {occupancy['wall_us']:.1f} traced; "
           f"{result['operations_per_update']:.0f} operations per update")
     print(f"operation time {result['operation_ms_per_update']:.1f} ms per update (two threads), "

@@ -27,10 +27,10 @@ import numpy as np
 from jax.experimental.compilation_cache import compilation_cache
 
 from hmp.config import RunConfig, apply_overrides
-from hmp.presets import PRESETS, preset
 from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import build_networks
+from hmp.presets import PRESETS, preset
 from hmp.replay import SequenceReplay
 from hmp.train import PhaseTimer, stack_seeds, train_seeds
 

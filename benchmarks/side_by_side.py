@@ -27,9 +27,9 @@ import numpy as np
 
 import hmp.train
 from hmp.config import RunConfig
-from hmp.presets import preset
 from hmp.envs import make_env
 from hmp.extras import require
+from hmp.presets import preset
 
 
 class Clock:

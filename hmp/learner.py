@@ -31,6 +31,35 @@ from hmp.retrace import retrace_targets, valid_mask
 _DUAL_FLOOR = -18.0
 
 
+def looped_under_vmap(fn):
+    """``fn``, except that on a CPU, under ``jax.vmap``, its batched calls run one after another
+    (lax.map) rather than as one batched computation. For the target critic's pass over the E-step
+    samples when seeds train together: XLA:CPU runs the batched matmul [S, N*T*B, 256] x
+    [S, 256, 256] 2-3x slower than S separate ones (README, Speed). Accelerators keep the batched
+    computation. Not differentiable: only for values the loss takes as constants."""
+    if jax.default_backend() != "cpu":
+        return fn
+
+    @jax.custom_batching.custom_vmap
+    def looped(*args):
+        return fn(*args)
+
+    @looped.def_vmap
+    def rule(axis_size, in_batched, *args):
+        leaves, tree = jax.tree.flatten(args)
+        flags = jax.tree.leaves(in_batched)
+        batched = [x for x, b in zip(leaves, flags) if b]
+
+        def one(xs):  # one seed's call: its slice of the batched leaves, the unbatched ones as they are
+            slices = iter(xs)
+            return fn(*jax.tree.unflatten(tree, [next(slices) if b else x for x, b in zip(leaves, flags)]))
+
+        out = jax.lax.map(one, batched)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return looped
+
+
 class LearnerState(NamedTuple):
     policy: dict
     target_policy: dict
@@ -120,7 +149,8 @@ class Learner:
         target_here, target_next = (jax.tree.map(lambda x: x[k], both) for k in (0, 1))  # [T, B] params
         sample_keys = jax.random.split(key, mpo.num_samples)
         actions = jax.vmap(lambda k: self.mixture.sample(k, target_next)[0])(sample_keys)  # [N, T, B, D]
-        sampled_q = self.critic_net.apply(state.target_critic, batch["next_obs"], actions)  # [N, T, B]
+        score_samples = looped_under_vmap(self.critic_net.apply)  # seeds one after another on a CPU
+        sampled_q = score_samples(state.target_critic, batch["next_obs"], actions)  # [N, T, B]
         next_value = sampled_q.mean(axis=0)  # [T, B]
 
         # 2. Retrace targets.

@@ -8,9 +8,9 @@ import pytest
 
 from hmp import experiments, random_mixture
 from hmp.config import ACTIVATIONS, AgentConfig, HeadConfig, RunConfig, apply_overrides, from_dict, to_dict
-from hmp.presets import preset
 from hmp.learner import Learner
 from hmp.networks import build_networks
+from hmp.presets import preset
 
 
 # ----- random mixtures --------------------------------------------------------------------------

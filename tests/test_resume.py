@@ -28,8 +28,8 @@ from conftest import TINY
 from hmp import checkpoint, run_dir
 from hmp.cli import main
 from hmp.config import RunConfig, apply_overrides, from_dict, to_dict
-from hmp.presets import preset
 from hmp.envs import make_env
+from hmp.presets import preset
 from hmp.replay import FIELDS, SequenceReplay
 
 REPO = Path(__file__).resolve().parents[1]

@@ -9,10 +9,10 @@ import pytest
 from conftest import TINY, uniform_replay
 from hmp.cli import main
 from hmp.config import RunConfig, apply_overrides
-from hmp.presets import preset
 from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import build_networks
+from hmp.presets import preset
 
 
 def learner_on_random_data(name: str, overrides: list[str], seed: int, transitions: int):
@@ -184,3 +184,24 @@ def test_actor_on_its_own_host_device_or_on_the_learners_gives_the_same_run(tmp_
         with open(run / "metrics.csv") as f:
             rows[devices] = [{k: v for k, v in row.items() if k != "wall_time_s"} for row in csv.DictReader(f)]
     assert len(rows["1"]) == 3 and rows["1"] == rows["2"]
+
+
+def test_looped_under_vmap_gives_vmaps_values_one_call_per_seed():
+    from hmp.learner import looped_under_vmap
+
+    def fn(params, x):
+        return jnp.tanh(x @ params["w"]) + params["b"]
+
+    rng = np.random.default_rng(0)
+    S, R, I, O = 3, 7, 4, 5
+    params = {"w": jnp.asarray(rng.normal(size=(S, I, O)), jnp.float32),
+              "b": jnp.asarray(rng.normal(size=O), jnp.float32)}
+    x = jnp.asarray(rng.normal(size=(S, R, I)), jnp.float32)
+    in_axes = ({"w": 0, "b": None}, 0)  # b is shared: not batched
+    looped = jax.vmap(looped_under_vmap(fn), in_axes=in_axes)
+    reference = np.tanh(np.einsum("sri,sio->sro", np.asarray(x, np.float64), np.asarray(params["w"], np.float64)))
+    np.testing.assert_allclose(np.asarray(jax.jit(looped)(params, x)), reference + np.asarray(params["b"]), atol=1e-5)
+    # The seeds loop (lax.map is a scan) over unbatched matmuls; plain vmap batches the matmul.
+    jaxpr, plain = (str(jax.make_jaxpr(f)(params, x)) for f in (looped, jax.vmap(fn, in_axes=in_axes)))
+    assert "scan" in jaxpr and "([], []))" in jaxpr
+    assert "scan" not in plain and "([0], [0]))" in plain
