@@ -39,3 +39,11 @@ def test_op_names_map_instructions_to_their_jax_source():
     assert any(v.endswith("dot_general") for v in names.values())
     assert any("tanh" in v for v in names.values())
     assert all(f"{name} = " in text for name in names)
+
+
+def test_parallel_trials_rate_is_over_the_last_two_evaluations(tmp_path):
+    from parallel_trials import _rate
+    run = tmp_path / "seed_0"
+    run.mkdir()
+    (run / "metrics.csv").write_text("env_steps,eval_return,wall_time_s\n0,1.0,2.0\n4000,2.0,30.5\n8000,3.0,80.5\n")
+    assert _rate(tmp_path) == (8000 - 4000) / (80.5 - 30.5)

@@ -15,14 +15,15 @@ sweep() {  # sweep OUT EXPERIMENT TASKS... [--seeds S] -- VARIANTS...
     if [ "$1" = "--seeds" ]; then seeds=$2; shift 2; else tasks+=("$1"); shift; fi
   done; shift
   variants=("$@")
+  # Two trials at once: 1.19x the throughput of one on this 2-core machine (benchmarks/parallel_trials.py).
   hmp sweep "$experiment" --tasks "${tasks[@]}" --seeds "$seeds" --steps 100000 --out "$out" \
-      --variants "${variants[@]}" >> "$out.log" 2>&1
+      --variants "${variants[@]}" --parallel 2 >> "$out.log" 2>&1
   local rc=$?
   log "$out exit $rc"
   if [ $rc -eq 130 ]; then log "interrupted: stopping the queue"; exit 130; fi
 }
 log "start at $(git -C /work/runs/i13/code rev-parse --short HEAD)"
-while pgrep -f "out sweep-paper" > /dev/null; do sleep 30; done  # the issue-12 learning check first
+while pgrep -f "hmp.cli sweep" > /dev/null; do sleep 30; done  # a sweep left by an earlier driver first
 sweep fig3-dmc        nc    dmc:cartpole-swingup -- hmp-nc gaussian-0.3 categorical-2
 sweep fig4-dmc        nkcd  dmc:cheetah-run dmc:finger-spin -- hmp-nkcd rhpo ddpg
 sweep fig4-components nkcd  dmc:cheetah-run -- gaussian kumaraswamy categorical discrete_gaussian
