@@ -362,12 +362,17 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     assert "| nope | none with finished runs of both |" in markdown
     mix_scores = np.stack([RETURNS[t, "mix"][:, -1] for t in TASKS], 1) / 1000  # [seeds, tasks]
     single_scores = np.stack([RETURNS[t, "single"][:, -1] for t in TASKS], 1) / 1000
-    assert single["mixture"]["iqm"] == pytest.approx(trim_mean(mix_scores.ravel(), 0.25))
+    assert (single["mixture"], single["other"]) == ("mix", "single")
+    assert single["mixture_iqm"]["iqm"] == pytest.approx(trim_mean(mix_scores.ravel(), 0.25))
     kept = np.concatenate([single_scores[:, 0], single_scores[:2, 1]])  # TASKS[1]'s seed 2 unfinished
-    assert (single["other"]["iqm"], single["other"]["runs"]) == (pytest.approx(trim_mean(kept, 0.25)), 5)
+    assert (single["other_iqm"]["iqm"], single["other_iqm"]["runs"]) == (pytest.approx(trim_mean(kept, 0.25)), 5)
     by_task = [probability_of_improvement(mix_scores[:, [0]], single_scores[:, [0]]),
                probability_of_improvement(mix_scores[:, [1]], single_scores[:2, [1]])]
     assert single["improvement"]["point"] == pytest.approx(np.mean(by_task))
+    m, o, p = single["mixture_iqm"], single["other_iqm"], single["improvement"]
+    assert (f"| single | dmc:cartpole-balance, dmc:cartpole-swingup | 6 / 5 | {m['iqm']:.3f} [{m['iqm_low']:.3f}, "
+            f"{m['iqm_high']:.3f}] | {o['iqm']:.3f} [{o['iqm_low']:.3f}, {o['iqm_high']:.3f}] | "
+            f"{p['point']:.2f} [{p['low']:.2f}, {p['high']:.2f}] |") in markdown
     episode, missing = results["episodes"]
     assert (episode["run"], episode["steps"]) == ("sweep-a/dmc-cartpole-swingup/mix/seed_1", 10)
     assert missing["run"] is None and "hmp-nc" not in markdown

@@ -201,7 +201,7 @@ def _compare(scores, mixture: str, other: str, reps: int) -> dict:
         return result
     pair = pair[pair["task"].isin(tasks)]
     table = aggregate(pair, reps)
-    for name, variant in (("mixture", mixture), ("other", other)):
+    for name, variant in (("mixture_iqm", mixture), ("other_iqm", other)):
         row = table.loc[variant]
         result[name] = {"runs": int(row["runs"]), "iqm": float(row["iqm"]), "iqm_low": float(row["iqm_low"]),
                         "iqm_high": float(row["iqm_high"])}
@@ -272,7 +272,7 @@ def _markdown(results: dict) -> str:
             if not c["tasks"]:
                 lines.append(f"| {c['other']} | none with finished runs of both | | | | |")
                 continue
-            m, o, p = c["mixture"], c["other"], c["improvement"]
+            m, o, p = c["mixture_iqm"], c["other_iqm"], c["improvement"]
             lines.append(f"| {c['other']} | {', '.join(c['tasks'])} | {m['runs']} / {o['runs']} | "
                          f"{m['iqm']:.3f} [{m['iqm_low']:.3f}, {m['iqm_high']:.3f}] | "
                          f"{o['iqm']:.3f} [{o['iqm_low']:.3f}, {o['iqm_high']:.3f}] | "
