@@ -345,7 +345,17 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     path = write_study(tmp_path / "study.toml", tmp_path / "out", reps=300, max_steps=10)
     results, markdown = json.loads((tmp_path / "out" / "study.json").read_text()), path.read_text()
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
-        "episode_dmc-cartpole-swingup_mix.png", "fig-a.png", "study.json", "study.md"]
+        "episode_dmc-cartpole-swingup_mix.png", "fig-a.png", "runs", "study.json", "study.md"]
+    # The record: every finished run's config and metrics (the episode run's parameters too), a sweep
+    # that hmp report reads with the same numbers.
+    record = tmp_path / "out" / "runs" / "sweep-a"
+    kept = sorted(str(p.relative_to(record)) for p in record.rglob("*") if p.is_file())
+    finished = [f"{t.replace(':', '-')}/{v}/seed_{s}" for t in sorted(TASKS) for v in sorted(VARIANTS) for s in SEEDS
+                if (t, v, s) != ("dmc:cartpole-balance", "single", 2)]
+    assert kept == sorted(["sweep.json"] + [f"{run}/{name}" for run in finished for name in ("config.json", "metrics.csv")]
+                          + ["dmc-cartpole-swingup/mix/seed_1/params.msgpack"])
+    copied = read_metrics(find_runs(record))
+    assert len(copied) == len(finished) * len(STEPS)
     figure, = results["figures"]
     assert [(s["sweep"], s["commit"], s["started"]) for s in figure["sweeps"]] == [
         ("sweep-a", "abc1234", True), ("later", "def5678", False)]

@@ -28,6 +28,8 @@ which variants it is compared with, and the code version the sweeps ran on:
 
     <figure>.png                    one panel per task: every variant's mean +- std curve
     episode_<task>_<variant>.png    the Figure 2 view of each [[episodes]] entry
+    runs/                           the finished runs' config.json and metrics.csv (and the
+                                    [[episodes]] runs' parameters), in the sweeps' layout
     study.md, study.json            per figure: per task a table (final return mean +- std,
                                     sampled, best, seeds finished, steps reached); the mixture
                                     against each compared variant (IQM of normalised scores with
@@ -47,7 +49,7 @@ import tempfile
 import tomllib
 from pathlib import Path
 
-MARKDOWN, JSON = "study.md", "study.json"
+MARKDOWN, JSON, RUNS = "study.md", "study.json", "runs"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,11 +133,43 @@ def write_study(study_file, out, *, last_k: int = 1, reps: int = 10_000, max_ste
                    "episodes": _episodes(study, stage, max_steps)}
         (stage / JSON).write_text(json.dumps(results, indent=2))
         (stage / MARKDOWN).write_text(_markdown(results))
+        _keep_finished_runs(study, stage / RUNS)
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
+        if (out / RUNS).is_dir():
+            shutil.rmtree(out / RUNS)  # this study's record replaces the last one
         for file in stage.iterdir():
             shutil.move(file, out / file.name)
     return out / MARKDOWN
+
+
+def _keep_finished_runs(study: Study, folder: Path) -> None:
+    """The record next to the report: each finished run's config.json and metrics.csv, its
+    trial's trial_config.json and its sweep's sweep.json, in the sweeps' layout (a few KB a run;
+    ``hmp report`` reads the copy as it reads a sweep). The [[episodes]] runs keep their
+    parameters too, so that Figure 2 can be drawn again from the copy."""
+    from hmp import run_dir
+    from hmp.analysis.runs import find_runs
+    from hmp.sweep import SWEEP_FILE, TRIAL_CONFIG
+    episodes = {(e.sweep, e.task, e.variant, e.seed) for e in study.episodes}
+    for sweep in sorted({name for figure in study.figures for name in figure.sweeps} | {e[0] for e in episodes}):
+        source = study.runs / sweep
+        if not (source / SWEEP_FILE).is_file():
+            continue
+        for run in find_runs(source):
+            if not (run.path / run_dir.PARAMS).is_file():
+                continue
+            target = folder / sweep / run.path.relative_to(source)
+            target.mkdir(parents=True)
+            names = [run_dir.CONFIG, run_dir.METRICS]
+            if (sweep, run.task, run.variant, run.seed) in episodes:
+                names.append(run_dir.PARAMS)
+            for name in names:
+                shutil.copy2(run.path / name, target / name)
+            if (run.path.parent / TRIAL_CONFIG).is_file():
+                shutil.copy2(run.path.parent / TRIAL_CONFIG, target.parent / TRIAL_CONFIG)
+        if (folder / sweep).is_dir():
+            shutil.copy2(source / SWEEP_FILE, folder / sweep / SWEEP_FILE)
 
 
 def _sweep_record(study: Study, name: str) -> dict:
