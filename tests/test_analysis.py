@@ -395,7 +395,9 @@ def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
              'title = "t"\nruns = "r"\ncommit = "c"\n': "no [[figures]]",
              'title = "t"\nruns = "r"\ncommit = "c"\ncolour = 1\n': "unknown key 'colour'",
              'title = "t"\nruns = "r"\ncommit = "c"\n[[figures]]\nname = "a"\n': "each [[figures]] needs exactly",
-             "title = [": "is not a readable study file"}
+             "title = [": "is not a readable study file",
+             'title = "t"\nruns = "nowhere"\ncommit = "c"\n[[figures]]\nname = "a"\ntitle = "A"\nsweeps = ["s"]\n'
+             'mixture = "m"\nagainst = []\n': "its runs folder"}
     for k, (text, message) in enumerate(cases.items()):
         (tmp_path / f"s{k}.toml").write_text(text)
         assert hmp(["report", str(tmp_path / f"s{k}.toml")]) == 2

@@ -117,8 +117,10 @@ def read_study(path) -> Study:
     commits = data.get("commits", {})
     if not isinstance(commits, dict) or not all(isinstance(v, str) for v in commits.values()):
         raise ValueError(f"{path}: [commits] maps sweep names to commit strings")
-    return Study(data["title"], path.parent / data["runs"], data["commit"], commits, data.get("queue"), figures,
-                 episodes)
+    runs = path.parent / data["runs"]
+    if not runs.is_dir():  # rather than a report of nothing in place of the last one
+        raise ValueError(f"{path}: its runs folder {runs} does not exist")
+    return Study(data["title"], runs, data["commit"], commits, data.get("queue"), figures, episodes)
 
 
 def write_study(study_file, out, *, last_k: int = 1, reps: int = 10_000, max_steps: int | None = None) -> Path:
