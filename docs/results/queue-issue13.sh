@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # Issue 13: the paper's Figures 3, 4 and 7 (row 1) at 3 seeds x 100k, and Figure 2's hmp-nc
 # on cheetah-run (seed 0), DMC rows first, then
-# Meta-World, then ANYmal. Every sweep resumes where it stopped: re-run this script.
+# Meta-World, then ANYmal. Every sweep resumes where it stopped: re-run this script
+# (setsid nohup ./run.sh &). It needs the frozen code: git worktree add /work/runs/i13/code dccfde8.
+# To stop: kill this script, then send one SIGINT to the `hmp.cli sweep` process (it checkpoints
+# every trial and exits 130).
 set -u
 cd /work/runs/i13
 export MUJOCO_GL=egl MENAGERIE_ROOT=/work/shared/menagerie
