@@ -7,6 +7,8 @@ Times the jitted learner call (benchmarks/learner_speed.py builds it), then trac
 calls with XLA's per-operation trace events on and prints, per update:
 
 - wall ms and the number of operations XLA launched;
+- operation time by part of the update (critic, each component, selector, the rest; forward and
+  backward);
 - the ``--top`` operations by time, each with the jax line it comes from (HLO op_name);
 - the time in operations shorter than 5 us (launch-bound), and how much of the wall time the
   runtime's two executor threads are both busy, one, or none.
@@ -33,8 +35,9 @@ import numpy as np
 
 from learner_speed import update_inputs  # benchmarks/ is on the path when this runs as a script
 
-# Trace events that are not XLA operations: the executor, Python, the thread pool, loop wrappers.
-_NOT_OPERATIONS = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "while")
+# Trace events that are not XLA operations: the executor, Python, the thread pool and its
+# listener, loop wrappers, and the "end: <op>" markers of operations that finish asynchronously.
+_NOT_OPERATIONS = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "ThreadpoolListener", "while", "end: ")
 SHORT_US = 5.0
 
 
@@ -45,6 +48,18 @@ def op_names(hlo_text: str) -> dict[str, str]:
     for match in re.finditer(r"^\s*%?([\w.\-]+) = .*?op_name=\"([^\"]+)\"", hlo_text, re.M):
         names[match.group(1)] = match.group(2).replace("jit(run)/while/body/closed_call/", "")
     return names
+
+
+def part(source: str) -> str:
+    """The part of the update an operation belongs to, from its op_name: the critic, a policy
+    component, the selector, or the rest (losses, sampling, Retrace, optimisers), each forward or
+    backward (a transpose: the gradient pass)."""
+    direction = "backward" if "transpose(" in source else "forward"
+    for pattern, name in ((r"Critic", "critic"), (r"component_(\d+)", "component {}"), (r"selector", "selector")):
+        match = re.search(pattern, source)
+        if match:
+            return f"{name.format(*match.groups())}, {direction}"
+    return f"rest, {direction}"
 
 
 def trace_operations(step, state, batches, calls: int) -> list[dict]:
@@ -107,6 +122,10 @@ def main() -> None:
     short = sum(e["dur"] for e in events if e["dur"] < SHORT_US) / updates / 1e3
     top = [{"operation": name, "ms": us / 1e3, "per_update": launches[name], "source": names.get(name, "?")}
            for name, us in per_op.most_common(args.top)]
+    by_part, part_launches = collections.Counter(), collections.Counter()
+    for name, us in per_op.items():
+        by_part[part(names.get(name, ""))] += us / 1e3
+        part_launches[part(names.get(name, ""))] += launches[name]
     result = {"preset": args.preset, "env": args.env, "seeds": args.seeds, "machine": platform.node(),
               "devices": [str(d) for d in jax.devices()], "batch": agent.learner.batch_size,
               "sequence": agent.critic.retrace_steps, "samples": agent.mpo.num_samples,
@@ -115,7 +134,7 @@ def main() -> None:
               "operation_ms_per_update": sum(per_op.values()) / 1e3, "short_operation_ms_per_update": short,
               "threads_ms_per_update": {"both": occupancy["both_us"], "one": occupancy["one_us"],
                                         "none": occupancy["none_us"]},
-              "top": top}
+              "top": top, "parts": {p: {"ms": ms, "operations": part_launches[p]} for p, ms in by_part.most_common()}}
 
     print(f"{args.preset}{f' x {args.seeds} seeds' if args.seeds else ''} on {args.env} ({platform.node()}, {jax.device_count()} x {jax.devices()[0].device_kind}): "
           f"{ms_per_update:.1f} ms per update untraced, {occupancy['wall_us']:.1f} traced; "
@@ -123,6 +142,9 @@ def main() -> None:
     print(f"operation time {result['operation_ms_per_update']:.1f} ms per update (two threads), "
           f"{short:.1f} ms of it in operations under {SHORT_US:g} us; both threads busy "
           f"{occupancy['both_us']:.1f} ms, one {occupancy['one_us']:.1f}, none {occupancy['none_us']:.1f}")
+    print(f"\n{'ms/update':>9} {'operations':>10}  part of the update (operation time, both threads)")
+    for name, ms in by_part.most_common():
+        print(f"{ms:9.3f} {part_launches[name]:10.0f}  {name}")
     print(f"\n{'ms/update':>9} {'share':>6} {'launches':>8}  operation  <- source")
     for row in top:
         print(f"{row['ms']:9.3f} {100 * row['ms'] / occupancy['wall_us']:5.1f}% {row['per_update']:8.1f}  "

@@ -47,3 +47,11 @@ def test_parallel_trials_rate_is_over_the_last_two_evaluations(tmp_path):
     run.mkdir()
     (run / "metrics.csv").write_text("env_steps,eval_return,wall_time_s\n0,1.0,2.0\n4000,2.0,30.5\n8000,3.0,80.5\n")
     assert _rate(tmp_path) == (8000 - 4000) / (80.5 - 30.5)
+
+
+def test_part_names_the_network_and_the_pass():
+    from learner_profile import part
+    assert part("jvp(Critic)/MLP_0/Dense_1/dot_general") == "critic, forward"
+    assert part("transpose(jvp(Policy))/component_3/MLP_0/Dense_0/dot_general") == "component 3, backward"
+    assert part("jvp(Policy)/selector/MLP_0/LayerNorm_0/reduce_sum") == "selector, forward"
+    assert part("jvp()/reduce_sum") == "rest, forward" and part("") == "rest, forward"
