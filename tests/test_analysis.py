@@ -345,7 +345,9 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     path = write_study(tmp_path / "study.toml", tmp_path / "out", reps=300, max_steps=10)
     results, markdown = json.loads((tmp_path / "out" / "study.json").read_text()), path.read_text()
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
-        "episode_dmc-cartpole-swingup_mix.png", "fig-a.png", "runs", "study.json", "study.md"]
+        "episode_dmc-cartpole-swingup_mix.png", "fig-a.png", "runs", "study.json", "study.md",
+        "usage_dmc-cartpole-balance_mix.png", "usage_dmc-cartpole-swingup_mix.png"]
+    assert "![usage mix](usage_dmc-cartpole-swingup_mix.png)" in path.read_text()
     # The record: every finished run's config and metrics (the episode run's parameters too), a sweep
     # that hmp report reads with the same numbers.
     record = tmp_path / "out" / "runs" / "sweep-a"

@@ -27,6 +27,7 @@ which variants it is compared with, and the code version the sweeps ran on:
 ``write_study`` writes into the output folder:
 
     <figure>.png                    one panel per task: every variant's mean +- std curve
+    usage_<task>_<variant>.png      each mixture variant's selector usage and responsibilities
     episode_<task>_<variant>.png    the Figure 2 view of each [[episodes]] entry
     runs/                           the finished runs' config.json and metrics.csv (and the
                                     [[episodes]] runs' parameters), in the sweeps' layout
@@ -194,12 +195,13 @@ def _figure(study: Study, figure: Figure, out: Path, last_k: int, reps: int) -> 
     from hmp.analysis.report import task_summaries
     from hmp.analysis.runs import by_variant, find_runs, read_metrics
     from hmp.analysis.scores import final_returns, known_maxima, normalize
+    from hmp.analysis.usage import plot_usage
 
     sweeps = [_sweep_record(study, name) for name in figure.sweeps]
     by_sweep = {s["sweep"]: find_runs(study.runs / s["sweep"]) for s in sweeps if s["started"]}
     runs = [run for sweep_runs in by_sweep.values() for run in sweep_runs]
     entry = {"name": figure.name, "title": figure.title, "mixture": figure.mixture, "against": list(figure.against),
-             "sweeps": sweeps, "tasks": {}, "comparisons": [], "png": None}
+             "sweeps": sweeps, "tasks": {}, "comparisons": [], "png": None, "usage": []}
     if not runs:
         return entry
     finished = {(r.task, r.variant, r.seed) for r in runs if (r.path / run_dir.PARAMS).is_file()}
@@ -219,6 +221,8 @@ def _figure(study: Study, figure: Figure, out: Path, last_k: int, reps: int) -> 
             summary["target_steps"] = max(r.config.steps for r in runs if (r.task, r.variant) == (task, variant))
         entry["tasks"][task] = {"normalization": basis[task], "variants": variants}
     entry["png"] = plot_panels(metrics, out / f"{figure.name}.png", figure.title, order).name
+    entry["usage"] = [{"task": task, "variant": variant, "png": path.name}
+                      for (task, variant), path in plot_usage(metrics, runs, out).items()]
     done = metrics[[key in finished for key in zip(metrics["task"], metrics["variant"], metrics["seed"])]]
     if not done.empty:
         done_scores, _ = normalize(final_returns(done, last_k), maxima)
@@ -301,6 +305,8 @@ def _markdown(results: dict) -> str:
                 lines.append(f"| {variant} | {return_cells(v)} | {v['seeds_finished']} of {len(v['seeds'])} | "
                              f"{steps} of {v['target_steps']} |")
             lines.append("")
+            for u in (u for u in figure["usage"] if u["task"] == task):
+                lines += [f"![usage {u['variant']}]({u['png']})", ""]
         lines += [f"### {figure['mixture']} against each variant (finished runs)", "",
                   "| against | tasks | runs | IQM mixture [95% CI] | IQM other [95% CI] | P(mixture > other) [95% CI] |",
                   "|---" * 6 + "|"]
