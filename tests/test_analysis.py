@@ -341,6 +341,10 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
          "variants": list(VARIANTS)}))
     unfinished = runs / "sweep-a" / "dmc-cartpole-balance" / "single" / "seed_2"
     (unfinished / run_dir.PARAMS).unlink()  # still training: tabled, left out of the comparisons
+    starting = runs / "sweep-a" / "dmc-cartpole-swingup" / "late" / "seed_0"  # no evaluation row yet
+    starting.mkdir(parents=True)
+    run_dir.write_config(starting, RunConfig(env=TASKS[0], agent=_agent("single")), EnvSpec(TASKS[0], **SPEC))
+    (starting / run_dir.METRICS).write_text("env_steps,eval_return\n")
     (tmp_path / "study.toml").write_text(STUDY)
     path = write_study(tmp_path / "study.toml", tmp_path / "out", reps=300, max_steps=10)
     results, markdown = json.loads((tmp_path / "out" / "study.json").read_text()), path.read_text()
@@ -362,6 +366,8 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     assert [(s["sweep"], s["commit"], s["started"]) for s in figure["sweeps"]] == [
         ("sweep-a", "abc1234", True), ("later", "def5678", False)]
     assert figure["sweeps"][0]["trials_finished"] == 3 and figure["sweeps"][0]["trials"] == 4
+    assert figure["sweeps"][0]["runs_starting"] == 1 and "late" not in figure["tasks"]["dmc:cartpole-swingup"]["variants"]
+    assert "| sweep-a | `abc1234` | 3 of 4 (1 run starting) |" in markdown
     assert "| later | `def5678` | not started | |" in markdown
     assert "hmp sweep x --tasks dmc:cartpole-swingup dmc:cartpole-balance --seeds 0,1,2 --steps 2000" in markdown
     for (task, variant), returns in RETURNS.items():

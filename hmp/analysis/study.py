@@ -37,8 +37,9 @@ which variants it is compared with, and the code version the sweeps ran on:
                                     95% CIs, probability of improvement); per sweep its command,
                                     commit and trials finished
 
-A sweep folder that does not exist yet is listed as not started, and a run still training is
-drawn and tabled with the steps it has reached; the comparisons use finished runs only (those
+A sweep folder that does not exist yet is listed as not started, a run that has not written its
+first evaluation yet as starting, and a run still training is drawn and tabled with the steps it
+has reached; the comparisons use finished runs only (those
 that saved their parameters, ``run_dir.PARAMS``), on the tasks where both variants have some.
 """
 from __future__ import annotations
@@ -199,7 +200,10 @@ def _figure(study: Study, figure: Figure, out: Path, last_k: int, reps: int) -> 
 
     sweeps = [_sweep_record(study, name) for name in figure.sweeps]
     by_sweep = {s["sweep"]: find_runs(study.runs / s["sweep"]) for s in sweeps if s["started"]}
-    runs = [run for sweep_runs in by_sweep.values() for run in sweep_runs]
+    for s in sweeps:  # a run that has just started has no evaluation row yet: counted, not read
+        if s["started"]:
+            s["runs_starting"] = sum(not _evaluated(r.path) for r in by_sweep[s["sweep"]])
+    runs = [run for sweep_runs in by_sweep.values() for run in sweep_runs if _evaluated(run.path)]
     entry = {"name": figure.name, "title": figure.title, "mixture": figure.mixture, "against": list(figure.against),
              "sweeps": sweeps, "tasks": {}, "comparisons": [], "png": None, "usage": []}
     if not runs:
@@ -228,6 +232,13 @@ def _figure(study: Study, figure: Figure, out: Path, last_k: int, reps: int) -> 
         done_scores, _ = normalize(final_returns(done, last_k), maxima)
         entry["comparisons"] = [_compare(done_scores, figure.mixture, other, reps) for other in figure.against]
     return entry
+
+
+def _evaluated(run: Path) -> bool:
+    """Whether a run's metrics.csv holds an evaluation row (a header and at least one whole row)."""
+    from hmp import run_dir
+    path = run / run_dir.METRICS
+    return path.is_file() and path.read_text().count("\n") >= 2
 
 
 def _compare(scores, mixture: str, other: str, reps: int) -> dict:
@@ -287,8 +298,10 @@ def _markdown(results: dict) -> str:
         lines += ["| sweep | commit | trials finished | command |", "|---|---|---|---|"]
         for s in figure["sweeps"]:
             if s["started"]:
-                lines.append(f"| {s['sweep']} | `{s['commit']}` | {s.get('trials_finished', 0)} of {s['trials']} | "
-                             f"`{s['command']}` |")
+                n = s.get("runs_starting", 0)
+                starting = f" ({n} run{'s' if n > 1 else ''} starting)" if n else ""
+                lines.append(f"| {s['sweep']} | `{s['commit']}` | {s.get('trials_finished', 0)} of {s['trials']}"
+                             f"{starting} | `{s['command']}` |")
             else:
                 lines.append(f"| {s['sweep']} | `{s['commit']}` | not started | |")
         lines.append("")
