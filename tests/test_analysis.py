@@ -412,3 +412,30 @@ def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
         error = capsys.readouterr().err
         assert message in error and error.count("\n") == 1
     assert not any(p.is_dir() for p in tmp_path.iterdir())  # nothing written
+
+
+def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
+    """docs/results/paper-figures.toml against docs/results/queue-issue13.sh and hmp's experiments:
+    a typo in a sweep or variant name would otherwise show as 'not started' for ever."""
+    import re
+    import tomllib
+    from pathlib import Path
+
+    from hmp.experiments import get
+    results = Path(__file__).resolve().parents[1] / "docs" / "results"
+    study = tomllib.loads((results / "paper-figures.toml").read_text())
+    queued = {}  # sweep folder -> (experiment, variants)
+    for line in (results / "queue-issue13.sh").read_text().splitlines():
+        if match := re.match(r"sweep (\S+)\s+(\S+)\s+.*? -- (.+)$", line):
+            queued[match.group(1)] = (match.group(2), match.group(3).split())
+    assert queued, "no sweep lines found in the queue script"
+    for figure in study["figures"]:
+        variants = set()
+        for sweep in figure["sweeps"]:
+            assert sweep in queued, f"{figure['name']}: sweep {sweep} is not in the queue"
+            experiment, names = queued[sweep]
+            assert all(name in get(experiment).variants for name in names)
+            variants |= set(names)
+        assert {figure["mixture"], *figure["against"]} <= variants, figure["name"]
+    for episode in study["episodes"]:
+        assert episode["variant"] in queued[episode["sweep"]][1]
