@@ -25,6 +25,14 @@ from rliable import library, metrics
 STATISTICS = ("iqm", "median", "mean")
 
 
+def _interval_estimates(score_dict: dict, statistic, reps: int, confidence: float, seed: int):
+    """rliable's stratified-bootstrap point estimates and CIs of ``statistic`` per key."""
+    with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch now deprecates
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        return library.get_interval_estimates(score_dict, statistic, reps=reps, confidence_interval_size=confidence,
+                                              random_state=np.random.RandomState(seed))
+
+
 def _statistics(*tasks: np.ndarray) -> np.ndarray:
     """Score arrays, one per task [runs_k] -> [IQM, median, mean]."""
     task_means = [t.mean() for t in tasks]
@@ -39,11 +47,7 @@ def aggregate(scores: pd.DataFrame, reps: int = 10_000, confidence: float = 0.95
     """
     by_variant = {variant: [task["score"].to_numpy(np.float64) for _, task in rows.groupby("task")]
                   for variant, rows in scores.groupby("variant")}
-    with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch now deprecates
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        points, intervals = library.get_interval_estimates(
-            by_variant, _statistics, reps=reps, confidence_interval_size=confidence,
-            random_state=np.random.RandomState(seed))
+    points, intervals = _interval_estimates(by_variant, _statistics, reps, confidence, seed)
     table = []
     for variant, tasks in by_variant.items():
         row = {"variant": variant, "tasks": len(tasks), "runs": sum(len(t) for t in tasks)}
@@ -71,10 +75,6 @@ def improvement(scores: pd.DataFrame, x: str, y: str, reps: int = 10_000, confid
         raise ValueError(f"{x} and {y} share no task")
     arrays = [scores.loc[(scores["variant"] == v) & (scores["task"] == t), "score"].to_numpy(np.float64)
               for v in (x, y) for t in tasks]
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        points, intervals = library.get_interval_estimates(
-            {"pair": arrays}, _improvement, reps=reps, confidence_interval_size=confidence,
-            random_state=np.random.RandomState(seed))
+    points, intervals = _interval_estimates({"pair": arrays}, _improvement, reps, confidence, seed)
     low, high = np.ravel(intervals["pair"])  # [2, 1]: the interval of the one statistic
     return {"point": float(points["pair"]), "low": float(low), "high": float(high), "tasks": len(tasks)}

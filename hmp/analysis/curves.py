@@ -24,11 +24,12 @@ def draw_curves(ax, rows: pd.DataFrame, title: str, colors: dict | None = None) 
     """On ``ax``, one task's ``curve_stats`` rows: a line and a +- std band per variant, labelled
     with its seeds; ``colors``: variant -> colour, in the order to draw them (default: by name,
     matplotlib's cycle)."""
+    colors = colors or {}
     groups = dict(list(rows.groupby("variant")))
-    for variant in [v for v in (colors or {}) if v in groups] + [v for v in groups if v not in (colors or {})]:
+    for variant in [v for v in colors if v in groups] + [v for v in groups if v not in colors]:
         curve = groups[variant]
         line, = ax.plot(curve["env_steps"], curve["mean"], label=f"{variant} (n={curve['seeds'].max()})",
-                        color=(colors or {}).get(variant))
+                        color=colors.get(variant))
         ax.fill_between(curve["env_steps"], curve["mean"] - curve["std"], curve["mean"] + curve["std"],
                         color=line.get_color(), alpha=0.2)
     ax.set(xlabel="environment steps", ylabel="evaluation return", title=title)

@@ -45,6 +45,7 @@ that saved their parameters, ``run_dir.PARAMS``), on the tasks where both varian
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import shutil
 import tempfile
@@ -128,16 +129,18 @@ def read_study(path) -> Study:
 def write_study(study_file, out, *, last_k: int = 1, reps: int = 10_000, max_steps: int | None = None) -> Path:
     """Write the study's figures, study.md and study.json into ``out`` (staged, so that a study
     that fails writes nothing) and return the path of study.md."""
+    from hmp.analysis.runs import find_runs
     study = read_study(study_file)
+    runs_of = functools.cache(lambda sweep: find_runs(study.runs / sweep))  # each sweep folder read once
     with tempfile.TemporaryDirectory(prefix="hmp-study-") as staging:
         stage = Path(staging)
         results = {"title": study.title, "runs": str(study.runs), "commit": study.commit, "queue": study.queue,
                    "last_k": last_k, "bootstrap_reps": reps,
-                   "figures": [_figure(study, figure, stage, last_k, reps) for figure in study.figures],
-                   "episodes": _episodes(study, stage, max_steps)}
+                   "figures": [_figure(study, runs_of, figure, stage, last_k, reps) for figure in study.figures],
+                   "episodes": _episodes(study, runs_of, stage, max_steps)}
         (stage / JSON).write_text(json.dumps(results, indent=2))
         (stage / MARKDOWN).write_text(_markdown(results))
-        _keep_finished_runs(study, stage / RUNS)
+        _keep_finished_runs(study, runs_of, stage / RUNS)
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         if (out / RUNS).is_dir():
@@ -147,20 +150,19 @@ def write_study(study_file, out, *, last_k: int = 1, reps: int = 10_000, max_ste
     return out / MARKDOWN
 
 
-def _keep_finished_runs(study: Study, folder: Path) -> None:
+def _keep_finished_runs(study: Study, runs_of, folder: Path) -> None:
     """The record next to the report: each finished run's config.json and metrics.csv, its
     trial's trial_config.json and its sweep's sweep.json, in the sweeps' layout (a few KB a run;
     ``hmp report`` reads the copy as it reads a sweep). The [[episodes]] runs keep their
     parameters too, so that Figure 2 can be drawn again from the copy."""
     from hmp import run_dir
-    from hmp.analysis.runs import find_runs
     from hmp.sweep import SWEEP_FILE, TRIAL_CONFIG
     episodes = {(e.sweep, e.task, e.variant, e.seed) for e in study.episodes}
     for sweep in sorted({name for figure in study.figures for name in figure.sweeps} | {e[0] for e in episodes}):
         source = study.runs / sweep
         if not (source / SWEEP_FILE).is_file():
             continue
-        for run in find_runs(source):
+        for run in runs_of(sweep):
             if not (run.path / run_dir.PARAMS).is_file():
                 continue
             target = folder / sweep / run.path.relative_to(source)
@@ -189,17 +191,17 @@ def _sweep_record(study: Study, name: str) -> dict:
     return record
 
 
-def _figure(study: Study, figure: Figure, out: Path, last_k: int, reps: int) -> dict:
+def _figure(study: Study, runs_of, figure: Figure, out: Path, last_k: int, reps: int) -> dict:
     """One figure's panels, task tables, comparisons and sweep records."""
     from hmp import run_dir
     from hmp.analysis.curves import plot_panels
     from hmp.analysis.report import task_summaries
-    from hmp.analysis.runs import by_variant, find_runs, read_metrics
+    from hmp.analysis.runs import by_variant, read_metrics
     from hmp.analysis.scores import final_returns, known_maxima, normalize
     from hmp.analysis.usage import plot_usage
 
     sweeps = [_sweep_record(study, name) for name in figure.sweeps]
-    by_sweep = {s["sweep"]: find_runs(study.runs / s["sweep"]) for s in sweeps if s["started"]}
+    by_sweep = {s["sweep"]: runs_of(s["sweep"]) for s in sweeps if s["started"]}
     for s in sweeps:  # a run that has just started has no evaluation row yet: counted, not read
         if s["started"]:
             s["runs_starting"] = sum(not _evaluated(r.path) for r in by_sweep[s["sweep"]])
@@ -260,16 +262,15 @@ def _compare(scores, mixture: str, other: str, reps: int) -> dict:
     return result
 
 
-def _episodes(study: Study, out: Path, max_steps) -> list[dict]:
+def _episodes(study: Study, runs_of, out: Path, max_steps) -> list[dict]:
     """The Figure 2 view of each [[episodes]] entry whose run has finished."""
     from hmp import run_dir
     from hmp.analysis.report import episode_figures
-    from hmp.analysis.runs import find_runs
 
     chosen, missing = {}, []
     for view in study.episodes:
         folder = study.runs / view.sweep
-        runs = find_runs(folder) if folder.is_dir() else []
+        runs = runs_of(view.sweep) if folder.is_dir() else []
         run = next((r for r in runs if (r.task, r.variant, r.seed) == (view.task, view.variant, view.seed)), None)
         if run is not None and (run.path / run_dir.PARAMS).is_file():
             chosen[view.task, view.variant] = run
