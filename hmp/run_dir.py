@@ -1,11 +1,15 @@
 """The run folder: resolved config, metrics CSVs, learning-curve plot, parameters.
 
-    config.json      the full resolved RunConfig plus the environment spec
+    config.json      the full resolved RunConfig, the environment spec and the code that ran it
+                     (``code_version``: hmp's version, its git commit, whether hmp/ was modified)
     metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
     learning_curve.png
     params.msgpack   final target policy and critic (what `hmp eval` loads), framed like the
                      checkpoint (``Framing``: magic, version, SHA-256)
     checkpoint.msgpack  everything needed to continue the run (hmp/checkpoint.py)
+    finished.json    written last, once the run has reached its step count: {"env_steps": N}. A
+                     few bytes, so that a record of a study (config, metrics and this) still says
+                     which runs finished when the parameters and checkpoints are not kept
     lock             the one-writer lock (``locked``): the PID of the process that holds it last
 """
 from __future__ import annotations
@@ -20,16 +24,18 @@ import json
 import os
 import re
 import struct
+import subprocess
 import sys
 from pathlib import Path
 from typing import ClassVar
 
 import flax.serialization
 
+from hmp import __version__
 from hmp.config import RunConfig, from_dict, to_dict
 
 CONFIG, METRICS, CURVE, PARAMS = "config.json", "metrics.csv", "learning_curve.png", "params.msgpack"
-CHECKPOINT, LOCK = "checkpoint.msgpack", "lock"
+CHECKPOINT, LOCK, FINISHED = "checkpoint.msgpack", "lock", "finished.json"
 # A --seeds group's checkpoint write (checkpoint.save_all): each seed's pending file, then the
 # manifest in the group folder that commits them by naming the write.
 PENDING, GROUP_MANIFEST = "checkpoint.next-{}.msgpack", "checkpoints.json"
@@ -161,7 +167,7 @@ def locked(folders: list[Path]):
         yield
 
 
-RUN_FILES = (CONFIG, METRICS, CURVE, PARAMS, CHECKPOINT)
+RUN_FILES = (CONFIG, METRICS, CURVE, PARAMS, CHECKPOINT, FINISHED)
 
 
 def holds_run(run: Path) -> bool:
@@ -184,9 +190,31 @@ def pending_files(run: Path) -> list[Path]:
     return list(Path(run).glob(PENDING.format("*") + "*"))
 
 
+def code_version() -> dict:
+    """hmp's version and, where hmp runs from a git checkout, its commit (short) and whether the
+    files under hmp/ differ from it; commit and modified are None elsewhere (an installed wheel)."""
+    package = Path(__file__).resolve().parent
+
+    def git(*args) -> str | None:
+        try:
+            return subprocess.run(["git", "-C", str(package), *args], capture_output=True, text=True, timeout=30,
+                                  check=True).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return None
+
+    commit = git("rev-parse", "--short=7", "HEAD")
+    modified = git("status", "--porcelain", "--", ".") if commit else None
+    return {"hmp": __version__, "commit": commit, "modified": None if modified is None else bool(modified)}
+
+
 def write_config(run: Path, config: RunConfig, spec) -> None:
-    data = {"run": to_dict(config), "env_spec": dataclasses.asdict(spec)}
+    data = {"run": to_dict(config), "env_spec": dataclasses.asdict(spec), "code": code_version()}
     atomic_write(run / CONFIG, json.dumps(data, indent=2).encode())
+
+
+def read_code(run: Path) -> dict:
+    """The ``code_version`` a run's config.json recorded ({} for runs from before it did)."""
+    return json.loads((Path(run) / CONFIG).read_text()).get("code", {})
 
 
 def read_config(run: Path) -> tuple[RunConfig, dict]:
@@ -239,6 +267,16 @@ class MetricsWriter:
     def close(self) -> None:
         for logger in self.loggers:
             logger.close()
+
+
+def mark_finished(run: Path, env_steps: int) -> None:
+    atomic_write(Path(run) / FINISHED, json.dumps({"env_steps": int(env_steps)}).encode())
+
+
+def finished(run: Path) -> bool:
+    """Whether the run reached its step count: its FINISHED mark, or its parameters (saved only
+    then; runs of commits before the mark have no mark)."""
+    return (Path(run) / FINISHED).is_file() or (Path(run) / PARAMS).is_file()
 
 
 def save_params(run: Path, policy, critic) -> None:

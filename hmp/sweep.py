@@ -10,11 +10,11 @@ one process, ``hmp train --seeds``) run into one sweep folder, locally or on a R
 
 Re-running the same command resumes the sweep; a sweep.json written by another command is
 refused, and so is a second sweep process on the folder (its lock, run_dir.locked). Each
-trial's state is read from its seeds' checkpoints (the seeds train in lockstep and checkpoint
-together): finished when every seed's is marked finished (skipped), resumable when every seed
-has one or a group write was cut short (``hmp train --resume TRIAL_DIR`` finishes it), new
-otherwise (started afresh with ``--overwrite``: before its first checkpoint a trial has nothing
-to keep).
+trial's state is read from its seed folders: finished when every seed's run is marked finished
+(run_dir.finished; skipped), else from their checkpoints (the seeds train in lockstep and
+checkpoint together): resumable when every seed has one or a group write was cut short (``hmp
+train --resume TRIAL_DIR`` finishes it), new otherwise (started afresh with ``--overwrite``:
+before its first checkpoint a trial has nothing to keep).
 
 Locally at most ``--parallel`` trial processes run at once (default half the cores; OpenMP / BLAS
 pools share the cores out, XLA's are left alone), each in its own session, so a Ctrl-C reaches the
@@ -102,10 +102,14 @@ def check_sweep_file(out: Path, spec: Spec) -> None:
 
 
 def trial_state(folder: Path, seeds: tuple[int, ...]) -> str:
-    """FINISHED, RESUME or NEW, from the checkpoints of the trial's seed folders and their group
-    manifest (a group write cut short is resumable: `hmp train --resume` finishes it)."""
+    """FINISHED, RESUME or NEW: finished when every seed folder is marked finished (run_dir.finished:
+    a study's record, restored without checkpoints, still counts), otherwise from the checkpoints
+    of the seed folders and their group manifest (a group write cut short is resumable: `hmp train
+    --resume` finishes it)."""
     from hmp import checkpoint, run_dir
     runs = [folder / f"seed_{s}" for s in seeds]
+    if all(run_dir.finished(run) for run in runs):
+        return FINISHED
     committed = len(runs) > 1 and (folder / run_dir.GROUP_MANIFEST).is_file()
     if not committed and not all(checkpoint.path(run).is_file() for run in runs):  # the seeds checkpoint together
         return NEW

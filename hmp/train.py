@@ -355,6 +355,8 @@ class _Training:
                                 seed_slice(self.state.target_critic, i))
         with self.timer("checkpoint"):
             self.save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
+        for seed in self.seeds:  # last: the mark says that everything above is written
+            run_dir.mark_finished(seed.run, self.loop.env_steps)
 
     # What the phases share.
 

@@ -36,6 +36,7 @@ VARIANTS = {"mix": (HeadConfig("gaussian", sigma_ini=0.3, layers=(8,)),
 SEEDS, STEPS = (0, 1, 2), (0, 1000, 2000)
 _rng = np.random.default_rng(0)
 RETURNS = {(t, v): _rng.uniform(0, 1000, (len(SEEDS), len(STEPS))) for t in TASKS for v in VARIANTS}  # [seed, eval]
+WALL = {(t, v): _rng.uniform(0.1, 1, len(SEEDS)) for t in TASKS for v in VARIANTS}  # [seed] seconds per env step
 USAGE = {(t, v): _rng.dirichlet(np.ones(len(VARIANTS[v])), (len(SEEDS), len(STEPS))) for t in TASKS for v in VARIANTS}
 
 
@@ -53,7 +54,8 @@ def _write_run(run, task: str, variant: str, seed: int, params: tuple) -> None:
     usage = USAGE[task, variant][seed]
     for k, steps in enumerate(STEPS):
         row = {"env_steps": steps, "eval_return": RETURNS[task, variant][seed, k], "eval_return_std": 1.0,
-               "eval_return_sample": 0.5 * RETURNS[task, variant][seed, k] + 3.0}
+               "eval_return_sample": 0.5 * RETURNS[task, variant][seed, k] + 3.0,
+               "wall_time_s": WALL[task, variant][seed] * steps}
         row |= {f"eval_usage_{i}": u for i, u in enumerate(usage[k])}
         if k > 0:  # the learner's metrics start after the first evaluation
             row |= {f"train_usage_{i}": u / 2 + 0.25 for i, u in enumerate(usage[k])}
@@ -345,6 +347,13 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     starting.mkdir(parents=True)
     run_dir.write_config(starting, RunConfig(env=TASKS[0], agent=_agent("single")), EnvSpec(TASKS[0], **SPEC))
     (starting / run_dir.METRICS).write_text("env_steps,eval_return\n")
+    for config in (runs / "sweep-a").rglob(run_dir.CONFIG):  # the code each run recorded; one from before
+        data = json.loads(config.read_text())                 # runs recorded it, which the study's commit names
+        assert data["code"] == run_dir.code_version()
+        data["code"] = {"hmp": "0.1.0", "commit": "1234567", "modified": "balance/mix/seed_0" in str(config)}
+        if "balance/single/seed_0" in str(config):
+            del data["code"]
+        config.write_text(json.dumps(data))
     (tmp_path / "study.toml").write_text(STUDY)
     path = write_study(tmp_path / "study.toml", tmp_path / "out", reps=300, max_steps=10)
     results, markdown = json.loads((tmp_path / "out" / "study.json").read_text()), path.read_text()
@@ -358,8 +367,10 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     kept = sorted(str(p.relative_to(record)) for p in record.rglob("*") if p.is_file())
     finished = [f"{t.replace(':', '-')}/{v}/seed_{s}" for t in sorted(TASKS) for v in sorted(VARIANTS) for s in SEEDS
                 if (t, v, s) != ("dmc:cartpole-balance", "single", 2)]
-    assert kept == sorted(["sweep.json"] + [f"{run}/{name}" for run in finished for name in ("config.json", "metrics.csv")]
+    assert kept == sorted(["sweep.json"] + [f"{run}/{name}" for run in finished
+                                            for name in ("config.json", "metrics.csv", "finished.json")]
                           + ["dmc-cartpole-swingup/mix/seed_1/params.msgpack"])
+    assert json.loads((record / finished[0] / "finished.json").read_text()) == {"env_steps": STEPS[-1]}
     copied = read_metrics(find_runs(record))
     assert len(copied) == len(finished) * len(STEPS)
     figure, = results["figures"]
@@ -367,7 +378,7 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
         ("sweep-a", "abc1234", True), ("later", "def5678", False)]
     assert figure["sweeps"][0]["trials_finished"] == 3 and figure["sweeps"][0]["trials"] == 4
     assert figure["sweeps"][0]["runs_starting"] == 1 and "late" not in figure["tasks"]["dmc:cartpole-swingup"]["variants"]
-    assert "| sweep-a | `abc1234` | 3 of 4 (1 run starting) |" in markdown
+    assert "| sweep-a | `1234567`, `1234567+modified`, `abc1234` | 3 of 4 (1 run starting) |" in markdown
     assert "| later | `def5678` | not started | |" in markdown
     assert "hmp sweep x --tasks dmc:cartpole-swingup dmc:cartpole-balance --seeds 0,1,2 --steps 2000" in markdown
     for (task, variant), returns in RETURNS.items():
@@ -396,6 +407,27 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     assert missing["run"] is None and "hmp-nc" not in markdown
     assert "mix on dmc:cartpole-swingup, seed 0 (later): not finished yet." in markdown
 
+    # The record alone (--runs) draws the same study: the same finished runs, comparisons and episode.
+    write_study(tmp_path / "study.toml", tmp_path / "again", runs=tmp_path / "out" / "runs", reps=300, max_steps=10)
+    again = json.loads((tmp_path / "again" / "study.json").read_text())
+    figure_again, = again["figures"]
+    assert figure_again["sweeps"][0]["trials_finished"] == 3
+    for (task, variant), returns in RETURNS.items():
+        entry = figure_again["tasks"][task]["variants"][variant]
+        assert entry["seeds_finished"] == len(entry["seeds"])  # the unfinished run is not in the record
+        assert entry["final_mean"] == pytest.approx(returns[[s for s in SEEDS if (task, variant, s) !=
+                                                                 ("dmc:cartpole-balance", "single", 2)], -1].mean())
+    assert [(c["tasks"], c.get("mixture_iqm", {}).get("iqm")) for c in figure_again["comparisons"]] == [
+        (c["tasks"], c.get("mixture_iqm", {}).get("iqm")) for c in figure["comparisons"]]
+    assert again["episodes"][0]["return"] == episode["return"]
+
+    # Compute: every evaluated run's last env steps; per trial, its slowest seed's wall time.
+    compute, = results["compute"]  # "later" has not started
+    assert (compute["sweep"], compute["runs"], compute["runs_finished"]) == ("sweep-a", 12, 11)
+    assert compute["env_steps"] == 12 * STEPS[-1]
+    assert compute["trial_hours"] == pytest.approx(sum(WALL[key].max() * STEPS[-1] for key in WALL) / 3600)
+    assert f"| all | 12 (11) | {12 * STEPS[-1]:,} | {compute['trial_hours']:.2f} |" in markdown
+
 
 def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
     from hmp.cli import main as hmp
@@ -411,6 +443,11 @@ def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
         assert hmp(["report", str(tmp_path / f"s{k}.toml")]) == 2
         error = capsys.readouterr().err
         assert message in error and error.count("\n") == 1
+    last = tmp_path / f"s{len(cases) - 1}.toml"  # --runs: another runs folder, which must exist; a study's only
+    assert hmp(["report", str(last), "--runs", str(tmp_path / "gone")]) == 2
+    assert "its runs folder" in capsys.readouterr().err
+    assert hmp(["report", str(tmp_path), "--runs", str(tmp_path)]) == 2
+    assert "--runs applies to a study file" in capsys.readouterr().err
     assert not any(p.is_dir() for p in tmp_path.iterdir())  # nothing written
 
 

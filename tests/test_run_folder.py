@@ -61,6 +61,26 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "hmp.cli", *args]
 
 
+def test_config_records_the_code_that_ran(short_run, tmp_path):
+    """config.json names hmp's commit (this checkout's, as git tells it) and whether hmp/ was modified;
+    outside a git checkout both are None."""
+    code = json.loads((short_run / run_dir.CONFIG).read_text())["code"]
+    git = ["git", "-C", str(REPO)]
+    head = subprocess.run(git + ["rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        assert code["commit"] is None and code["modified"] is None
+    else:
+        assert head.stdout.startswith(code["commit"]) and len(code["commit"]) == 7
+        changes = subprocess.run(git + ["status", "--porcelain", "--", "hmp"], capture_output=True, text=True).stdout
+        assert code["modified"] == bool(changes.strip())
+    package = tmp_path / "copy" / "hmp"  # the same module, copied out of the checkout
+    shutil.copytree(REPO / "hmp", package, ignore=shutil.ignore_patterns("__pycache__"))
+    out = subprocess.run([sys.executable, "-c", "from hmp import run_dir; import json; print(json.dumps(run_dir.code_version()))"],
+                         capture_output=True, text=True, cwd=tmp_path, env=dict(os.environ, PYTHONPATH=str(package.parent),
+                                                                             GIT_CEILING_DIRECTORIES=str(tmp_path)))
+    assert json.loads(out.stdout) == {"hmp": code["hmp"], "commit": None, "modified": None}, out.stderr
+
+
 def test_a_second_process_on_a_run_folder_is_refused_naming_the_holder(tmp_path):
     run = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(REPO))

@@ -15,6 +15,7 @@ import csv
 import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from hmp import checkpoint, experiments, sweep
+from hmp import checkpoint, experiments, run_dir, sweep
 from hmp.config import RunConfig, from_dict, to_dict
 
 TASK = "dmc:cartpole-swingup"
@@ -133,6 +134,18 @@ def test_trial_state_comes_from_every_seeds_checkpoint(tmp_path):
     assert sweep.trial_state(folder, trial.seeds) == sweep.RESUME  # `hmp train --resume` refuses it in the log
 
 
+def test_a_trial_whose_seeds_are_marked_finished_needs_no_checkpoint(tmp_path):
+    """A study's record keeps config, metrics and finished.json, not the checkpoints."""
+    trial = smoke_trials()[0]
+    folder = tmp_path / trial.relative_dir
+    (folder / "seed_0").mkdir(parents=True)
+    run_dir.mark_finished(folder / "seed_0", 2000)
+    assert sweep.trial_state(folder, trial.seeds) == sweep.NEW  # seed 1 not marked, no checkpoints
+    (folder / "seed_1").mkdir()
+    run_dir.mark_finished(folder / "seed_1", 2000)
+    assert sweep.trial_state(folder, trial.seeds) == sweep.FINISHED
+
+
 def test_commands_for_new_and_resumable_trials(tmp_path):
     trial = smoke_trials()[1]
     folder = tmp_path / trial.relative_dir
@@ -214,6 +227,7 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, mon
     assert f"continue with: hmp sweep smoke --tasks {TASK} --seeds 0,1 --steps 2000 --out {out}" in printed
     assert printed.rstrip().endswith("--set checkpoint_every=1000 --parallel 1")
     assert sweep.trial_state(first, (0, 1)) == sweep.RESUME and not second.exists()
+    assert not any(run_dir.finished(first / f"seed_{s}") for s in (0, 1))  # cut short: not marked
 
     assert sweep.main(parse(BASE + ["--out", str(out), "--parallel", "2"])) == 0
     printed = capsys.readouterr().out
@@ -226,6 +240,17 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, mon
     assert len(headers) == 2 and "--config" in headers[0] and "--resume" in headers[1]
 
     assert sweep.main(parse(BASE + ["--out", str(out)])) == 0
+    printed = capsys.readouterr().out
+    assert "2 trials, 2 finished, 0 to resume, 0 to start" in printed and "start " not in printed
+
+    # What a study's record keeps (no checkpoints, no parameters) is enough for the sweep to skip both.
+    kept = {sweep.SWEEP_FILE, sweep.TRIAL_CONFIG, run_dir.CONFIG, run_dir.METRICS, run_dir.FINISHED}
+    record = tmp_path / "record"
+    for file in (f for f in out.rglob("*") if f.is_file() and f.name in kept):
+        (record / file.relative_to(out)).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(file, record / file.relative_to(out))
+    assert not list(record.rglob(run_dir.CHECKPOINT))
+    assert sweep.main(parse(BASE + ["--out", str(record)])) == 0
     printed = capsys.readouterr().out
     assert "2 trials, 2 finished, 0 to resume, 0 to start" in printed and "start " not in printed
 

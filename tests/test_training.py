@@ -1,5 +1,6 @@
 """End to end: a short training run, the learner fitting its critic, the run folder, `hmp eval`."""
 import csv
+import json
 
 import jax
 import jax.numpy as jnp
@@ -64,10 +65,11 @@ def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
     for item in TINY:
         args += ["--set", item]
     assert main(args) == 0
-    for name in ("config.json", "metrics.csv", "learning_curve.png", "params.msgpack"):
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "params.msgpack", "finished.json"):
         assert (run / name).is_file(), name
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     assert [int(r["env_steps"]) for r in rows] == [0, 1500, 3000]
+    assert json.loads((run / "finished.json").read_text()) == {"env_steps": 3000}
     last = rows[-1]
     for column in ("eval_return", "eval_return_sample", "critic_loss", "policy_loss", "temperature",
                    "multiplier/selector", "multiplier/c0.mean", "kl/c1.a", "train_usage_3", "train_resp_3",

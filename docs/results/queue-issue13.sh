@@ -1,13 +1,22 @@
 #!/usr/bin/env bash
-# Issue 13: the paper's Figures 3, 4 and 7 (row 1) at 3 seeds x 100k, and Figure 2's hmp-nc
-# on cheetah-run (seed 0), DMC rows first, then
-# Meta-World, then ANYmal. Every sweep resumes where it stopped: re-run this script
-# (setsid nohup ./run.sh &). It needs the frozen code: git worktree add /work/runs/i13/code dccfde8.
-# To stop: kill this script, then send one SIGINT to the `hmp.cli sweep` process (it checkpoints
-# every trial and exits 130).
+# Issue 13: the paper's Figures 3, 4 and 7 (row 1) at 3 seeds x 100k, and Figure 2's hmp-nc on
+# cheetah-run (seed 0). Two lanes of sweeps run side by side, one trial each at a time (two trials
+# at once: 1.19x the throughput of one on the 2-core CPU VM, benchmarks/parallel_trials.py), and no
+# lane waits for the other's sweep to end. New rows first; the rows whose metrics were lost with
+# the machine at the end of session 3 (fig3-dmc, fig4-cheetah) last.
+#
+# Start (or continue):  cd /work/runs/i13 && setsid nohup ./run.sh > /dev/null 2>&1 &
+#   It needs frozen code, a worktree at a fixed commit: git worktree add /work/runs/i13/code COMMIT
+#   (session 4 ran 71fb2ef; later sessions need a commit that has run_dir.FINISHED, 2026-12-17 or
+#   later). The committed record of finished runs (docs/results/paper-figures/runs, written by
+#   `hmp report docs/results/paper-figures.toml`) is copied in first, so its trials are skipped;
+#   a trial cut short resumes from its checkpoint where this machine still has it, else restarts.
+# Stop:  pkill -f "bash ./run.sh"; then one SIGINT to each `hmp.cli sweep` process (every trial
+#   checkpoints and the sweep exits 130).
 set -u
 cd /work/runs/i13
 export MUJOCO_GL=egl MENAGERIE_ROOT=/work/shared/menagerie
+export OMP_NUM_THREADS=1  # one core's pools per trial process: two lanes share the two cores
 export PYTHONPATH=/work/runs/i13/code  # a worktree at a fixed commit: later edits do not reach the runs
 hmp() { python -m hmp.cli "$@"; }
 log() { echo "$(date -u +%FT%TZ) $*" >> driver.log; }
@@ -18,21 +27,29 @@ sweep() {  # sweep OUT EXPERIMENT TASKS... [--seeds S] -- VARIANTS...
     if [ "$1" = "--seeds" ]; then seeds=$2; shift 2; else tasks+=("$1"); shift; fi
   done; shift
   variants=("$@")
-  # Two trials at once: 1.19x the throughput of one on this 2-core machine (benchmarks/parallel_trials.py).
   hmp sweep "$experiment" --tasks "${tasks[@]}" --seeds "$seeds" --steps 100000 --out "$out" \
-      --variants "${variants[@]}" --parallel 2 >> "$out.log" 2>&1
+      --variants "${variants[@]}" --parallel 1 >> "$out.log" 2>&1
   local rc=$?
   log "$out exit $rc"
-  if [ $rc -eq 130 ]; then log "interrupted: stopping the queue"; exit 130; fi
+  if [ $rc -eq 130 ]; then log "interrupted: stopping lane"; exit 130; fi
 }
-log "start at $(git -C /work/runs/i13/code rev-parse --short HEAD)"
-while pgrep -f "hmp.cli sweep" > /dev/null; do sleep 30; done  # a sweep left by an earlier driver first
-sweep fig3-dmc        nc    dmc:cartpole-swingup -- hmp-nc gaussian-0.3 categorical-2
-sweep fig4-dmc        nkcd  dmc:cheetah-run dmc:finger-spin -- hmp-nkcd rhpo ddpg
-sweep fig4-components nkcd  dmc:cheetah-run -- gaussian kumaraswamy categorical discrete_gaussian
-sweep fig2-cheetah    nc    dmc:cheetah-run --seeds 0 -- hmp-nc
+lane_a() {
+sweep fig4-finger     nkcd  dmc:finger-spin -- hmp-nkcd rhpo ddpg
 sweep fig4-metaworld  nkcd  metaworld:push-v3 -- hmp-nkcd rhpo ddpg
 sweep fig3-anymal     nc    anymal:walk -- hmp-nc gaussian-0.3 categorical-2
+sweep fig3-dmc        nc    dmc:cartpole-swingup -- hmp-nc gaussian-0.3 categorical-2
+}
+lane_b() {
+sweep fig4-cheetah-ddpg nkcd dmc:cheetah-run -- ddpg
+sweep fig4-components nkcd  dmc:cheetah-run -- gaussian kumaraswamy categorical discrete_gaussian
+sweep fig2-cheetah    nc    dmc:cheetah-run --seeds 0 -- hmp-nc
 sweep fig4-anymal     nkcd  anymal:walk -- hmp-nkcd rhpo ddpg
 sweep fig7-anymal     sigma anymal:run -- hmp sigma-0.3 sigma-3.0
+sweep fig4-cheetah    nkcd  dmc:cheetah-run -- hmp-nkcd rhpo
+}
+log "start at $(git -C /work/runs/i13/code rev-parse --short HEAD)"
+record=/work/main/docs/results/paper-figures/runs
+if [ -d "$record" ]; then cp -rn "$record/." . && log "copied in the record of finished runs"; fi
+while pgrep -f "hmp.cli sweep" > /dev/null; do sleep 30; done  # sweeps left by an earlier driver first
+lane_a & lane_b & wait
 log "all done"

@@ -206,6 +206,8 @@ def add_arguments(parser) -> None:
                         help="draw the episode figures for this variant only (default: every mixture variant; "
                              "a study file names its own)")
     parser.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figures (a study draws none)")
+    parser.add_argument("--runs", metavar="FOLDER", help="a study file's sweeps read from this folder instead of the "
+                                                         "file's runs (its report's runs/ record, say)")
     parser.add_argument("--last-k", type=int, default=1,
                         help="final return = mean of the last K evaluations of a run (default 1)")
 
@@ -220,5 +222,7 @@ def require_extras() -> None:
 def main(args) -> int:
     """``hmp report FOLDER``: write the report and print the path of results.md."""
     require_extras()
+    if args.runs is not None:
+        raise ValueError("--runs applies to a study file; a sweep folder is read where it is")
     print(write_report(args.folder, args.out, args.episode_variant, tsne=not args.no_tsne, last_k=args.last_k))
     return 0

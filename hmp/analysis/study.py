@@ -9,7 +9,8 @@ which variants it is compared with, and the code version the sweeps ran on:
     queue = "docs/results/queue-issue13.sh"   # optional: the script that ran them
 
     [commits]                      # optional: sweep -> commit, where one differs from `commit`
-    fig2-cheetah = "0123abc"
+    fig2-cheetah = "0123abc"       # (a run's config.json records its own, run_dir.code_version:
+                                   # the sweep's line lists those, these are for runs without)
 
     [[figures]]
     name = "figure-3"              # file stem of its figure
@@ -29,18 +30,24 @@ which variants it is compared with, and the code version the sweeps ran on:
     <figure>.png                    one panel per task: every variant's mean +- std curve
     usage_<task>_<variant>.png      each mixture variant's selector usage and responsibilities
     episode_<task>_<variant>.png    the Figure 2 view of each [[episodes]] entry
-    runs/                           the finished runs' config.json and metrics.csv (and the
-                                    [[episodes]] runs' parameters), in the sweeps' layout
+    runs/                           the finished runs' config.json, metrics.csv and finished.json
+                                    (and the [[episodes]] runs' parameters), in the sweeps' layout
     study.md, study.json            per figure: per task a table (final return mean +- std,
                                     sampled, best, seeds finished, steps reached); the mixture
                                     against each compared variant (IQM of normalised scores with
                                     95% CIs, probability of improvement); per sweep its command,
-                                    commit and trials finished
+                                    commits and trials finished; per sweep the compute used so far
+                                    (runs, env steps, trial-hours)
 
 A sweep folder that does not exist yet is listed as not started, a run that has not written its
 first evaluation yet as starting, and a run still training is drawn and tabled with the steps it
-has reached; the comparisons use finished runs only (those
-that saved their parameters, ``run_dir.PARAMS``), on the tasks where both variants have some.
+has reached; the comparisons use finished runs only (``run_dir.finished``), on the tasks where
+both variants have some.
+
+The record ``runs/`` is small enough to commit, and is itself a runs folder: copied into the
+queue's runs folder it tells ``hmp sweep`` which trials finished (their finished.json), and
+``hmp report STUDY.toml --runs OUT/runs`` draws the study again from it alone (no Figure 2 for an
+episode run whose parameters are missing).
 """
 from __future__ import annotations
 
@@ -86,8 +93,9 @@ class Study:
         return self.commits.get(sweep, self.commit)
 
 
-def read_study(path) -> Study:
-    """Parse a study file (module docstring); ValueError, naming the file, for anything malformed."""
+def read_study(path, runs=None) -> Study:
+    """Parse a study file (module docstring); ValueError, naming the file, for anything malformed.
+    ``runs``: a folder read in place of the file's ``runs`` (its record, say)."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -120,24 +128,26 @@ def read_study(path) -> Study:
     commits = data.get("commits", {})
     if not isinstance(commits, dict) or not all(isinstance(v, str) for v in commits.values()):
         raise ValueError(f"{path}: [commits] maps sweep names to commit strings")
-    runs = path.parent / data["runs"]
+    runs = path.parent / data["runs"] if runs is None else Path(runs)
     if not runs.is_dir():  # rather than a report of nothing in place of the last one
         raise ValueError(f"{path}: its runs folder {runs} does not exist")
     return Study(data["title"], runs, data["commit"], commits, data.get("queue"), figures, episodes)
 
 
-def write_study(study_file, out, *, last_k: int = 1, reps: int = 10_000, max_steps: int | None = None) -> Path:
+def write_study(study_file, out, *, runs=None, last_k: int = 1, reps: int = 10_000,
+                max_steps: int | None = None) -> Path:
     """Write the study's figures, study.md and study.json into ``out`` (staged, so that a study
-    that fails writes nothing) and return the path of study.md."""
+    that fails writes nothing) and return the path of study.md. ``runs``: as in read_study."""
     from hmp.analysis.runs import find_runs
-    study = read_study(study_file)
+    study = read_study(study_file, runs)
     runs_of = functools.cache(lambda sweep: find_runs(study.runs / sweep))  # each sweep folder read once
     with tempfile.TemporaryDirectory(prefix="hmp-study-") as staging:
         stage = Path(staging)
         results = {"title": study.title, "runs": str(study.runs), "commit": study.commit, "queue": study.queue,
                    "last_k": last_k, "bootstrap_reps": reps,
                    "figures": [_figure(study, runs_of, figure, stage, last_k, reps) for figure in study.figures],
-                   "episodes": _episodes(study, runs_of, stage, max_steps)}
+                   "episodes": _episodes(study, runs_of, stage, max_steps),
+                   "compute": _compute(study, runs_of)}
         (stage / JSON).write_text(json.dumps(results, indent=2))
         (stage / MARKDOWN).write_text(_markdown(results))
         _keep_finished_runs(study, runs_of, stage / RUNS)
@@ -151,31 +161,60 @@ def write_study(study_file, out, *, last_k: int = 1, reps: int = 10_000, max_ste
 
 
 def _keep_finished_runs(study: Study, runs_of, folder: Path) -> None:
-    """The record next to the report: each finished run's config.json and metrics.csv, its
-    trial's trial_config.json and its sweep's sweep.json, in the sweeps' layout (a few KB a run;
-    ``hmp report`` reads the copy as it reads a sweep). The [[episodes]] runs keep their
-    parameters too, so that Figure 2 can be drawn again from the copy."""
+    """The record next to the report: each finished run's config.json, metrics.csv and finished
+    mark (written here for runs of commits before the mark), its trial's trial_config.json and its
+    sweep's sweep.json, in the sweeps' layout (a few KB a run; ``hmp report`` reads the copy as it
+    reads a sweep, ``hmp sweep`` skips its trials). The [[episodes]] runs keep their parameters
+    too, so that Figure 2 can be drawn again from the copy."""
     from hmp import run_dir
     from hmp.sweep import SWEEP_FILE, TRIAL_CONFIG
     episodes = {(e.sweep, e.task, e.variant, e.seed) for e in study.episodes}
-    for sweep in sorted({name for figure in study.figures for name in figure.sweeps} | {e[0] for e in episodes}):
+    for sweep in _sweep_names(study):
         source = study.runs / sweep
         if not (source / SWEEP_FILE).is_file():
             continue
         for run in runs_of(sweep):
-            if not (run.path / run_dir.PARAMS).is_file():
+            if not run_dir.finished(run.path):
                 continue
             target = folder / sweep / run.path.relative_to(source)
             target.mkdir(parents=True)
             names = [run_dir.CONFIG, run_dir.METRICS]
-            if (sweep, run.task, run.variant, run.seed) in episodes:
+            if (sweep, run.task, run.variant, run.seed) in episodes and (run.path / run_dir.PARAMS).is_file():
                 names.append(run_dir.PARAMS)
             for name in names:
                 shutil.copy2(run.path / name, target / name)
+            if (run.path / run_dir.FINISHED).is_file():
+                shutil.copy2(run.path / run_dir.FINISHED, target / run_dir.FINISHED)
+            else:
+                run_dir.mark_finished(target, run.config.steps)
             if (run.path.parent / TRIAL_CONFIG).is_file():
                 shutil.copy2(run.path.parent / TRIAL_CONFIG, target.parent / TRIAL_CONFIG)
         if (folder / sweep).is_dir():
             shutil.copy2(source / SWEEP_FILE, folder / sweep / SWEEP_FILE)
+
+
+def _compute(study: Study, runs_of) -> list[dict]:
+    """Per started sweep, the compute its runs have used so far, finished or not: runs, env steps
+    (each run's last evaluation) and trial-hours (a trial's seeds train together in one process:
+    the sum over trials of its longest seed's wall_time_s, which counts across resumes)."""
+    from hmp import run_dir
+    from hmp.analysis.runs import KEYS, read_metrics
+    from hmp.sweep import SWEEP_FILE
+    rows = []
+    for sweep in _sweep_names(study):
+        runs = [r for r in runs_of(sweep) if _evaluated(r.path)] if (study.runs / sweep / SWEEP_FILE).is_file() else []
+        if not runs:
+            continue
+        last = read_metrics(runs).groupby(KEYS).last()  # [run] its last evaluation row
+        hours = last.groupby(level=["task", "variant"])["wall_time_s"].max().sum() / 3600
+        rows.append({"sweep": sweep, "runs": len(runs), "runs_finished": sum(run_dir.finished(r.path) for r in runs),
+                     "env_steps": int(last["env_steps"].sum()), "trial_hours": float(hours)})
+    return rows
+
+
+def _sweep_names(study: Study) -> list[str]:
+    """Every sweep the study reads: its figures' and its [[episodes]]'."""
+    return sorted({name for figure in study.figures for name in figure.sweeps} | {e.sweep for e in study.episodes})
 
 
 def _sweep_record(study: Study, name: str) -> dict:
@@ -186,7 +225,7 @@ def _sweep_record(study: Study, name: str) -> dict:
     if record["started"]:
         spec = json.loads((folder / SWEEP_FILE).read_text())
         spec = Spec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()})
-        record |= {"command": spec.command(Path(name)), "steps": spec.steps,
+        record |= {"command": spec.command(Path(name)), "steps": spec.steps, "seeds": list(spec.seeds),
                    "trials": len(spec.tasks) * max(len(spec.variants), 1)}
     return record
 
@@ -205,16 +244,17 @@ def _figure(study: Study, runs_of, figure: Figure, out: Path, last_k: int, reps:
     for s in sweeps:  # a run that has just started has no evaluation row yet: counted, not read
         if s["started"]:
             s["runs_starting"] = sum(not _evaluated(r.path) for r in by_sweep[s["sweep"]])
+            s["run_commits"] = sorted({_commit(run_dir.read_code(r.path), s["commit"]) for r in by_sweep[s["sweep"]]})
     runs = [run for sweep_runs in by_sweep.values() for run in sweep_runs if _evaluated(run.path)]
     entry = {"name": figure.name, "title": figure.title, "mixture": figure.mixture, "against": list(figure.against),
              "sweeps": sweeps, "tasks": {}, "comparisons": [], "png": None, "usage": []}
     if not runs:
         return entry
-    finished = {(r.task, r.variant, r.seed) for r in runs if (r.path / run_dir.PARAMS).is_file()}
+    finished = {(r.task, r.variant, r.seed) for r in runs if run_dir.finished(r.path)}
     for s in sweeps:
         if s["started"]:
-            s["trials_finished"] = sum(all((r.task, r.variant, r.seed) in finished for r in group)
-                                       for group in by_variant(by_sweep[s["sweep"]]).values())
+            s["trials_finished"] = sum(all((task, variant, seed) in finished for seed in s["seeds"])  # the sweep's
+                                       for task, variant in by_variant(by_sweep[s["sweep"]]))  # seeds, not those here
     metrics = read_metrics(runs)
     maxima = known_maxima(runs)
     scores, basis = normalize(final_returns(metrics, last_k), maxima)
@@ -234,6 +274,13 @@ def _figure(study: Study, runs_of, figure: Figure, out: Path, last_k: int, reps:
         done_scores, _ = normalize(final_returns(done, last_k), maxima)
         entry["comparisons"] = [_compare(done_scores, figure.mixture, other, reps) for other in figure.against]
     return entry
+
+
+def _commit(code: dict, declared: str) -> str:
+    """The commit a run recorded (marked +modified where hmp/ differed from it), else the study's."""
+    if not code.get("commit"):
+        return declared
+    return code["commit"] + ("+modified" if code.get("modified") else "")
 
 
 def _evaluated(run: Path) -> bool:
@@ -301,7 +348,8 @@ def _markdown(results: dict) -> str:
             if s["started"]:
                 n = s.get("runs_starting", 0)
                 starting = f" ({n} run{'s' if n > 1 else ''} starting)" if n else ""
-                lines.append(f"| {s['sweep']} | `{s['commit']}` | {s.get('trials_finished', 0)} of {s['trials']}"
+                commits = ", ".join(f"`{c}`" for c in s.get("run_commits") or [s["commit"]])
+                lines.append(f"| {s['sweep']} | {commits} | {s.get('trials_finished', 0)} of {s['trials']}"
                              f"{starting} | `{s['command']}` |")
             else:
                 lines.append(f"| {s['sweep']} | `{s['commit']}` | not started | |")
@@ -334,6 +382,17 @@ def _markdown(results: dict) -> str:
                          f"{o['iqm']:.3f} [{o['iqm_low']:.3f}, {o['iqm_high']:.3f}] | "
                          f"{p['point']:.2f} [{p['low']:.2f}, {p['high']:.2f}] |")
         lines.append("")
+    if results["compute"]:
+        rows = results["compute"]
+        lines += ["## Compute so far", "",
+                  "Every run with an evaluation row, finished or not. Env steps: each run's last evaluation; "
+                  "trial-hours: the sum over trials of the longest seed's wall_time_s (a trial's seeds train "
+                  "together in one process; runs side by side each count their own hours).", "",
+                  "| sweep | runs (finished) | env steps | trial-hours |", "|---|---|---|---|"]
+        lines += [f"| {r['sweep']} | {r['runs']} ({r['runs_finished']}) | {r['env_steps']:,} | {r['trial_hours']:.2f} |"
+                  for r in rows]
+        lines += [f"| all | {sum(r['runs'] for r in rows)} ({sum(r['runs_finished'] for r in rows)}) | "
+                  f"{sum(r['env_steps'] for r in rows):,} | {sum(r['trial_hours'] for r in rows):.2f} |", ""]
     if results["episodes"]:
         lines += ["## Figure 2: one deterministic episode", ""]
         for e in results["episodes"]:
@@ -352,5 +411,5 @@ def main(args) -> int:
     require_extras()
     if args.episode_variant is not None:
         raise ValueError("--episode-variant applies to a sweep folder; a study file lists its [[episodes]]")
-    print(write_study(args.folder, args.out or args.folder.removesuffix(".toml"), last_k=args.last_k))
+    print(write_study(args.folder, args.out or args.folder.removesuffix(".toml"), runs=args.runs, last_k=args.last_k))
     return 0
