@@ -16,6 +16,9 @@ checkpoint together): resumable when every seed has one or a group write was cut
 train --resume TRIAL_DIR`` finishes it), new otherwise (started afresh with ``--overwrite``:
 before its first checkpoint a trial has nothing to keep).
 
+``--start-before TIME`` starts no trial after TIME (a machine that is taken away at a known
+time): the trials under way finish, the others are left for the same command (exit 75).
+
 Locally at most ``--parallel`` trial processes run at once (default half the cores; OpenMP / BLAS
 pools share the cores out, XLA's are left alone), each in its own session, so a Ctrl-C reaches the
 sweep alone: it forwards the signal once to every trial (each finishes its
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import json
 import os
 import signal
@@ -53,6 +57,7 @@ if TYPE_CHECKING:  # hmp.experiments imports JAX: only where a sweep runs, not f
 SWEEP_FILE, TRIAL_CONFIG, LOG = "sweep.json", "trial_config.json", "train.log"
 NEW, RESUME, FINISHED = "new", "resume", "finished"
 FAILED = 1
+NOT_STARTED = 75  # sysexits' EX_TEMPFAIL: --start-before left trials for the same command to continue
 _POLL_S = 0.2
 
 
@@ -219,14 +224,19 @@ class _Signals:
 
 # ----- local ---------------------------------------------------------------------------------------
 
-def run_local(jobs: list[Job], parallel: int) -> tuple[dict[str, int], int | None]:
-    """Run the jobs, at most ``parallel`` at once; returns each started job's exit status and the
-    signal that interrupted the sweep (None if none did)."""
+def run_local(jobs: list[Job], parallel: int, start_before: float | None = None) -> tuple[dict[str, int], int | None]:
+    """Run the jobs, at most ``parallel`` at once, starting none after ``start_before`` (a time.time()
+    value; the rest are left unstarted); returns each started job's exit status and the signal that
+    interrupted the sweep (None if none did)."""
     pending, running, status, forwarded = list(jobs), {}, {}, 0
     threads = max(1, (os.cpu_count() or 1) // parallel)
+
+    def may_start() -> bool:
+        return start_before is None or time.time() < start_before
+
     with _Signals() as signals:
-        while pending or running:
-            while pending and len(running) < parallel and not signals.received:
+        while (pending and may_start()) or running:
+            while pending and len(running) < parallel and not signals.received and may_start():
                 job = pending.pop(0)
                 job.prepare()
                 running[job] = (launch(job.command, job.log, threads), time.monotonic())
@@ -336,6 +346,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray-address", metavar="ADDR", help="run on Ray Tune: 'local' starts a cluster here, "
                                                               "'auto' or host:port joins one")
     parser.add_argument("--cpus-per-trial", type=float, help="CPUs Ray reserves per trial (default 1)")
+    parser.add_argument("--start-before", type=_time, metavar="TIME",
+                        help="start no trial after this time, ISO 8601 (2026-12-17T04:10Z; no zone: local time), "
+                             "for a machine taken away at a known time; exit 75 when trials are left for the same "
+                             "command to continue (local runs only)")
+
+
+def _time(text: str) -> datetime.datetime:
+    try:
+        return datetime.datetime.fromisoformat(text).astimezone()
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an ISO 8601 time: {text!r} (e.g. 2026-12-17T04:10Z)") from None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -345,6 +366,8 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--parallel must be >= 1, got {args.parallel}")
     if args.cpus_per_trial is not None and (args.ray_address is None or not args.cpus_per_trial > 0):
         raise ValueError("--cpus-per-trial needs --ray-address and a value > 0")
+    if args.start_before is not None and args.ray_address is not None:
+        raise ValueError("--start-before applies to local runs; Ray Tune schedules its own trials")
     from hmp.config import parse_seeds
     spec = Spec(args.experiment, tuple(args.tasks), tuple(parse_seeds(args.seeds)), args.steps, tuple(args.overrides),
                 tuple(args.variants))
@@ -369,7 +392,8 @@ def _run(spec: Spec, out: Path, jobs: list[Job], args: argparse.Namespace) -> in
     if not todo:
         status, stopped = {}, None
     elif args.ray_address is None:
-        status, stopped = run_local(todo, args.parallel or max(1, (os.cpu_count() or 1) // 2))
+        status, stopped = run_local(todo, args.parallel or max(1, (os.cpu_count() or 1) // 2),
+                                    None if args.start_before is None else args.start_before.timestamp())
     else:
         status, stopped = run_ray(todo, args.ray_address, args.cpus_per_trial or 1.0, args.parallel,
                                   out.resolve() / "ray", spec.experiment)
@@ -377,7 +401,7 @@ def _run(spec: Spec, out: Path, jobs: list[Job], args: argparse.Namespace) -> in
         print(f"sweep interrupted by {signal.Signals(stopped).name}; the trials under way wrote checkpoints; "
               f"continue with: {spec.command(out, _runner_options(args))}", flush=True)
         return 128 + stopped
-    return summarise(todo, status, spec, out)
+    return summarise(todo, status, spec, out, _runner_options(args))
 
 
 def _runner_options(args: argparse.Namespace) -> tuple[str, ...]:
@@ -386,13 +410,18 @@ def _runner_options(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(word for flag, value in given if value is not None for word in (flag, str(value)))
 
 
-def summarise(jobs: list[Job], status: dict[str, int], spec: Spec, out: Path) -> int:
-    """Print how the sweep ended; the exit status: FAILED if a trial failed, else 0."""
-    failed = [job for job in jobs if status[job.name] != 0]
+def summarise(jobs: list[Job], status: dict[str, int], spec: Spec, out: Path, options: tuple[str, ...] = ()) -> int:
+    """Print how the sweep ended; the exit status: FAILED if a trial failed, NOT_STARTED if
+    --start-before left trials unstarted, else 0."""
+    failed = [job for job in jobs if job.name in status and status[job.name] != 0]
     if failed:
         print(f"{len(failed)} of {len(jobs)} trials failed (re-run the command to retry them):", file=sys.stderr)
         for job in failed:
             print(f"  {job.name}: exit {status[job.name]}, log {job.log}", file=sys.stderr)
         return FAILED
+    if waiting := [job for job in jobs if job.name not in status]:
+        print(f"{len(waiting)} of {len(jobs)} trials not started: the --start-before time has passed; continue "
+              f"with: {spec.command(out, options)}", flush=True)
+        return NOT_STARTED
     print(f"sweep {spec.experiment} finished: every trial is done in {out}", flush=True)
     return 0

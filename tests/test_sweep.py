@@ -205,6 +205,38 @@ def test_local_trials_run_in_slots_and_failures_are_listed_with_their_logs(tmp_p
     assert "boom" in lines["hmp-nc"] and "boom" not in lines["mpo"]  # each process's output in its own log
 
 
+def test_no_trial_starts_after_the_start_before_time(tmp_path, monkeypatch, capsys):
+    """The trial under way at the time finishes, the next is left unstarted; through the command
+    line, a time already passed starts nothing: exit 75 with the command that continues (without
+    the time)."""
+    def lasting(trial, folder, state):  # three seconds, then success
+        return [sys.executable, "-c", "import time; time.sleep(3.0)"]
+    monkeypatch.setattr(sweep, "train_command", lasting)
+    spec = sweep.Spec("smoke", (TASK,), (0, 1), 2000, tuple(SETS))
+    jobs = sweep.plan(spec, tmp_path / "s")
+    status, stopped = sweep.run_local(jobs, 1, start_before=time.time() + 2.0)
+    assert (status, stopped) == ({"dmc-cartpole-swingup/mpo": 0}, None)
+    assert not (tmp_path / "s" / "dmc-cartpole-swingup" / "hmp-nc").exists()
+    capsys.readouterr()
+    out = tmp_path / "past"
+    assert sweep.main(parse(BASE + ["--out", str(out), "--parallel", "1", "--start-before", "2000-01-01T00:00Z"])) == 75
+    printed = capsys.readouterr().out
+    assert (f"2 of 2 trials not started: the --start-before time has passed; continue with: hmp sweep smoke --tasks "
+            f"{TASK} --seeds 0,1 --steps 2000 --out {out}") in printed
+    assert printed.rstrip().endswith("--parallel 1") and "start " not in printed
+    assert not (out / "dmc-cartpole-swingup").exists()
+
+
+@pytest.mark.parametrize("extra, message", [(["--start-before", "soon"], "not an ISO 8601 time: 'soon'"),
+                                            (["--start-before", "2030-01-01T00:00", "--ray-address", "local"],
+                                             "--start-before applies to local runs")])
+def test_bad_start_before_is_one_line(extra, message, tmp_path, capsys):
+    from hmp.cli import main
+    assert main(["sweep"] + BASE + ["--out", str(tmp_path / "s")] + extra) == 2
+    error = capsys.readouterr().err
+    assert message in error and not (tmp_path / "s").exists()
+
+
 def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, monkeypatch, capsys):
     """Sweep in a subprocess, one trial at a time, SIGINT once the first trial's seeds have a
     checkpoint: exit 130 with the command that continues; that command finishes both trials (one

@@ -13,6 +13,9 @@
 #   a trial cut short resumes from its checkpoint where this machine still has it, else restarts.
 # Stop:  pkill -f "bash ./run.sh"; then one SIGINT to each `hmp.cli sweep` process (every trial
 #   checkpoints and the sweep exits 130).
+# A machine with an end time: START_BEFORE=2026-12-19T04:00Z ./run.sh passes --start-before to
+#   every sweep (the trials under way then finish; later ones are left, exit 75, for the next start).
+#   Set it to the end time less one trial beside another (about 65 minutes for a 3-seed trial).
 set -u
 cd /work/runs/i13
 export MUJOCO_GL=egl MENAGERIE_ROOT=/work/shared/menagerie
@@ -28,7 +31,7 @@ sweep() {  # sweep OUT EXPERIMENT TASKS... [--seeds S] -- VARIANTS...
   done; shift
   variants=("$@")
   hmp sweep "$experiment" --tasks "${tasks[@]}" --seeds "$seeds" --steps 100000 --out "$out" \
-      --variants "${variants[@]}" --parallel 1 >> "$out.log" 2>&1
+      --variants "${variants[@]}" --parallel 1 ${START_BEFORE:+--start-before "$START_BEFORE"} >> "$out.log" 2>&1
   local rc=$?
   log "$out exit $rc"
   if [ $rc -eq 130 ]; then log "interrupted: stopping lane"; exit 130; fi
