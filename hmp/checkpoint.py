@@ -237,9 +237,38 @@ def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator,
 
 # ----- stopping on a signal -----------------------------------------------------------------------
 
+class SignalsWhileStarting:
+    """SIGINT and SIGTERM that reach ``hmp train`` while it starts up (configs, environments, the
+    first compilations), before the loop's StopOnSignal is active. Python's own SIGINT handler would
+    raise KeyboardInterrupt wherever the main thread is; inside one of XLA's callbacks that is
+    printed and ignored, the signal is lost and the run trains on. Here the first signal is kept in
+    ``signum``, and StopOnSignal, entered over this, takes it as its own: the run checkpoints as its
+    loop starts and exits with 128 + the signal number. A second raises KeyboardInterrupt."""
+
+    def __init__(self):
+        self.signum, self._previous = None, {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        os.write(2, f"\nhmp: {signal.Signals(signum).name} while starting up: the run checkpoints as its loop "
+                    f"starts (send it again to stop at once)\n".encode())
+
+
 class StopOnSignal:
     """While active, SIGINT and SIGTERM set ``signum`` (the loop then checkpoints at the end of the
-    episode and raises ``interrupted()``); a second signal raises Interrupted at once."""
+    episode and raises ``interrupted()``); a second signal raises Interrupted at once. A signal that
+    SignalsWhileStarting, active when this is entered, kept is taken as the first."""
 
     def __init__(self, run: Path, loop: Loop):
         self.run, self.loop, self.signum, self._previous = run, loop, None, {}
@@ -247,6 +276,9 @@ class StopOnSignal:
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():  # signal handlers live there only
             self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+            starting = getattr(self._previous[signal.SIGINT], "__self__", None)
+            if isinstance(starting, SignalsWhileStarting):
+                self.signum = starting.signum
         return self
 
     def __exit__(self, *exc):

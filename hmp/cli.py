@@ -1,5 +1,5 @@
-"""Command line: ``hmp train``, ``hmp eval``, ``hmp export``, ``hmp sweep``, ``hmp report``, ``hmp envs``, ``hmp presets``,
-``hmp experiments``.
+"""Command line: ``hmp train``, ``hmp eval``, ``hmp export``, ``hmp sweep``, ``hmp report``, ``hmp restore``,
+``hmp envs``, ``hmp presets``, ``hmp experiments``.
 
 Bad input (unknown environment, preset or config key, a value outside its field's range, invalid
 head parameters, an --out folder holding another run or locked by another process, a missing or
@@ -87,6 +87,11 @@ def _build_parser() -> argparse.ArgumentParser:
     sweep.add_arguments(sub.add_parser("sweep", help="run a named experiment's grid into one sweep folder "
                                                      "(locally or on a Ray cluster; re-run to resume)"))
     report.add_arguments(sub.add_parser("report", help="figures and result tables of a sweep or run folder"))
+    restore = sub.add_parser("restore", help="write a study's record (record.json, from `hmp report STUDY.toml`) "
+                                             "back into a runs folder, where `hmp sweep` then skips its trials")
+    restore.add_argument("record", help="a study report's record.json")
+    restore.add_argument("folder", help="the runs folder that holds the study's sweep folders (runs already "
+                                        "there are kept as they are)")
 
     envs = sub.add_parser("envs", help="list environment names")
     envs.add_argument("family", nargs="?", help="only this family")
@@ -141,8 +146,12 @@ def _print_config(config) -> int:
 
 
 def _train(args) -> int:
-    if args.resume is not None:
-        return _resume(args)
+    from hmp import checkpoint
+    with checkpoint.SignalsWhileStarting():  # until the loop's own handler (checkpoint.StopOnSignal)
+        return _resume(args) if args.resume is not None else _train_new(args)
+
+
+def _train_new(args) -> int:
     config, seeds = _resolve_train_config(args)
     if args.print_config:
         return _print_config(config)
@@ -200,7 +209,7 @@ def _resume_locked(folder: Path, runs: list[Path], args) -> int:
         checkpoint.recover_group(runs)
     configs, saved = [], []
     for run in runs:
-        config, _ = run_dir.read_config(run)
+        config = run_dir.read_config(run).config
         config.validate()
         checkpoint_ = checkpoint.load(run)
         if checkpoint_.config != config:
@@ -249,7 +258,7 @@ def _eval(args) -> int:
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
     run = Path(args.run)
-    config, _ = run_dir.read_config(run)
+    config = run_dir.read_config(run).config
     env = make_env(config.env, args.seed, config.action_repeat)
     mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
     params = run_dir.load_policy_params(run, policy_net, env.spec.obs_dim)
@@ -327,14 +336,21 @@ def _report(args) -> int:
     return report.main(args)
 
 
+def _restore(args) -> int:
+    from hmp.analysis.record import restore
+    restored, present = restore(args.record, args.folder)
+    print(f"restored {restored} finished runs into {args.folder} ({present} already there, kept as they are)")
+    return 0
+
+
 def _sweep(args) -> int:
     from hmp import sweep
     return sweep.main(args)
 
 
 def main(argv: list[str] | None = None) -> int:
-    commands = {"train": _train, "eval": _eval, "export": _export, "sweep": _sweep, "report": _report, "envs": _envs,
-                "presets": _presets, "experiments": _experiments}
+    commands = {"train": _train, "eval": _eval, "export": _export, "sweep": _sweep, "report": _report,
+                "restore": _restore, "envs": _envs, "presets": _presets, "experiments": _experiments}
     try:
         args = _build_parser().parse_args(argv)
         return commands[args.command](args)

@@ -62,7 +62,8 @@ class Policy:
 def load_policy(run, action: str | None = None) -> Policy:
     """The final policy of a finished run folder (its params.msgpack), acting by ``action``
     ("mode" or "mean"; default the run's eval_action)."""
-    config, spec = run_dir.read_config(run)
+    recorded = run_dir.read_config(run)
+    config, spec = recorded.config, recorded.env_spec
     rule = action or config.eval_action
     if rule not in ("mode", "mean"):
         raise ValueError(f"deterministic action rule must be mode or mean, got {rule!r}")

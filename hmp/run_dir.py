@@ -212,18 +212,22 @@ def write_config(run: Path, config: RunConfig, spec) -> None:
     atomic_write(run / CONFIG, json.dumps(data, indent=2).encode())
 
 
-def read_code(run: Path) -> dict:
-    """The ``code_version`` a run's config.json recorded ({} for runs from before it did)."""
-    return json.loads((Path(run) / CONFIG).read_text()).get("code", {})
+@dataclasses.dataclass(frozen=True)
+class ConfigFile:
+    """What a run's config.json holds: its config, its environment's spec (EnvSpec as a dict) and
+    the code_version it ran on ({} for runs from before it was recorded)."""
+    config: RunConfig
+    env_spec: dict
+    code: dict
 
 
-def read_config(run: Path) -> tuple[RunConfig, dict]:
+def read_config(run: Path) -> ConfigFile:
     path = Path(run) / CONFIG
     if not path.is_file():
         raise ValueError(f"{run} is not a run folder (no {CONFIG})")
     try:
         data = json.loads(path.read_text())
-        return from_dict(RunConfig, data["run"]), data["env_spec"]
+        return ConfigFile(from_dict(RunConfig, data["run"]), data["env_spec"], data.get("code", {}))
     except (json.JSONDecodeError, KeyError, TypeError) as error:
         raise ValueError(f"{path} is not a readable run config ({type(error).__name__}: {error})") from None
 
@@ -269,8 +273,13 @@ class MetricsWriter:
             logger.close()
 
 
+def finished_mark(env_steps: int) -> str:
+    """The contents of a run's FINISHED mark."""
+    return json.dumps({"env_steps": int(env_steps)})
+
+
 def mark_finished(run: Path, env_steps: int) -> None:
-    atomic_write(Path(run) / FINISHED, json.dumps({"env_steps": int(env_steps)}).encode())
+    atomic_write(Path(run) / FINISHED, finished_mark(env_steps).encode())
 
 
 def finished(run: Path) -> bool:

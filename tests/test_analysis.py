@@ -220,7 +220,7 @@ def test_episode_arrays_are_the_mixture_on_the_visited_states(sweep):
     assert first.probs.std(axis=0).max() > 1e-3  # the perturbed selector depends on the state
     assert not np.array_equal(first.obs, second.obs)  # the second episode starts from another reset
     # The selector probabilities are the saved policy's on the recorded states (batched here) ...
-    config, _ = run_dir.read_config(run)
+    config = run_dir.read_config(run).config
     mixture, policy_net, _ = build_networks(config.agent, D)
     dist = policy_net.apply(run_dir.load_params(run)["policy"], first.obs)
     np.testing.assert_allclose(first.probs, np.exp(dist["selector"]), atol=1e-5)
@@ -333,8 +333,9 @@ seed = 0
 """
 
 
-def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
+def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
     from rliable.metrics import probability_of_improvement
+    from hmp.cli import main as hmp
     from hmp.sweep import SWEEP_FILE
     runs = tmp_path / "runs"
     shutil.copytree(sweep, runs / "sweep-a", ignore=shutil.ignore_patterns("report"))
@@ -357,22 +358,27 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     (tmp_path / "study.toml").write_text(STUDY)
     path = write_study(tmp_path / "study.toml", tmp_path / "out", reps=300, max_steps=10)
     results, markdown = json.loads((tmp_path / "out" / "study.json").read_text()), path.read_text()
+    episode_params = "sweep-a.dmc-cartpole-swingup.mix.seed_1.params.msgpack"
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
-        "episode_dmc-cartpole-swingup_mix.png", "fig-a.png", "runs", "study.json", "study.md",
+        "episode_dmc-cartpole-swingup_mix.png", "fig-a.png", "record.json", "study.json", "study.md", episode_params,
         "usage_dmc-cartpole-balance_mix.png", "usage_dmc-cartpole-swingup_mix.png"]
     assert "![usage mix](usage_dmc-cartpole-swingup_mix.png)" in path.read_text()
-    # The record: every finished run's config and metrics (the episode run's parameters too), a sweep
-    # that hmp report reads with the same numbers.
-    record = tmp_path / "out" / "runs" / "sweep-a"
-    kept = sorted(str(p.relative_to(record)) for p in record.rglob("*") if p.is_file())
-    finished = [f"{t.replace(':', '-')}/{v}/seed_{s}" for t in sorted(TASKS) for v in sorted(VARIANTS) for s in SEEDS
-                if (t, v, s) != ("dmc:cartpole-balance", "single", 2)]
-    assert kept == sorted(["sweep.json"] + [f"{run}/{name}" for run in finished
-                                            for name in ("config.json", "metrics.csv", "finished.json")]
-                          + ["dmc-cartpole-swingup/mix/seed_1/params.msgpack"])
-    assert json.loads((record / finished[0] / "finished.json").read_text()) == {"env_steps": STEPS[-1]}
-    copied = read_metrics(find_runs(record))
-    assert len(copied) == len(finished) * len(STEPS)
+    # The record: every finished run's config, metrics and mark in one file, the episode run's
+    # parameters beside it; restored, a sweep that hmp report reads with the same numbers.
+    record = json.loads((tmp_path / "out" / "record.json").read_text())
+    finished = [f"sweep-a/{t.replace(':', '-')}/{v}/seed_{s}" for t in sorted(TASKS) for v in sorted(VARIANTS)
+                for s in SEEDS if (t, v, s) != ("dmc:cartpole-balance", "single", 2)]
+    assert sorted(record["files"]) == sorted(["sweep-a/sweep.json"] + [
+        f"{run}/{name}" for run in finished for name in ("config.json", "metrics.csv", "finished.json")])
+    assert record["binary"] == {"sweep-a/dmc-cartpole-swingup/mix/seed_1/params.msgpack": episode_params}
+    assert (tmp_path / "out" / episode_params).read_bytes() == (
+        runs / "sweep-a" / "dmc-cartpole-swingup" / "mix" / "seed_1" / run_dir.PARAMS).read_bytes()
+    assert json.loads(record["files"][f"{finished[0]}/finished.json"]) == {"env_steps": STEPS[-1]}  # made for it
+    restored = tmp_path / "restored"
+    assert hmp(["restore", str(tmp_path / "out" / "record.json"), str(restored)]) == 0
+    assert f"restored {len(finished)} finished runs" in capsys.readouterr().out
+    original = read_metrics([r for r in find_runs(runs / "sweep-a") if run_dir.finished(r.path)])
+    pd.testing.assert_frame_equal(read_metrics(find_runs(restored / "sweep-a")), original.reset_index(drop=True))
     figure, = results["figures"]
     assert [(s["sweep"], s["commit"], s["started"]) for s in figure["sweeps"]] == [
         ("sweep-a", "abc1234", True), ("later", "def5678", False)]
@@ -408,7 +414,8 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path):
     assert "mix on dmc:cartpole-swingup, seed 0 (later): not finished yet." in markdown
 
     # The record alone (--runs) draws the same study: the same finished runs, comparisons and episode.
-    write_study(tmp_path / "study.toml", tmp_path / "again", runs=tmp_path / "out" / "runs", reps=300, max_steps=10)
+    write_study(tmp_path / "study.toml", tmp_path / "again", runs=tmp_path / "out" / "record.json", reps=300,
+                max_steps=10)
     again = json.loads((tmp_path / "again" / "study.json").read_text())
     figure_again, = again["figures"]
     assert figure_again["sweeps"][0]["trials_finished"] == 3
@@ -476,3 +483,45 @@ def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
         assert {figure["mixture"], *figure["against"]} <= variants, figure["name"]
     for episode in study["episodes"]:
         assert episode["variant"] in queued[episode["sweep"]][1]
+
+
+def test_a_record_restores_what_is_missing_and_keeps_what_is_there(tmp_path, capsys):
+    from hmp.analysis.record import read_record, restore, write_record
+    from hmp.cli import main as hmp
+    rng = np.random.default_rng()
+    source = tmp_path / "runs"
+    files = {source / "s" / "sweep.json": '{"steps": 10}'}
+    for seed in (0, 1):
+        for name in (run_dir.CONFIG, run_dir.METRICS, run_dir.FINISHED):
+            files[source / "s" / "t" / "v" / f"seed_{seed}" / name] = f"{name} of seed {seed} {rng.integers(1 << 30)}"
+    params = {source / "s" / "t" / "v" / "seed_1" / run_dir.PARAMS: rng.bytes(1000)}
+    write_record(source, files, params, tmp_path / "record.json")
+    assert (tmp_path / "s.t.v.seed_1.params.msgpack").read_bytes() == next(iter(params.values()))
+
+    target = tmp_path / "target"
+    ahead = target / "s" / "t" / "v" / "seed_0"  # this machine's own seed 0, further on: kept whole
+    ahead.mkdir(parents=True)
+    (ahead / run_dir.CONFIG).write_text("mine")
+    (target / "s" / "sweep.json").write_text("mine too")
+    assert restore(tmp_path / "record.json", target) == (1, 1)
+    written = {p.relative_to(target).as_posix(): p.read_bytes() for p in target.rglob("*") if p.is_file()}
+    expected = {path.relative_to(source).as_posix(): text.encode() for path, text in files.items()
+                if "seed_1" in str(path)} | {"s/t/v/seed_1/params.msgpack": next(iter(params.values())),
+                                              "s/t/v/seed_0/config.json": b"mine", "s/sweep.json": b"mine too"}
+    assert written == expected
+    assert restore(tmp_path / "record.json", target) == (0, 2) and written == {
+        p.relative_to(target).as_posix(): p.read_bytes() for p in target.rglob("*") if p.is_file()}
+
+    data = json.loads((tmp_path / "record.json").read_text())
+    bad = {"not json": "{", "not a record": json.dumps({"files": {}}),
+           "outside": json.dumps(data | {"files": {"../x": "y"}}),
+           "missing beside": json.dumps(data | {"binary": {"s/p": "gone.msgpack"}})}
+    messages = ["is not a readable record", "is not a study record", "'../x' is not a path inside a runs folder",
+                "gone.msgpack, which it names, is not beside it"]
+    for (name, text), message in zip(bad.items(), messages):
+        (tmp_path / f"{name}.json").write_text(text)
+        with pytest.raises(ValueError, match=message):
+            read_record(tmp_path / f"{name}.json")
+        assert hmp(["restore", str(tmp_path / f"{name}.json"), str(tmp_path / "never")]) == 2
+        assert message.split("'")[0] in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()

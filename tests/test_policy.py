@@ -34,7 +34,7 @@ def test_load_policy_acts_by_the_mode_of_the_most_probable_component(tiny_run):
     actions = policy(obs)
     assert actions.shape == (16, 1) and actions.dtype == np.float32 and policy.rule == "mode"
     # Independently: the saved parameters through the networks, the argmax component's mode.
-    config, _ = run_dir.read_config(run)
+    config = run_dir.read_config(run).config
     mixture, policy_net, _ = build_networks(config.agent, 1)
     dist = policy_net.apply(run_dir.load_params(run)["policy"], obs)
     top = np.argmax(np.asarray(dist["selector"]), -1)

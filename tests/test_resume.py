@@ -201,6 +201,29 @@ def test_second_signal_stops_at_once_keeping_the_last_checkpoint(reference, tmp_
     assert checkpoint.load(run).env_steps == 1000
 
 
+def test_a_signal_while_starting_up_checkpoints_as_the_loop_starts(reference, tmp_path, monkeypatch, capfd):
+    """A SIGINT before the loop (here while the training environment is made) is not lost to
+    Python's KeyboardInterrupt: the run checkpoints at env step 0, exits 130, and resumes to the
+    same run as the uninterrupted one."""
+    run = tmp_path / "E"
+
+    def interrupted_while_made(env):
+        os.kill(os.getpid(), signal.SIGINT)
+        return env
+
+    wrap_training_env(monkeypatch, interrupted_while_made)
+    assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGINT
+    err = capfd.readouterr().err  # the handler writes to file descriptor 2 itself
+    assert "hmp: SIGINT while starting up" in err
+    assert err.strip().splitlines()[-1] == (f"hmp: stopped by SIGINT at env step 0, checkpoint written; "
+                                            f"continue with: hmp train --resume {run}")
+    assert checkpoint.load(run).env_steps == 0
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers put back
+    monkeypatch.undo()
+    assert main(["train", "--resume", str(run)]) == 0
+    assert_same_run(reference, run)
+
+
 def test_resuming_a_finished_run_says_so(reference, capsys):
     before = contents(reference)
     assert main(["train", "--resume", str(reference)]) == 0

@@ -15,7 +15,6 @@ import csv
 import json
 import os
 import shlex
-import shutil
 import signal
 import subprocess
 import sys
@@ -275,14 +274,17 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, mon
     printed = capsys.readouterr().out
     assert "2 trials, 2 finished, 0 to resume, 0 to start" in printed and "start " not in printed
 
-    # What a study's record keeps (no checkpoints, no parameters) is enough for the sweep to skip both.
-    kept = {sweep.SWEEP_FILE, sweep.TRIAL_CONFIG, run_dir.CONFIG, run_dir.METRICS, run_dir.FINISHED}
-    record = tmp_path / "record"
-    for file in (f for f in out.rglob("*") if f.is_file() and f.name in kept):
-        (record / file.relative_to(out)).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(file, record / file.relative_to(out))
-    assert not list(record.rglob(run_dir.CHECKPOINT))
-    assert sweep.main(parse(BASE + ["--out", str(record)])) == 0
+    # A study's record (no checkpoints, no parameters), restored on a machine that has lost the
+    # sweep, is enough for the sweep to skip both trials.
+    from hmp.analysis.record import restore
+    from hmp.analysis.study import write_study
+    (tmp_path / "study.toml").write_text('title = "t"\nruns = "."\ncommit = "c"\n[[figures]]\nname = "f"\n'
+                                         'title = "F"\nsweeps = ["s"]\nmixture = "hmp-nc"\nagainst = ["mpo"]\n')
+    write_study(tmp_path / "study.toml", tmp_path / "report", reps=10)
+    elsewhere = tmp_path / "elsewhere"
+    assert restore(tmp_path / "report" / "record.json", elsewhere) == (4, 0)
+    assert not list(elsewhere.rglob(run_dir.CHECKPOINT)) and not list(elsewhere.rglob(run_dir.PARAMS))
+    assert sweep.main(parse(BASE + ["--out", str(elsewhere / "s")])) == 0
     printed = capsys.readouterr().out
     assert "2 trials, 2 finished, 0 to resume, 0 to start" in printed and "start " not in printed
 

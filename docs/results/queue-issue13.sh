@@ -7,10 +7,11 @@
 #
 # Start (or continue):  cd /work/runs/i13 && setsid nohup ./run.sh > /dev/null 2>&1 &
 #   It needs frozen code, a worktree at a fixed commit: git worktree add /work/runs/i13/code COMMIT
-#   (session 4 ran 71fb2ef; later sessions need a commit that has run_dir.FINISHED, 2026-12-17 or
-#   later). The committed record of finished runs (docs/results/paper-figures/runs, written by
-#   `hmp report docs/results/paper-figures.toml`) is copied in first, so its trials are skipped;
-#   a trial cut short resumes from its checkpoint where this machine still has it, else restarts.
+#   (session 4 ran 71fb2ef, session 5 14c179b; later sessions need a commit that has `hmp restore`,
+#   2026-12-17 or later). The committed record of finished runs (docs/results/paper-figures/
+#   record.json, written by `hmp report docs/results/paper-figures.toml`) is restored into this
+#   folder first (`hmp restore`, which keeps runs already here), so its trials are skipped; a
+#   trial cut short resumes from its checkpoint where this machine still has it, else restarts.
 # Stop:  pkill -f "bash ./run.sh"; then one SIGINT to each `hmp.cli sweep` process (every trial
 #   checkpoints and the sweep exits 130).
 # A machine with an end time: START_BEFORE=2026-12-19T04:00Z ./run.sh passes --start-before to
@@ -51,8 +52,8 @@ sweep fig7-anymal     sigma anymal:run -- hmp sigma-0.3 sigma-3.0
 sweep fig4-cheetah    nkcd  dmc:cheetah-run -- hmp-nkcd rhpo
 }
 log "start at $(git -C /work/runs/i13/code rev-parse --short HEAD)"
-record=/work/main/docs/results/paper-figures/runs
-if [ -d "$record" ]; then cp -rn "$record/." . && log "copied in the record of finished runs"; fi
+record=/work/main/docs/results/paper-figures/record.json
+if [ -f "$record" ]; then hmp restore "$record" . >> driver.log 2>&1 || exit 2; fi
 while pgrep -f "hmp.cli sweep" > /dev/null; do sleep 30; done  # sweeps left by an earlier driver first
 lane_a & lane_b & wait
 log "all done"

@@ -43,7 +43,7 @@ def record_episodes(run, episodes: int = 1, seed: int = EVAL_SEED, max_steps: in
     environment seeded with ``seed``; ``max_steps`` cuts each after that many agent steps."""
     if episodes < 1 or (max_steps is not None and max_steps < 1):
         raise ValueError(f"episodes and max_steps must be >= 1, got {episodes} and {max_steps}")
-    config, _ = run_dir.read_config(run)
+    config = run_dir.read_config(run).config
     env = make_env(config.env, seed, config.action_repeat)
     mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
     params = run_dir.load_policy_params(run, policy_net, env.spec.obs_dim)

@@ -206,8 +206,8 @@ def add_arguments(parser) -> None:
                         help="draw the episode figures for this variant only (default: every mixture variant; "
                              "a study file names its own)")
     parser.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figures (a study draws none)")
-    parser.add_argument("--runs", metavar="FOLDER", help="a study file's sweeps read from this folder instead of the "
-                                                         "file's runs (its report's runs/ record, say)")
+    parser.add_argument("--runs", metavar="FOLDER", help="a study file's sweeps read from this runs folder, or from "
+                                                         "its report's record.json, instead of the file's runs")
     parser.add_argument("--last-k", type=int, default=1,
                         help="final return = mean of the last K evaluations of a run (default 1)")
 

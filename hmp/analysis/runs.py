@@ -28,6 +28,7 @@ class Run:
     seed: int
     config: RunConfig
     env_spec: dict  # EnvSpec as a dict: name, obs_dim, action_dim, episode_steps
+    code: dict  # run_dir.code_version as recorded ({} for runs from before it was)
 
     @property
     def labels(self) -> list[str]:
@@ -53,10 +54,11 @@ def find_runs(folder) -> list[Run]:
         raise ValueError(f"{folder} holds no run folders (no {run_dir.CONFIG} at any depth)")
     runs = []
     for path in configs:
-        config, spec = run_dir.read_config(path.parent)
+        recorded = run_dir.read_config(path.parent)
+        config = recorded.config
         seeded = re.fullmatch(r"seed_\d+", path.parent.name)
         variant = path.parent.parent.name if seeded else config.preset
-        runs.append(Run(path.parent, config.env, variant, config.seed, config, spec))
+        runs.append(Run(path.parent, config.env, variant, config.seed, config, recorded.env_spec, recorded.code))
     runs.sort(key=lambda r: (r.task, r.variant, r.seed))
     for a, b in zip(runs, runs[1:]):
         if (a.task, a.variant) != (b.task, b.variant):

@@ -30,8 +30,9 @@ which variants it is compared with, and the code version the sweeps ran on:
     <figure>.png                    one panel per task: every variant's mean +- std curve
     usage_<task>_<variant>.png      each mixture variant's selector usage and responsibilities
     episode_<task>_<variant>.png    the Figure 2 view of each [[episodes]] entry
-    runs/                           the finished runs' config.json, metrics.csv and finished.json
-                                    (and the [[episodes]] runs' parameters), in the sweeps' layout
+    record.json                     the finished runs' config.json, metrics.csv and finished.json
+                                    in one file (record.py), and beside it the [[episodes]] runs'
+                                    parameters (<sweep>.<task>.<variant>.seed_<s>.params.msgpack)
     study.md, study.json            per figure: per task a table (final return mean +- std,
                                     sampled, best, seeds finished, steps reached); the mixture
                                     against each compared variant (IQM of normalised scores with
@@ -44,22 +45,20 @@ first evaluation yet as starting, and a run still training is drawn and tabled w
 has reached; the comparisons use finished runs only (``run_dir.finished``), on the tasks where
 both variants have some.
 
-The record ``runs/`` is small enough to commit, and is itself a runs folder: copied into the
-queue's runs folder it tells ``hmp sweep`` which trials finished (their finished.json), and
-``hmp report STUDY.toml --runs OUT/runs`` draws the study again from it alone (no Figure 2 for an
-episode run whose parameters are missing).
+The record is small enough to commit: ``hmp restore OUT/record.json FOLDER`` writes it back into
+the queue's runs folder, where it tells ``hmp sweep`` which trials finished (their finished.json),
+and ``hmp report STUDY.toml --runs OUT/record.json`` draws the study again from it alone.
 """
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import shutil
 import tempfile
 import tomllib
 from pathlib import Path
 
-MARKDOWN, JSON, RUNS = "study.md", "study.json", "runs"
+MARKDOWN, JSON, RECORD = "study.md", "study.json", "record.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,76 +135,100 @@ def read_study(path, runs=None) -> Study:
 
 def write_study(study_file, out, *, runs=None, last_k: int = 1, reps: int = 10_000,
                 max_steps: int | None = None) -> Path:
-    """Write the study's figures, study.md and study.json into ``out`` (staged, so that a study
-    that fails writes nothing) and return the path of study.md. ``runs``: as in read_study."""
-    from hmp.analysis.runs import find_runs
-    study = read_study(study_file, runs)
-    runs_of = functools.cache(lambda sweep: find_runs(study.runs / sweep))  # each sweep folder read once
+    """Write the study's figures, study.md, study.json and record into ``out`` (staged, so that a
+    study that fails writes nothing) and return the path of study.md. ``runs``: a runs folder read
+    in place of the file's (as in read_study), or a study's record.json, read restored."""
+    from hmp.analysis.record import restore
     with tempfile.TemporaryDirectory(prefix="hmp-study-") as staging:
-        stage = Path(staging)
-        results = {"title": study.title, "runs": str(study.runs), "commit": study.commit, "queue": study.queue,
-                   "last_k": last_k, "bootstrap_reps": reps,
-                   "figures": [_figure(study, runs_of, figure, stage, last_k, reps) for figure in study.figures],
-                   "episodes": _episodes(study, runs_of, stage, max_steps),
-                   "compute": _compute(study, runs_of)}
+        stage, source = Path(staging) / "report", runs
+        stage.mkdir()
+        if runs is not None and Path(runs).is_file():
+            runs = Path(staging) / "restored"
+            restore(source, runs)
+        study = read_study(study_file, runs)
+        sweeps = _Sweeps(study)
+        results = {"title": study.title, "runs": str(source or study.runs), "commit": study.commit,
+                   "queue": study.queue, "last_k": last_k, "bootstrap_reps": reps,
+                   "figures": [_figure(study, sweeps, figure, stage, last_k, reps) for figure in study.figures],
+                   "episodes": _episodes(study, sweeps, stage, max_steps),
+                   "compute": _compute(study, sweeps)}
         (stage / JSON).write_text(json.dumps(results, indent=2))
         (stage / MARKDOWN).write_text(_markdown(results))
-        _keep_finished_runs(study, runs_of, stage / RUNS)
+        _write_record(study, sweeps, stage / RECORD)
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        if (out / RUNS).is_dir():
-            shutil.rmtree(out / RUNS)  # this study's record replaces the last one
+        if (out / RECORD).is_file():  # this study's record replaces the last one, and the files it named
+            for name in json.loads((out / RECORD).read_text()).get("binary", {}).values():
+                (out / name).unlink(missing_ok=True)
         for file in stage.iterdir():
             shutil.move(file, out / file.name)
     return out / MARKDOWN
 
 
-def _keep_finished_runs(study: Study, runs_of, folder: Path) -> None:
-    """The record next to the report: each finished run's config.json, metrics.csv and finished
-    mark (written here for runs of commits before the mark), its trial's trial_config.json and its
-    sweep's sweep.json, in the sweeps' layout (a few KB a run; ``hmp report`` reads the copy as it
-    reads a sweep, ``hmp sweep`` skips its trials). The [[episodes]] runs keep their parameters
-    too, so that Figure 2 can be drawn again from the copy."""
+class _Sweeps:
+    """A study's sweep folders, each read once: its runs (find_runs; none before its sweep.json),
+    and the metrics of those with an evaluation row (None where there are none)."""
+
+    def __init__(self, study: Study):
+        self.study, self._runs, self._metrics = study, {}, {}
+
+    def started(self, name: str) -> bool:
+        from hmp.sweep import SWEEP_FILE
+        return (self.study.runs / name / SWEEP_FILE).is_file()
+
+    def runs(self, name: str) -> list:
+        from hmp.analysis.runs import find_runs
+        if name not in self._runs:
+            self._runs[name] = find_runs(self.study.runs / name) if self.started(name) else []
+        return self._runs[name]
+
+    def evaluated(self, name: str) -> list:
+        return [run for run in self.runs(name) if _evaluated(run.path)]
+
+    def metrics(self, name: str):
+        from hmp.analysis.runs import read_metrics
+        if name not in self._metrics:
+            self._metrics[name] = read_metrics(runs) if (runs := self.evaluated(name)) else None
+        return self._metrics[name]
+
+
+def _write_record(study: Study, sweeps: _Sweeps, path: Path) -> None:
+    """The record (record.py): each finished run's config.json, metrics.csv and finished mark
+    (made here for runs of commits before the mark), its trial's trial_config.json and its sweep's
+    sweep.json; and the [[episodes]] runs' parameters, so that Figure 2 can be drawn from it."""
     from hmp import run_dir
+    from hmp.analysis.record import write_record
     from hmp.sweep import SWEEP_FILE, TRIAL_CONFIG
     episodes = {(e.sweep, e.task, e.variant, e.seed) for e in study.episodes}
+    files, binary = {}, {}
     for sweep in _sweep_names(study):
-        source = study.runs / sweep
-        if not (source / SWEEP_FILE).is_file():
-            continue
-        for run in runs_of(sweep):
-            if not run_dir.finished(run.path):
-                continue
-            target = folder / sweep / run.path.relative_to(source)
-            target.mkdir(parents=True)
-            names = [run_dir.CONFIG, run_dir.METRICS]
-            if (sweep, run.task, run.variant, run.seed) in episodes and (run.path / run_dir.PARAMS).is_file():
-                names.append(run_dir.PARAMS)
-            for name in names:
-                shutil.copy2(run.path / name, target / name)
-            if (run.path / run_dir.FINISHED).is_file():
-                shutil.copy2(run.path / run_dir.FINISHED, target / run_dir.FINISHED)
-            else:
-                run_dir.mark_finished(target, run.config.steps)
+        kept = [run for run in sweeps.runs(sweep) if run_dir.finished(run.path)]
+        for run in kept:
+            for name in (run_dir.CONFIG, run_dir.METRICS, run_dir.FINISHED):
+                if (run.path / name).is_file():
+                    files[run.path / name] = (run.path / name).read_text()
+            files.setdefault(run.path / run_dir.FINISHED, run_dir.finished_mark(run.config.steps))
             if (run.path.parent / TRIAL_CONFIG).is_file():
-                shutil.copy2(run.path.parent / TRIAL_CONFIG, target.parent / TRIAL_CONFIG)
-        if (folder / sweep).is_dir():
-            shutil.copy2(source / SWEEP_FILE, folder / sweep / SWEEP_FILE)
+                files[run.path.parent / TRIAL_CONFIG] = (run.path.parent / TRIAL_CONFIG).read_text()
+            if (sweep, run.task, run.variant, run.seed) in episodes and (run.path / run_dir.PARAMS).is_file():
+                binary[run.path / run_dir.PARAMS] = (run.path / run_dir.PARAMS).read_bytes()
+        if kept:
+            files[study.runs / sweep / SWEEP_FILE] = (study.runs / sweep / SWEEP_FILE).read_text()
+    write_record(study.runs, files, binary, path)
 
 
-def _compute(study: Study, runs_of) -> list[dict]:
+def _compute(study: Study, sweeps: _Sweeps) -> list[dict]:
     """Per started sweep, the compute its runs have used so far, finished or not: runs, env steps
     (each run's last evaluation) and trial-hours (a trial's seeds train together in one process:
     the sum over trials of its longest seed's wall_time_s, which counts across resumes)."""
     from hmp import run_dir
-    from hmp.analysis.runs import KEYS, read_metrics
-    from hmp.sweep import SWEEP_FILE
+    from hmp.analysis.runs import KEYS
     rows = []
     for sweep in _sweep_names(study):
-        runs = [r for r in runs_of(sweep) if _evaluated(r.path)] if (study.runs / sweep / SWEEP_FILE).is_file() else []
+        runs = sweeps.evaluated(sweep)
         if not runs:
             continue
-        last = read_metrics(runs).groupby(KEYS).last()  # [run] its last evaluation row
+        last = sweeps.metrics(sweep).groupby(KEYS).last()  # [run] its last evaluation row
         hours = last.groupby(level=["task", "variant"])["wall_time_s"].max().sum() / 3600
         rows.append({"sweep": sweep, "runs": len(runs), "runs_finished": sum(run_dir.finished(r.path) for r in runs),
                      "env_steps": int(last["env_steps"].sum()), "trial_hours": float(hours)})
@@ -230,32 +253,31 @@ def _sweep_record(study: Study, name: str) -> dict:
     return record
 
 
-def _figure(study: Study, runs_of, figure: Figure, out: Path, last_k: int, reps: int) -> dict:
+def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: int, reps: int) -> dict:
     """One figure's panels, task tables, comparisons and sweep records."""
     from hmp import run_dir
     from hmp.analysis.curves import plot_panels
     from hmp.analysis.report import task_summaries
-    from hmp.analysis.runs import by_variant, read_metrics
+    import pandas as pd
+    from hmp.analysis.runs import by_variant
     from hmp.analysis.scores import final_returns, known_maxima, normalize
     from hmp.analysis.usage import plot_usage
 
-    sweeps = [_sweep_record(study, name) for name in figure.sweeps]
-    by_sweep = {s["sweep"]: runs_of(s["sweep"]) for s in sweeps if s["started"]}
-    for s in sweeps:  # a run that has just started has no evaluation row yet: counted, not read
-        if s["started"]:
-            s["runs_starting"] = sum(not _evaluated(r.path) for r in by_sweep[s["sweep"]])
-            s["run_commits"] = sorted({_commit(run_dir.read_code(r.path), s["commit"]) for r in by_sweep[s["sweep"]]})
-    runs = [run for sweep_runs in by_sweep.values() for run in sweep_runs if _evaluated(run.path)]
+    records = [_sweep_record(study, name) for name in figure.sweeps]
+    started = [s for s in records if s["started"]]
+    for s in started:  # a run that has just started has no evaluation row yet: counted, not read
+        s["runs_starting"] = len(sweeps.runs(s["sweep"])) - len(sweeps.evaluated(s["sweep"]))
+        s["run_commits"] = sorted({_commit(r.code, s["commit"]) for r in sweeps.runs(s["sweep"])})
+    runs = [run for s in started for run in sweeps.evaluated(s["sweep"])]
     entry = {"name": figure.name, "title": figure.title, "mixture": figure.mixture, "against": list(figure.against),
-             "sweeps": sweeps, "tasks": {}, "comparisons": [], "png": None, "usage": []}
+             "sweeps": records, "tasks": {}, "comparisons": [], "png": None, "usage": []}
     if not runs:
         return entry
     finished = {(r.task, r.variant, r.seed) for r in runs if run_dir.finished(r.path)}
-    for s in sweeps:
-        if s["started"]:
-            s["trials_finished"] = sum(all((task, variant, seed) in finished for seed in s["seeds"])  # the sweep's
-                                       for task, variant in by_variant(by_sweep[s["sweep"]]))  # seeds, not those here
-    metrics = read_metrics(runs)
+    for s in started:
+        s["trials_finished"] = sum(all((task, variant, seed) in finished for seed in s["seeds"])  # the sweep's
+                                   for task, variant in by_variant(sweeps.runs(s["sweep"])))  # seeds, not those here
+    metrics = pd.concat([m for s in started if (m := sweeps.metrics(s["sweep"])) is not None], ignore_index=True)
     maxima = known_maxima(runs)
     scores, basis = normalize(final_returns(metrics, last_k), maxima)
     order = [figure.mixture, *figure.against]
@@ -309,16 +331,14 @@ def _compare(scores, mixture: str, other: str, reps: int) -> dict:
     return result
 
 
-def _episodes(study: Study, runs_of, out: Path, max_steps) -> list[dict]:
+def _episodes(study: Study, sweeps: _Sweeps, out: Path, max_steps) -> list[dict]:
     """The Figure 2 view of each [[episodes]] entry whose run has finished."""
     from hmp import run_dir
     from hmp.analysis.report import episode_figures
 
     chosen, missing = {}, []
     for view in study.episodes:
-        folder = study.runs / view.sweep
-        runs = runs_of(view.sweep) if folder.is_dir() else []
-        run = next((r for r in runs if (r.task, r.variant, r.seed) == (view.task, view.variant, view.seed)), None)
+        run = next((r for r in sweeps.runs(view.sweep) if (r.task, r.variant, r.seed) == (view.task, view.variant, view.seed)), None)
         if run is not None and (run.path / run_dir.PARAMS).is_file():
             chosen[view.task, view.variant] = run
         else:
