@@ -46,7 +46,6 @@ import json
 import os
 import shlex
 import signal
-import threading
 import uuid
 from pathlib import Path
 
@@ -56,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmp import run_dir
+from hmp.signals import Signals
 from hmp.config import RunConfig, from_dict, to_dict
 
 FILENAME = run_dir.CHECKPOINT
@@ -237,62 +237,48 @@ def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator,
 
 # ----- stopping on a signal -----------------------------------------------------------------------
 
-class SignalsWhileStarting:
-    """SIGINT and SIGTERM that reach ``hmp train`` while it starts up (configs, environments, the
-    first compilations), before the loop's StopOnSignal is active. Python's own SIGINT handler would
-    raise KeyboardInterrupt wherever the main thread is; inside one of XLA's callbacks that is
-    printed and ignored, the signal is lost and the run trains on. Here the first signal is kept in
-    ``signum``, and StopOnSignal, entered over this, takes it as its own: the run checkpoints as its
-    loop starts and exits with 128 + the signal number. A second raises KeyboardInterrupt."""
-
-    def __init__(self):
-        self.signum, self._previous = None, {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def __exit__(self, *exc):
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
-
-    def _handle(self, signum, frame):
-        if self.signum is not None:
+def signals_while_starting() -> Signals:
+    """The handling of SIGINT and SIGTERM while ``hmp train`` starts up (configs, environments, the
+    first compilations), before the loop's StopOnSignal: the first is kept, and StopOnSignal,
+    entered over it, takes it as its own (the run checkpoints as its loop starts and exits with
+    128 + the signal number); a second raises KeyboardInterrupt."""
+    def then(signum):
+        if len(starting.received) > 1:
             raise KeyboardInterrupt
-        self.signum = signum
         os.write(2, f"\nhmp: {signal.Signals(signum).name} while starting up: the run checkpoints as its loop "
                     f"starts (send it again to stop at once)\n".encode())
 
+    starting = Signals(then)
+    return starting
 
-class StopOnSignal:
+
+class StopOnSignal(Signals):
     """While active, SIGINT and SIGTERM set ``signum`` (the loop then checkpoints at the end of the
-    episode and raises ``interrupted()``); a second signal raises Interrupted at once. A signal that
-    SignalsWhileStarting, active when this is entered, kept is taken as the first."""
+    episode and raises ``interrupted()``); a second signal raises Interrupted at once. A signal kept
+    by signals_while_starting, active when this is entered, counts as the first."""
 
     def __init__(self, run: Path, loop: Loop):
-        self.run, self.loop, self.signum, self._previous = run, loop, None, {}
+        super().__init__(self._then_stop)
+        self.run, self.loop = run, loop
 
     def __enter__(self):
-        if threading.current_thread() is threading.main_thread():  # signal handlers live there only
-            self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-            starting = getattr(self._previous[signal.SIGINT], "__self__", None)
-            if isinstance(starting, SignalsWhileStarting):
-                self.signum = starting.signum
+        starting = Signals.active()
+        super().__enter__()
+        if starting is not None:
+            self.received = starting.received[:1]
         return self
 
-    def __exit__(self, *exc):
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
+    @property
+    def signum(self) -> int | None:
+        return self.received[0] if self.received else None
 
-    def _handle(self, signum, frame):
+    def _then_stop(self, signum):
         name = signal.Signals(signum).name
-        if self.signum is not None:
+        if len(self.received) > 1:
             kept = (f"the checkpoint at env step {self.loop.saved_at} is kept: {resume_command(self.run)}"
                     if self.loop.saved_at is not None else
                     "no checkpoint was written yet; start again with --overwrite")
             raise Interrupted(f"stopped by a second {name} before the next checkpoint; {kept}", signum)
-        self.signum = signum
         # os.write, not print: a handler may run while the main thread is printing (tqdm).
         os.write(2, f"\nhmp: {name}: finishing this episode to write a checkpoint (send it again to stop "
                     f"at once)\n".encode())

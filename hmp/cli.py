@@ -147,7 +147,7 @@ def _print_config(config) -> int:
 
 def _train(args) -> int:
     from hmp import checkpoint
-    with checkpoint.SignalsWhileStarting():  # until the loop's own handler (checkpoint.StopOnSignal)
+    with checkpoint.signals_while_starting():  # until the loop's own handler (checkpoint.StopOnSignal)
         return _resume(args) if args.resume is not None else _train_new(args)
 
 

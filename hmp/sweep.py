@@ -44,12 +44,12 @@ import signal
 import shlex
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hmp.extras import require
+from hmp.signals import Signals
 
 if TYPE_CHECKING:  # hmp.experiments imports JAX: only where a sweep runs, not for `hmp --help`
     from hmp.experiments import Trial
@@ -201,27 +201,6 @@ def child_env(threads: int) -> dict:
     return env
 
 
-class _Signals:
-    """While active, SIGINT and SIGTERM are appended to ``received`` and passed to ``then`` instead
-    of raising KeyboardInterrupt (main thread only)."""
-
-    def __init__(self, then=lambda signum: None):
-        self.received, self._then, self._previous = [], then, {}
-
-    def _handle(self, signum, frame):
-        self.received.append(signum)
-        self._then(signum)
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def __exit__(self, *exc):
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
-
-
 # ----- local ---------------------------------------------------------------------------------------
 
 def run_local(jobs: list[Job], parallel: int, start_before: float | None = None) -> tuple[dict[str, int], int | None]:
@@ -234,7 +213,7 @@ def run_local(jobs: list[Job], parallel: int, start_before: float | None = None)
     def may_start() -> bool:
         return start_before is None or time.time() < start_before
 
-    with _Signals() as signals:
+    with Signals() as signals:
         while (pending and may_start()) or running:
             while pending and len(running) < parallel and not signals.received and may_start():
                 job = pending.pop(0)
@@ -302,7 +281,7 @@ def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int 
     records = [{"log": str(job.log), "command": job.command} for job in jobs]
     trainable = tune.with_parameters(_ray_trial, jobs=records, threads=max(1, int(cpus_per_trial)),
                                      stop_file=str(stop_file))
-    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"  # _Signals below handles SIGINT
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"  # Signals below handles SIGINT
 
     def stop(signum):
         if len(signals.received) > 1:
@@ -311,7 +290,7 @@ def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int 
 
     ray.init(address=address, log_to_driver=False)
     try:
-        with _Signals(then=stop) as signals:
+        with Signals(then=stop) as signals:
             tuner = tune.Tuner(tune.with_resources(trainable, {"cpu": cpus_per_trial}),
                                param_space={"job": tune.grid_search(list(range(len(jobs))))},
                                tune_config=tune.TuneConfig(max_concurrent_trials=parallel),
