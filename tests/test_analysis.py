@@ -428,6 +428,15 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
         (c["tasks"], c.get("mixture_iqm", {}).get("iqm")) for c in figure["comparisons"]]
     assert again["episodes"][0]["return"] == episode["return"]
 
+    # A new record replaces the last one, with the parameters files it named: here the episode
+    # run's parameters are gone (it stays finished by its mark), so the study keeps none.
+    episode_run = runs / "sweep-a" / "dmc-cartpole-swingup" / "mix" / "seed_1"
+    run_dir.mark_finished(episode_run, STEPS[-1])
+    (episode_run / run_dir.PARAMS).unlink()
+    write_study(tmp_path / "study.toml", tmp_path / "out", reps=10, max_steps=10)
+    assert not (tmp_path / "out" / episode_params).exists()
+    assert json.loads((tmp_path / "out" / "record.json").read_text())["binary"] == {}
+
     # Compute: every evaluated run's last env steps; per trial, its slowest seed's wall time.
     compute, = results["compute"]  # "later" has not started
     assert (compute["sweep"], compute["runs"], compute["runs_finished"]) == ("sweep-a", 12, 11)
