@@ -38,6 +38,8 @@ _rng = np.random.default_rng(0)
 RETURNS = {(t, v): _rng.uniform(0, 1000, (len(SEEDS), len(STEPS))) for t in TASKS for v in VARIANTS}  # [seed, eval]
 WALL = {(t, v): _rng.uniform(0.1, 1, len(SEEDS)) for t in TASKS for v in VARIANTS}  # [seed] seconds per env step
 USAGE = {(t, v): _rng.dirichlet(np.ones(len(VARIANTS[v])), (len(SEEDS), len(STEPS))) for t in TASKS for v in VARIANTS}
+SUCCESS = {(TASKS[1], v): _rng.integers(0, 6, (len(SEEDS), len(STEPS))) / 5 for v in VARIANTS}  # a success rate, as
+                                                                                               # Meta-World logs
 
 
 def _agent(variant: str) -> AgentConfig:
@@ -57,6 +59,8 @@ def _write_run(run, task: str, variant: str, seed: int, params: tuple) -> None:
                "eval_return_sample": 0.5 * RETURNS[task, variant][seed, k] + 3.0,
                "wall_time_s": WALL[task, variant][seed] * steps}
         row |= {f"eval_usage_{i}": u for i, u in enumerate(usage[k])}
+        if (task, variant) in SUCCESS:
+            row["eval_success"] = SUCCESS[task, variant][seed, k]
         if k > 0:  # the learner's metrics start after the first evaluation
             row |= {f"train_usage_{i}": u / 2 + 0.25 for i, u in enumerate(usage[k])}
             row |= {f"train_resp_{i}": u / 4 + 0.375 for i, u in enumerate(usage[k])}
@@ -262,8 +266,18 @@ def test_write_report_files_and_numbers(sweep):
         sampled = 0.5 * final + 3.0
         assert (entry["sample_final_mean"], entry["sample_final_std"]) == (pytest.approx(sampled.mean()),
                                                                            pytest.approx(sampled.std()))
+        success = SUCCESS[task, variant][:, -1] if (task, variant) in SUCCESS else None
+        if success is None:
+            assert "success_final_mean" not in entry
+        else:
+            assert (entry["success_final_mean"], entry["success_final_std"]) == (pytest.approx(success.mean()),
+                                                                                 pytest.approx(success.std()))
+        success_cell = "" if success is None else f" | {success.mean():.2f} ± {success.std():.2f}"
         assert (f"| {variant} | {final.mean():.1f} ± {final.std():.1f} | {sampled.mean():.1f} ± {sampled.std():.1f} | "
-                f"{curve.max():.1f} at {STEPS[curve.argmax()]} | 3 | {STEPS[-1]} | {final.mean() / 1000:.3f} |") in markdown
+                f"{curve.max():.1f} at {STEPS[curve.argmax()]}{success_cell} | 3 | {STEPS[-1]} | "
+                f"{final.mean() / 1000:.3f} |") in markdown
+    assert markdown.count("| variant | final return (mean ± std) | sampled (mean ± std) | best | success (mean ± std) "
+                          "| seeds | steps | score |\n|---|---|---|---|---|---|---|---|") == 1  # TASKS[1] only
     for variant in VARIANTS:
         scores = np.concatenate([RETURNS[t, variant][:, -1] for t in TASKS]) / 1000
         assert results["aggregate"][variant]["iqm"] == pytest.approx(trim_mean(scores, 0.25))

@@ -82,12 +82,13 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
 def task_summaries(metrics, scores, last_k: int = 1) -> dict[str, dict[str, dict]]:
     """task -> variant -> final return mean and std over seeds, the best point of the
     mean-over-seeds curve, the seeds, their final returns, scores and env steps; and where the runs
-    logged it, the final stochastic return (eval_return_sample) mean and std over seeds."""
+    logged them, the final stochastic return (eval_return_sample) and success rate (eval_success,
+    Meta-World) mean and std over seeds, as sample_final_* and success_final_*."""
     from hmp.analysis.curves import curve_stats
     from hmp.analysis.scores import final_returns
     curves = curve_stats(metrics).groupby(["task", "variant"])
-    sampled = (final_returns(metrics.dropna(subset=["eval_return_sample"]), last_k, "eval_return_sample")
-               .groupby(["task", "variant"])["final_return"] if "eval_return_sample" in metrics else None)
+    logged = {name: final_returns(metrics.dropna(subset=[column]), last_k, column).groupby(["task", "variant"])
+              for name, column in (("sample", "eval_return_sample"), ("success", "eval_success")) if column in metrics}
     summaries: dict[str, dict[str, dict]] = {}
     for (task, variant), rows in scores.groupby(["task", "variant"]):
         curve = curves.get_group((task, variant))
@@ -98,10 +99,11 @@ def task_summaries(metrics, scores, last_k: int = 1) -> dict[str, dict[str, dict
             "score_mean": float(rows["score"].mean()), "seeds": [int(s) for s in rows["seed"]],
             "final_returns": [float(r) for r in rows["final_return"]],
             "env_steps": [int(s) for s in rows["env_steps"]]}
-        if sampled is not None and (task, variant) in sampled.groups:
-            values = sampled.get_group((task, variant))
-            summaries[task][variant] |= {"sample_final_mean": float(values.mean()),
-                                         "sample_final_std": float(values.std(ddof=0))}
+        for name, groups in logged.items():
+            if (task, variant) in groups.groups:
+                values = groups.get_group((task, variant))["final_return"]
+                summaries[task][variant] |= {f"{name}_final_mean": float(values.mean()),
+                                             f"{name}_final_std": float(values.std(ddof=0))}
     return summaries
 
 
@@ -147,10 +149,27 @@ def _steps(steps: list[int]) -> str:
     return str(steps[0]) if min(steps) == max(steps) else f"{min(steps)}–{max(steps)}"
 
 
-def return_cells(v: dict) -> str:
-    """A task_summaries entry's final return, sampled return and best, as markdown table cells."""
-    sampled = f"{v['sample_final_mean']:.1f} ± {v['sample_final_std']:.1f}" if "sample_final_mean" in v else "–"
-    return f"{v['final_mean']:.1f} ± {v['final_std']:.1f} | {sampled} | {v['best_mean']:.1f} at {v['best_steps']}"
+def return_header(variants: dict) -> str:
+    """The header cells of return_cells for one task's task_summaries entries: a success column
+    where any of them logged eval_success."""
+    success = any("success_final_mean" in v for v in variants.values())
+    return "final return (mean ± std) | sampled (mean ± std) | best" + (" | success (mean ± std)" if success else "")
+
+
+def return_cells(v: dict, variants: dict) -> str:
+    """A task_summaries entry's final return, sampled return, best (and success rate, where
+    return_header has the column) as markdown table cells."""
+    def cell(prefix: str, digits: int) -> str:  # prefix "", "sample_" or "success_"
+        mean, std = v.get(f"{prefix}final_mean"), v.get(f"{prefix}final_std")
+        return "–" if mean is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+    cells = f"{cell('', 1)} | {cell('sample_', 1)} | {v['best_mean']:.1f} at {v['best_steps']}"
+    return cells + (f" | {cell('success_', 2)}" if "success" in return_header(variants) else "")
+
+
+def table_head(header: str) -> list[str]:
+    """A markdown table's header line and its separator line."""
+    return [header, "|---" * (header.count("|") - 1) + "|"]
 
 
 def _markdown(results: dict) -> str:
@@ -169,11 +188,11 @@ def _markdown(results: dict) -> str:
         lines.append("")
     figures = results["figures"]
     for task, entry in results["tasks"].items():
+        variants = entry["variants"]
         lines += [f"## {task}", "", f"Score normalisation: {entry['normalization']}.", "",
-                  "| variant | final return (mean ± std) | sampled (mean ± std) | best | seeds | steps | score |",
-                  "|---" * 7 + "|"]
-        for variant, v in entry["variants"].items():
-            lines.append(f"| {variant} | {return_cells(v)} | {len(v['seeds'])} | {_steps(v['env_steps'])} | "
+                  *table_head(f"| variant | {return_header(variants)} | seeds | steps | score |")]
+        for variant, v in variants.items():
+            lines.append(f"| {variant} | {return_cells(v, variants)} | {len(v['seeds'])} | {_steps(v['env_steps'])} | "
                          f"{v['score_mean']:.3f} |")
         lines += ["", f"![learning curves]({figures['curves'][task]})", ""]
         for f in (f for f in figures["usage"] if f["task"] == task):
@@ -189,7 +208,7 @@ def _markdown(results: dict) -> str:
     lines += ["## Aggregate over tasks", "",
               f"Normalised scores; IQM over all runs, median and mean of the per-task means; 95% stratified-bootstrap "
               f"confidence intervals (rliable, {results['bootstrap_reps']} replications).", "",
-              "| variant | tasks | runs | IQM [95% CI] | median [95% CI] | mean [95% CI] |", "|---" * 6 + "|"]
+              *table_head("| variant | tasks | runs | IQM [95% CI] | median [95% CI] | mean [95% CI] |")]
     for variant, a in results["aggregate"].items():
         cells = [f"{a[s]:.3f} [{a[s + '_low']:.3f}, {a[s + '_high']:.3f}]" for s in ("iqm", "median", "mean")]
         lines.append(f"| {variant} | {a['tasks']} | {a['runs']} | " + " | ".join(cells) + " |")

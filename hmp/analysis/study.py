@@ -348,7 +348,7 @@ def _episodes(study: Study, sweeps: _Sweeps, out: Path, max_steps) -> list[dict]
 
 
 def _markdown(results: dict) -> str:
-    from hmp.analysis.report import return_cells
+    from hmp.analysis.report import return_cells, return_header, table_head
     k = results["last_k"]
     final = "final evaluation" if k == 1 else f"mean of the last {k} evaluations"
     lines = [f"# {results['title']}", "",
@@ -363,7 +363,7 @@ def _markdown(results: dict) -> str:
              "mixture beats a run of the other variant on the same task, averaged over tasks.", ""]
     for figure in results["figures"]:
         lines += [f"## {figure['title']}", ""]
-        lines += ["| sweep | commit | trials finished | command |", "|---|---|---|---|"]
+        lines += table_head("| sweep | commit | trials finished | command |")
         for s in figure["sweeps"]:
             if s["started"]:
                 n = s.get("runs_starting", 0)
@@ -379,19 +379,19 @@ def _markdown(results: dict) -> str:
             continue
         lines += [f"![{figure['name']}]({figure['png']})", ""]
         for task, entry in figure["tasks"].items():
+            variants = entry["variants"]
             lines += [f"### {task}", "", f"Score normalisation: {entry['normalization']}.", "",
-                      "| variant | final return (mean ± std) | sampled (mean ± std) | best | finished | steps |",
-                      "|---" * 6 + "|"]
-            for variant, v in entry["variants"].items():
+                      *table_head(f"| variant | {return_header(variants)} | finished | steps |")]
+            for variant, v in variants.items():
                 steps = min(min(v["env_steps"]), v["target_steps"])
-                lines.append(f"| {variant} | {return_cells(v)} | {v['seeds_finished']} of {len(v['seeds'])} | "
+                lines.append(f"| {variant} | {return_cells(v, variants)} | {v['seeds_finished']} of {len(v['seeds'])} | "
                              f"{steps} of {v['target_steps']} |")
             lines.append("")
             for u in (u for u in figure["usage"] if u["task"] == task):
                 lines += [f"![usage {u['variant']}]({u['png']})", ""]
         lines += [f"### {figure['mixture']} against each variant (finished runs)", "",
-                  "| against | tasks | runs | IQM mixture [95% CI] | IQM other [95% CI] | P(mixture > other) [95% CI] |",
-                  "|---" * 6 + "|"]
+                  *table_head("| against | tasks | runs | IQM mixture [95% CI] | IQM other [95% CI] | "
+                              "P(mixture > other) [95% CI] |")]
         for c in figure["comparisons"] or [{"other": o, "tasks": []} for o in figure["against"]]:
             if not c["tasks"]:
                 lines.append(f"| {c['other']} | none with finished runs of both | | | | |")
@@ -408,7 +408,7 @@ def _markdown(results: dict) -> str:
                   "Every run with an evaluation row, finished or not. Env steps: each run's last evaluation; "
                   "trial-hours: the sum over trials of the longest seed's wall_time_s (a trial's seeds train "
                   "together in one process; runs side by side each count their own hours).", "",
-                  "| sweep | runs (finished) | env steps | trial-hours |", "|---|---|---|---|"]
+                  *table_head("| sweep | runs (finished) | env steps | trial-hours |")]
         lines += [f"| {r['sweep']} | {r['runs']} ({r['runs_finished']}) | {r['env_steps']:,} | {r['trial_hours']:.2f} |"
                   for r in rows]
         lines += [f"| all | {sum(r['runs'] for r in rows)} ({sum(r['runs_finished'] for r in rows)}) | "
