@@ -442,6 +442,15 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
         (c["tasks"], c.get("mixture_iqm", {}).get("iqm")) for c in figure["comparisons"]]
     assert again["episodes"][0]["return"] == episode["return"]
 
+    # A sweep that has written its sweep.json but no run yet (stopped by --start-before before its
+    # first trial) is started, with no trial finished.
+    (runs / "later").mkdir()
+    shutil.copy(runs / "sweep-a" / SWEEP_FILE, runs / "later" / SWEEP_FILE)
+    write_study(tmp_path / "study.toml", tmp_path / "empty", reps=10, max_steps=10)
+    later = json.loads((tmp_path / "empty" / "study.json").read_text())["figures"][0]["sweeps"][1]
+    assert (later["sweep"], later["started"], later["trials_finished"], later["runs_starting"]) == ("later", True, 0, 0)
+    shutil.rmtree(runs / "later")
+
     # A new record replaces the last one, with the parameters files it named: here the episode
     # run's parameters are gone (it stays finished by its mark), so the study keeps none.
     episode_run = runs / "sweep-a" / "dmc-cartpole-swingup" / "mix" / "seed_1"

@@ -166,8 +166,9 @@ def write_study(study_file, out, *, runs=None, last_k: int = 1, reps: int = 10_0
 
 
 class _Sweeps:
-    """A study's sweep folders, each read once: its runs (find_runs; none before its sweep.json),
-    and the metrics of those with an evaluation row (None where there are none)."""
+    """A study's sweep folders, each read once: its runs (find_runs; none before its sweep.json or
+    its first run, as in a sweep that `--start-before` stopped before its first trial), and the
+    metrics of those with an evaluation row (None where there are none)."""
 
     def __init__(self, study: Study):
         self.study, self._runs, self._metrics = study, {}, {}
@@ -177,9 +178,12 @@ class _Sweeps:
         return (self.study.runs / name / SWEEP_FILE).is_file()
 
     def runs(self, name: str) -> list:
+        from hmp import run_dir
         from hmp.analysis.runs import find_runs
         if name not in self._runs:
-            self._runs[name] = find_runs(self.study.runs / name) if self.started(name) else []
+            folder = self.study.runs / name
+            has_runs = self.started(name) and next(folder.rglob(run_dir.CONFIG), None) is not None
+            self._runs[name] = find_runs(folder) if has_runs else []
         return self._runs[name]
 
     def evaluated(self, name: str) -> list:
