@@ -152,8 +152,12 @@ def _steps(steps: list[int]) -> str:
 def return_header(variants: dict) -> str:
     """The header cells of return_cells for one task's task_summaries entries: a success column
     where any of them logged eval_success."""
-    success = any("success_final_mean" in v for v in variants.values())
-    return "final return (mean ± std) | sampled (mean ± std) | best" + (" | success (mean ± std)" if success else "")
+    return "final return (mean ± std) | sampled (mean ± std) | best" + (" | success (mean ± std)"
+                                                                       if _logs_success(variants) else "")
+
+
+def _logs_success(variants: dict) -> bool:
+    return any("success_final_mean" in v for v in variants.values())
 
 
 def return_cells(v: dict, variants: dict) -> str:
@@ -164,7 +168,7 @@ def return_cells(v: dict, variants: dict) -> str:
         return "–" if mean is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
 
     cells = f"{cell('', 1)} | {cell('sample_', 1)} | {v['best_mean']:.1f} at {v['best_steps']}"
-    return cells + (f" | {cell('success_', 2)}" if "success" in return_header(variants) else "")
+    return cells + (f" | {cell('success_', 2)}" if _logs_success(variants) else "")
 
 
 def table_head(header: str) -> list[str]:
