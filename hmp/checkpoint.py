@@ -8,15 +8,19 @@
     meta      (JSON text) the config, the loop's counters and bookkeeping (env and agent steps,
               next evaluation and checkpoint, last training return, latest learner metrics, the
               metrics rows so far, elapsed time), the numpy Generator's state (replay sampling),
-              the actor key, and the training and evaluation environments' random states.
+              the actor key, the training and evaluation environments' states, and the
+              observation the run acts on next (None between episodes).
 
-When: only between episodes, just before ``env.reset()``. There an environment's whole state is
-its random generator (``reset`` rebuilds the simulation from it, envs/base.py), so restoring it
-continues the run bit-for-bit: same parameters, same metrics rows (``wall_time_s`` apart). A
-checkpoint is due every ``checkpoint_every`` env steps (at the next episode end), and SIGINT or
-SIGTERM asks for one: the run finishes its episode, writes it and exits with 128 + the signal
-number; a second signal stops at once and keeps the previous checkpoint. The last one, written
-after the final evaluation, is marked finished.
+When: between episodes, just before ``env.reset()``. There an environment's whole state is
+its random generator (``reset`` rebuilds the simulation from it), so restoring it continues the
+run bit-for-bit: same parameters, same metrics rows (``wall_time_s`` apart). An environment that
+captures an episode under way too (``resumes_mid_episode``, ANYmal) is checkpointed at any step,
+with the observation each seed acts on next. A checkpoint is due every ``checkpoint_every`` env
+steps (at the next moment when every seed can be captured: at once where all resume mid-episode,
+else when all are between episodes), and SIGINT or SIGTERM asks for one: the run goes on to that
+moment, writes it and exits with 128 + the signal number; a second signal stops at once and
+keeps the previous checkpoint. The last one, written after the final evaluation, is marked
+finished.
 
 File layout (run_dir.Framing, shared with params.msgpack): 8 bytes magic, uint32 format version,
 uint64 payload length, the payload's SHA-256 (32 bytes), then the payload, a flax.serialization
@@ -88,7 +92,7 @@ class Loop:
     env_steps: int = 0
     agent_steps: int = 0
     next_eval: int = 0  # env steps of the next evaluation
-    next_checkpoint: int = 0  # env steps after which the next episode end writes a checkpoint
+    next_checkpoint: int = 0  # env steps after which the next moment all seeds can be captured writes one
     episode_return: float = 0.0  # of the episode under way
     recent_return: float = float("nan")  # of the last finished training episode
     train_metrics: dict = dataclasses.field(default_factory=dict)  # the latest learner call's
@@ -173,8 +177,9 @@ class Checkpoint:
         return self.meta["finished"]
 
     def restore(self, template, replay, rng: np.random.Generator, env, eval_env):
-        """``(learner state, actor key, Loop)``; ``template`` is a fresh LearnerState of the same
-        config (its structure, shapes and dtypes are checked); replay, rng and envs in place."""
+        """``(learner state, actor key, Loop, observation)``; ``template`` is a fresh LearnerState
+        of the same config (its structure, shapes and dtypes are checked); replay, rng and envs
+        in place. The observation [O] is that of the episode under way, None between episodes."""
         try:
             state = flax.serialization.from_state_dict(template, self.learner)
         except (KeyError, TypeError, ValueError) as error:
@@ -197,10 +202,15 @@ class Checkpoint:
             env.set_state(self.meta["env"])
             eval_env.set_state(self.meta["eval_env"])
             act_key = jnp.asarray(np.asarray(self.meta["act_key"], np.uint32))
+            obs = self.meta.get("obs")  # absent in checkpoints before 2026-12-17: between episodes
+            obs = None if obs is None else np.asarray(obs, np.float32)
         except (KeyError, TypeError, ValueError) as error:
             raise CheckpointError(f"{self.where}: unusable loop or random state ({error!r})") from None
+        if obs is not None and obs.shape != (replay.data["obs"].shape[1],):
+            raise CheckpointError(f"{self.where}: its observation has shape {list(obs.shape)}, expected "
+                                  f"[{replay.data['obs'].shape[1]}]")
         replay.restore(self.replay)
-        return state, act_key, loop
+        return state, act_key, loop, obs
 
 
 def load(run: Path) -> Checkpoint:
@@ -220,8 +230,10 @@ def load(run: Path) -> Checkpoint:
 
 
 def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator, env, eval_env, loop: Loop,
-            finished: bool = False) -> dict:
-    """The tree ``save`` writes. Refuses (NonFiniteError naming the first bad leaf) to capture a
+            obs: np.ndarray | None = None, finished: bool = False) -> dict:
+    """The tree ``save`` writes; ``obs`` [O] is the observation acted on next where the episode is
+    under way (an environment that ``resumes_mid_episode``), None between episodes. Refuses
+    (NonFiniteError naming the first bad leaf) to capture a
     learner state with a NaN or Inf, so that the checkpoint on disk is always a good one."""
     learner = flax.serialization.to_state_dict(jax.device_get(state))
     bad = [jax.tree_util.keystr(where) for where, leaf in jax.tree_util.tree_leaves_with_path(learner)
@@ -231,6 +243,7 @@ def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator,
     meta = {"format": FORMAT_VERSION, "finished": finished, "config": to_dict(config),
             "loop": dataclasses.asdict(loop), "numpy_rng": rng.bit_generator.state,
             "act_key": np.asarray(act_key).tolist(), "env": env.get_state(), "eval_env": eval_env.get_state(),
+            "obs": None if obs is None else np.asarray(obs).tolist(),
             "versions": {"jax": jax.__version__, "flax": flax.__version__, "numpy": np.__version__}}
     return {"meta": json.dumps(meta), "learner": learner, "replay": replay.state()}
 
@@ -253,8 +266,9 @@ def signals_while_starting() -> Signals:
 
 
 class StopOnSignal(Signals):
-    """While active, SIGINT and SIGTERM set ``signum`` (the loop then checkpoints at the end of the
-    episode and raises ``interrupted()``); a second signal raises Interrupted at once. A signal kept
+    """While active, SIGINT and SIGTERM set ``signum`` (the loop then checkpoints at the next
+    moment it can, see the module's docstring, and raises ``interrupted()``); a second signal
+    raises Interrupted at once. A signal kept
     by signals_while_starting, active when this is entered, counts as the first."""
 
     def __init__(self, run: Path, loop: Loop):
@@ -280,8 +294,8 @@ class StopOnSignal(Signals):
                     "no checkpoint was written yet; start again with --overwrite")
             raise Interrupted(f"stopped by a second {name} before the next checkpoint; {kept}", signum)
         # os.write, not print: a handler may run while the main thread is printing (tqdm).
-        os.write(2, f"\nhmp: {name}: finishing this episode to write a checkpoint (send it again to stop "
-                    f"at once)\n".encode())
+        os.write(2, f"\nhmp: {name}: writing a checkpoint at the next step that allows one (send it again to "
+                    f"stop at once)\n".encode())
 
     def interrupted(self) -> Interrupted:
         name = signal.Signals(self.signum).name

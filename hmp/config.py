@@ -179,7 +179,7 @@ class RunConfig:
     eval_every: int = 10_000  # environment steps between evaluations
     eval_episodes: int = 5  # per rule: deterministic (eval_return) and sampled (eval_return_sample)
     eval_action: str = "mode"  # EVAL_ACTIONS: the deterministic action of every evaluation
-    checkpoint_every: int = 20_000  # environment steps between checkpoints (each at the next episode end)
+    checkpoint_every: int = 20_000  # environment steps between checkpoints (each at the next episode end; ANYmal: at once)
     agent: AgentConfig = AgentConfig()
     out: Optional[str] = None
     log: tuple[str, ...] = ()  # sinks beside metrics.csv: "tensorboard", "wandb" (hmp/loggers.py)

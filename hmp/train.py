@@ -1,5 +1,6 @@
 """The training loop: act with the target policy, store transitions, run scanned learner calls,
-evaluate periodically, checkpoint between episodes and write the run folder.
+evaluate periodically, checkpoint (between episodes, or at any step where the environment allows)
+and write the run folder.
 
 Several seeds train in one process, in lockstep (``train_seeds``): every seed has its own
 environments, replay, numpy generator, keys and run folder, and the learner states of all seeds
@@ -84,6 +85,12 @@ class _Seed:
     writer: run_dir.MetricsWriter | None = None
     obs: np.ndarray | None = None  # None between episodes: the next iteration resets the environment
 
+    @property
+    def capturable(self) -> bool:
+        """Whether a checkpoint can capture this seed now: between episodes, or at any step where
+        its environment resumes mid-episode."""
+        return self.obs is None or getattr(self.env, "resumes_mid_episode", False)
+
 
 def check_group(configs: list[RunConfig]) -> None:
     """Seeds trained together must differ in their seed alone (one network shape, one schedule)."""
@@ -150,8 +157,8 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
 class _Training:
     """One ``train_seeds`` call: the seeds, their stacked learner state and the loop's phases.
 
-    ``run`` is the loop; each phase is a method: between episodes ``checkpoint_if_due`` and
-    ``reset_episodes``, then ``evaluate_if_due``, ``act`` (one agent step of every seed),
+    ``run`` is the loop; each phase is a method: ``checkpoint_if_due`` (where every seed can be
+    captured), ``reset_episodes``, then ``evaluate_if_due``, ``act`` (one agent step of every seed),
     ``learn_if_due`` (a learner call every ``call_period`` agent steps), and ``finish``.
     """
 
@@ -180,8 +187,8 @@ class _Training:
                          checkpoint.Loop(next_checkpoint=config.checkpoint_every))
             state = learner.init(key, spec.obs_dim)
             if resume is not None:  # everything as it was at the checkpoint (the environments too)
-                state, seed.act_key, seed.loop = resume[i].restore(state, seed.replay, seed.rng, seed.env,
-                                                                   seed.eval_env)
+                state, seed.act_key, seed.loop, seed.obs = resume[i].restore(state, seed.replay, seed.rng,
+                                                                             seed.env, seed.eval_env)
             self.seeds.append(seed)
             states.append(state)
         if len({s.loop.env_steps for s in self.seeds}) != 1:
@@ -207,7 +214,7 @@ class _Training:
         with checkpoint.StopOnSignal(self.group_run, loop) as stop, bar, self.storage_errors():
             self.open_folders()
             while True:
-                if all(seed.obs is None for seed in self.seeds):
+                if all(seed.capturable for seed in self.seeds):
                     self.checkpoint_if_due(stop)
                 self.reset_episodes()
                 self.evaluate_if_due()
@@ -245,11 +252,11 @@ class _Training:
                   "its checkpoint, but not bit-for-bit as the uninterrupted run would have", file=sys.stderr)
 
     def checkpoint_if_due(self, stop):
-        """Between episodes the environments' state is their random generators alone: the one place
-        where a checkpoint captures the run exactly (hmp/checkpoint.py). With several seeds, the
-        moments when every seed is between episodes (every episode on fixed-length tasks; rarer
-        where episodes end early). A SIGINT or SIGTERM that came during the episode checkpoints and
-        stops here."""
+        """Called where every seed can be captured exactly (hmp/checkpoint.py): between episodes,
+        where the environments' state is their random generators alone, or at any step for an
+        environment that captures its episode under way (ANYmal). With several seeds on a task
+        whose episodes end early at different steps, the first alone would be rare. A SIGINT or
+        SIGTERM that came since the last such moment checkpoints and stops here."""
         loop, every = self.loop, self.first.checkpoint_every
         due = loop.env_steps >= loop.next_checkpoint
         if due:
@@ -378,7 +385,7 @@ class _Training:
             seed.loop.elapsed_s = time.time() - self.start
             try:
                 trees.append(checkpoint.capture(seed.config, seed_slice(self.state, i), seed.act_key, seed.replay,
-                                                seed.rng, seed.env, seed.eval_env, seed.loop, finished))
+                                                seed.rng, seed.env, seed.eval_env, seed.loop, seed.obs, finished))
             except NonFiniteError as error:  # never a checkpoint of a broken state: the last ones stay
                 raise self.non_finite(f"{error}{self.where(seed)}") from None
         # All captured first: a NaN in one seed writes none. Several seeds are written as one group.

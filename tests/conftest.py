@@ -12,6 +12,23 @@ TINY = ["critic.layers=[32,32]", "selector.layers=[16]", "learner.batch_size=8",
         "learner.min_replay=200", "learner.updates_per_call=4"]
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compile_cache(tmp_path_factory):
+    """One persistent JAX compilation cache for the whole suite (and the subprocesses that are
+    pointed at it), so that a learner compiled by one test is read back by the next that builds
+    the same one (most use TINY on cartpole): only the first pays for compiling."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+    folder = tmp_path_factory.mktemp("jax-cache")
+    previous = jax.config.jax_persistent_cache_min_compile_time_secs
+    compilation_cache.set_cache_dir(str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    yield folder
+    compilation_cache.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", None)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """A finished hmp-nkcd run on cartpole-swingup with TINY sizes (1200 env steps), shared by the

@@ -2,8 +2,8 @@
 conflicting input, atomic writes, the non-finite guard, environment random state, round trips.
 
 The training runs are tiny (TINY, the mpo preset, action repeat 8: 125 agent steps per cartpole episode,
-checkpoints at env steps 1000 and 2000, 3000 steps in all) and share one JAX compilation cache
-(this module only), so that only the first run pays for compiling.
+checkpoints at env steps 1000 and 2000, 3000 steps in all) and share the suite's JAX compilation
+cache (conftest.compile_cache), so that only the first run pays for compiling.
 """
 from __future__ import annotations
 
@@ -41,21 +41,7 @@ for _item in SETTINGS:
 
 
 @pytest.fixture(scope="module")
-def compile_cache(tmp_path_factory):
-    """A persistent JAX compilation cache for this module's runs (and its subprocess), reset after."""
-    from jax.experimental.compilation_cache import compilation_cache
-    folder = tmp_path_factory.mktemp("jax-cache")
-    previous = jax.config.jax_persistent_cache_min_compile_time_secs
-    compilation_cache.set_cache_dir(str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    yield folder
-    compilation_cache.reset_cache()
-    jax.config.update("jax_compilation_cache_dir", None)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
-
-
-@pytest.fixture(scope="module")
-def reference(compile_cache, tmp_path_factory):
+def reference(tmp_path_factory):
     """Run A: uninterrupted."""
     run = tmp_path_factory.mktemp("A") / "run"
     assert main(["train", "--out", str(run)] + ARGS) == 0
@@ -248,6 +234,11 @@ def _damage(run: Path, how: str) -> None:
         file.write_bytes(bytes(data))
     elif how == "incomplete":  # a valid file (checksum and all) that is not a whole checkpoint
         checkpoint.save(run, {"meta": "{}", "learner": {}, "replay": {}})
+    elif how == "wrong-observation":  # an episode under way whose observation does not fit the task
+        tree = checkpoint.decode(bytes(data))
+        meta = json.loads(tree["meta"])
+        tree["meta"] = json.dumps(dict(meta, finished=False, obs=[0.0, 0.0, 0.0]))
+        checkpoint.save(run, tree)
     elif how == "other-config":
         cfg = json.loads((run / "config.json").read_text())
         cfg["run"]["seed"] = 7
@@ -262,6 +253,7 @@ def _damage(run: Path, how: str) -> None:
     ("other-format", f"has format version {checkpoint.FORMAT_VERSION + 1}; this hmp reads version "
                      f"{checkpoint.FORMAT_VERSION}"),
     ("incomplete", "lacks parts of a checkpoint"),
+    ("wrong-observation", "its observation has shape [3], expected [5]"),
     ("other-config", "was written with another config"),
     ("conflicting-flags", "--resume continues a run with its saved config; drop --steps, --set"),
 ])
@@ -382,6 +374,42 @@ def test_env_state_between_episodes_restores_the_next_episodes_exactly(name):
     restored.set_state(state)
     for want in expected:
         assert _episode(restored, actions).tobytes() == want.tobytes()
+
+
+def test_anymal_state_mid_episode_continues_the_episode_exactly():
+    """ANYmal's state taken during an episode (resumes_mid_episode) continues it bit for bit: the
+    rest of that episode and the next one, from a fresh environment of another seed."""
+    env = make_env("anymal:walk", seed=3, action_repeat=2)
+    assert env.resumes_mid_episode
+    rng = np.random.default_rng(int(np.random.default_rng().integers(2**31)))  # fresh inputs each run
+    actions = rng.uniform(-1, 1, (60, env.spec.action_dim))
+    env.reset()
+    for action in actions[: rng.integers(1, 40)]:
+        if env.step(action).terminated:
+            env.reset()
+    state = json.loads(json.dumps(env.get_state()))  # as the checkpoint stores it
+
+    def rest(env) -> np.ndarray:
+        out = []
+        for action in actions:
+            step = env.step(action)
+            out.append(np.append(step.obs, [step.reward, step.terminated, step.truncated]))
+            if step.terminated or step.truncated:
+                break
+        return np.concatenate(out + [_episode(env, actions)])
+
+    expected = rest(env)
+    restored = make_env("anymal:walk", seed=8, action_repeat=2)
+    restored.reset()  # a different episode under way, which set_state replaces
+    restored.set_state(state)
+    assert rest(restored).tobytes() == expected.tobytes()
+
+
+def test_a_mujoco_state_of_the_wrong_size_is_refused():
+    env = make_env("anymal:walk", seed=0)
+    state = env.get_state()
+    with pytest.raises(ValueError, match="a MuJoCo state of 3 values, expected"):
+        env.set_state(dict(state, physics=[0.0, 0.0, 0.0]))
 
 
 def test_gym_state_before_the_first_reset_is_its_seed():

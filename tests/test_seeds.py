@@ -1,7 +1,8 @@
 """Several seeds in one process: vectorised training matches separate runs, --seeds folders, resume.
 
 The runs are tiny (TINY, action repeat 8: 125 agent steps per cartpole episode, 2000 env steps).
-Episodes of every seed end together on the Control Suite, so checkpoints come at every episode end.
+Episodes of every seed end together on the Control Suite, so checkpoints come at every episode end;
+on ANYmal, whose episodes end at a fall, checkpoints capture the episodes under way.
 """
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ from conftest import TINY
 from hmp import checkpoint, run_dir
 from hmp.cli import main
 from hmp.config import RunConfig, apply_overrides, parse_seeds
+from hmp.envs.anymal import AnymalEnv
+from hmp.envs.base import ActionRepeat
 from hmp.presets import preset
 
 SETTINGS = TINY + ["eval_every=1000", "eval_episodes=1", "action_repeat=8", "learner.min_replay=50",
@@ -135,3 +138,63 @@ def test_bad_seed_and_config_flags(args, message, capsys):
 def test_seeds_must_share_their_config():
     with pytest.raises(ValueError, match="share one config"):
         hmp.train.check_group([config(0), apply_overrides(config(1), ["critic.learning_rate=1e-3"])])
+
+
+
+ANYMAL = ["--env", "anymal:walk", "--preset", "hmp-nc", "--steps", "800", "--no-progress", "--set", "eval_every=800",
+          "--set", "eval_episodes=1", "--set", "checkpoint_every=400", "--set", "learner.min_replay=50",
+          "--set", "learner.steps_per_update=8", "--set", "critic.retrace_steps=4"]  # few, short updates
+for _item in TINY:
+    ANYMAL += ["--set", _item] if not _item.startswith("learner.min_replay") else []
+
+
+def short_anymal(signal_seed=None, signal_at=None):
+    """hmp.train's make_env with ANYmal episodes of 150 agent steps (evaluations stay short), and,
+    for ``signal_seed``, a SIGTERM from inside its training env's ``signal_at``-th step."""
+    calls = []
+
+    def make(name, seed=0, action_repeat=1):
+        env = ActionRepeat(AnymalEnv(name.split(":")[1], seed, episode_steps=150), action_repeat)
+        if seed == signal_seed and not calls:  # the training env (made before the evaluation env)
+            calls.append(0)
+            step = env.step
+
+            def step_and_signal(action):
+                calls[0] += 1
+                if calls[0] == signal_at:
+                    os.kill(os.getpid(), signal.SIGTERM)
+                return step(action)
+            env.step = step_and_signal
+        return env
+    return make
+
+
+def test_anymal_seeds_checkpoint_mid_episode_and_resume_exactly(tmp_path, monkeypatch, capsys):
+    """Two ANYmal seeds (their episodes end at different steps, on a fall): a checkpoint is written
+    at the step after a SIGTERM, with an episode under way, not at the next moment both seeds are
+    between episodes; the resumed group is bit-identical to the uninterrupted one."""
+    reference, group = tmp_path / "reference", tmp_path / "group"
+    monkeypatch.setattr(hmp.train, "make_env", short_anymal())
+    assert main(["train", "--seeds", "3,5", "--out", str(reference)] + ANYMAL) == 0
+    signal_at = int(np.random.default_rng().integers(210, 390))  # agent steps: env steps 420-780, between
+    # the checkpoint due at 400 and the evaluation at 800
+    monkeypatch.setattr(hmp.train, "make_env", short_anymal(3, signal_at))
+    assert main(["train", "--seeds", "3,5", "--out", str(group)] + ANYMAL) == 128 + signal.SIGTERM
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"hmp: stopped by SIGTERM at env step "
+                                                                       f"{2 * signal_at},")
+    saved = [checkpoint.load(group / f"seed_{seed}") for seed in (3, 5)]
+    assert [c.env_steps for c in saved] == [2 * signal_at] * 2  # the step it was asked for
+    assert any(c.meta["obs"] is not None for c in saved)  # an episode under way
+
+    monkeypatch.setattr(hmp.train, "make_env", short_anymal())
+    assert main(["train", "--resume", str(group), "--no-progress"]) == 0
+    for seed in (3, 5):
+        a, b = reference / f"seed_{seed}", group / f"seed_{seed}"
+        assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
+        assert rows(a) == rows(b)
+        ca, cb = checkpoint.load(a), checkpoint.load(b)
+        assert ca.replay["reward"].tobytes() == cb.replay["reward"].tobytes()
+        assert ca.meta["env"] == cb.meta["env"]
+    # The seeds' episodes did end at different steps.
+    ends = [checkpoint.load(reference / f"seed_{seed}").replay["end"] for seed in (3, 5)]
+    assert ends[0].tobytes() != ends[1].tobytes()

@@ -28,6 +28,9 @@ Reward, in [0, 1], the product of three ``dm_control`` tolerance terms and two s
 Targets: walk 0.5 m/s; run 1.0 m/s (ANYmal C's rated top speed, the top of legged_gym's command
 range). An episode *terminates* when the base falls below 0.3 m or tilts past 60 degrees, and
 is *truncated* after 1000 agent steps (20 s).
+
+Checkpoints may be taken during an episode (``resumes_mid_episode``): ``get_state`` holds the
+simulation's integration state, the previous action and the step count besides the generator.
 """
 from __future__ import annotations
 
@@ -38,7 +41,7 @@ import mujoco
 import numpy as np
 from dm_control.utils.rewards import tolerance
 
-from hmp.envs.base import EnvSpec, Step
+from hmp.envs.base import EnvSpec, Step, mujoco_state, set_mujoco_state
 from hmp.extras import require
 
 ROBOT = "anybotics_anymal_c"  # the MuJoCo Menagerie name
@@ -77,6 +80,7 @@ def scene_path() -> Path:
 
 class AnymalEnv:
     exact_resume = True
+    resumes_mid_episode = True
 
     def __init__(self, task: str, seed: int, episode_steps: int = EPISODE_STEPS):
         self._model = mujoco.MjModel.from_xml_path(str(scene_path()))
@@ -140,11 +144,18 @@ class AnymalEnv:
         return Step(self._observe(), reward, terminated, truncated, {"forward_velocity": float(lin[0])})
 
     def get_state(self) -> dict:
-        """The joint-noise generator: ``reset`` rebuilds everything else (mj_resetData)."""
-        return {"rng": self._rng.bit_generator.state}
+        """The joint-noise generator, and the episode under way: the simulation, the previous
+        action (observed) and the step count (the time limit). Between episodes ``reset``
+        rebuilds the latter from the generator."""
+        return {"rng": self._rng.bit_generator.state, "physics": mujoco_state(self._model, self._data),
+                "last_action": self._last_action.tolist(), "t": self._t}
 
     def set_state(self, state: dict) -> None:
         self._rng.bit_generator.state = state["rng"]
+        if "physics" in state:  # checkpoints before 2026-12-17 hold the generator alone (between episodes)
+            set_mujoco_state(self._model, self._data, state["physics"])
+            self._last_action[:] = state["last_action"]
+            self._t = int(state["t"])
 
     def render(self, height: int, width: int) -> np.ndarray:
         """A camera that follows the base, offscreen."""

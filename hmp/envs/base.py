@@ -6,7 +6,10 @@ observations, actions in [-1, 1]^D, and the Gymnasium split of episode ends into
 
 Checkpoints (hmp/checkpoint.py) are written between episodes, before ``reset``. There every
 family's state is its random generator alone (``reset`` rebuilds the simulation from it), so
-``get_state`` / ``set_state`` capture and restore exactly that, as plain JSON-ready data.
+``get_state`` / ``set_state`` capture and restore exactly that, as plain JSON-ready data. A family
+whose ``get_state`` also captures an episode under way (``resumes_mid_episode``, ANYmal: its
+MuJoCo integration state, ``mujoco_state``) is checkpointed at any step instead, which matters
+where several seeds train together and their episodes end early at different steps.
 """
 from __future__ import annotations
 
@@ -46,14 +49,40 @@ class Env(Protocol):
         """Apply action [D] in [-1, 1]."""
 
     def get_state(self) -> dict:
-        """The random state that decides the next episodes, valid between episodes (before reset)."""
+        """The random state that decides the next episodes, valid between episodes (before reset);
+        where ``resumes_mid_episode`` is True, valid at any step (the episode under way too)."""
 
     def set_state(self, state: dict) -> None:
-        """Restore ``get_state()``'s result; the next call is ``reset``."""
+        """Restore ``get_state()``'s result; the next call is ``reset``, or ``step`` where the
+        state was taken during an episode."""
 
     def close(self) -> None: ...
 
     # Optional (hmp eval --video): render(height, width) -> [H, W, 3] uint8, offscreen.
+    # Optional: resumes_mid_episode (default False), True where get_state captures an episode under way.
+
+
+def mujoco_state(model, data) -> list[float]:
+    """MuJoCo's integration state (time, qpos, qvel, act, solver warm start, controls, applied
+    forces, mocap, plugin state): everything ``mj_step`` reads, so that restoring it continues
+    the simulation bit for bit. A list of floats, as JSON keeps them exactly."""
+    import mujoco
+    what = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(model, what))
+    mujoco.mj_getState(model, data, state, what)
+    return state.tolist()
+
+
+def set_mujoco_state(model, data, state: list[float]) -> None:
+    """Restore ``mujoco_state``'s result. The derived quantities (body poses, contacts, forces)
+    stay stale until the next ``mj_step`` computes them: ``mj_forward`` here would also overwrite
+    the solver's warm start (MuJoCo 3.3), and the continuation would no longer be bit for bit."""
+    import mujoco
+    what = mujoco.mjtState.mjSTATE_INTEGRATION
+    values = np.asarray(state, np.float64)
+    if values.shape != (mujoco.mj_stateSize(model, what),):
+        raise ValueError(f"a MuJoCo state of {values.size} values, expected {mujoco.mj_stateSize(model, what)}")
+    mujoco.mj_setState(model, data, values, what)
 
 
 def check_action_bounds(name: str, low: np.ndarray, high: np.ndarray) -> None:
@@ -104,6 +133,7 @@ class ActionRepeat:
     def __init__(self, env: Env, repeat: int):
         self.env, self.repeat = env, repeat
         self.spec, self.exact_resume = env.spec, getattr(env, "exact_resume", True)
+        self.resumes_mid_episode = getattr(env, "resumes_mid_episode", False)
 
     def reset(self) -> np.ndarray:
         return self.env.reset()
