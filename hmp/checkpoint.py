@@ -59,18 +59,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmp import run_dir
-from hmp.signals import Signals
 from hmp.config import RunConfig, from_dict, to_dict
+from hmp.signals import Signals
 
 FILENAME = run_dir.CHECKPOINT
-FORMAT_VERSION = 3  # 2: per-dimension KL multipliers ([D] per component group); 3: the actor's parameters (actor_policy)
+# 2: per-dimension KL multipliers ([D] per component group); 3: the actor's parameters (actor_policy);
+# 4: the episode under way (meta "obs", ANYmal's simulation state), which an hmp reading 3 would
+# drop without a word. Version 3 is still read: its checkpoints were all taken between episodes.
+FORMAT_VERSION = 4
 
 
 class CheckpointError(run_dir.FileFormatError):
     """A checkpoint that is missing, truncated, corrupt or from another format or run."""
 
 
-FRAMING = run_dir.Framing(b"HMPCKPT\x00", FORMAT_VERSION, "checkpoint", CheckpointError)
+FRAMING = run_dir.Framing(b"HMPCKPT\x00", FORMAT_VERSION, "checkpoint", CheckpointError, older=(3,))
 
 
 class NonFiniteError(RuntimeError):

@@ -60,6 +60,7 @@ class Framing:
     version: int
     what: str  # the file's kind in messages: "checkpoint", "parameters file"
     error: type = FileFormatError
+    older: tuple[int, ...] = ()  # earlier versions this hmp still reads (their readers handle what is missing)
     HEADER: ClassVar[struct.Struct] = struct.Struct("<8sIQ32s")
 
     def encode(self, tree: dict) -> bytes:
@@ -73,8 +74,10 @@ class Framing:
         magic, version, length, digest = self.HEADER.unpack_from(data)
         if magic != self.magic:
             raise self.error(f"{where} is not an hmp {self.what}; refusing to load it")
-        if version != self.version:
-            raise self.error(f"{where} has format version {version}; this hmp reads version {self.version}")
+        if version != self.version and version not in self.older:
+            reads = sorted(self.older + (self.version,))
+            reads = f"version{'s' if len(reads) > 1 else ''} {', '.join(map(str, reads))}"
+            raise self.error(f"{where} has format version {version}; this hmp reads {reads}")
         payload = data[self.HEADER.size:]
         if len(payload) != length:
             raise self.error(f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); "

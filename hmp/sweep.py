@@ -377,10 +377,16 @@ def _run(spec: Spec, out: Path, jobs: list[Job], args: argparse.Namespace) -> in
         status, stopped = run_ray(todo, args.ray_address, args.cpus_per_trial or 1.0, args.parallel,
                                   out.resolve() / "ray", spec.experiment)
     if stopped is not None:
-        print(f"sweep interrupted by {signal.Signals(stopped).name}; the trials under way wrote checkpoints; "
-              f"continue with: {spec.command(out, _runner_options(args))}", flush=True)
+        print(f"sweep interrupted by {signal.Signals(stopped).name}; the trials it had started:", flush=True)
+        for job in todo:
+            if job.name in status:  # a trial stopped by a second signal keeps an older checkpoint, or none
+                print(f"  {job.name}: {_STANDING[trial_state(job.folder, tuple(job.trial.seeds))]}", flush=True)
+        print(f"continue with: {spec.command(out, _runner_options(args))}", flush=True)
         return 128 + stopped
     return summarise(todo, status, spec, out, _runner_options(args))
+
+
+_STANDING = {FINISHED: "finished", RESUME: "resumes from its checkpoint", NEW: "no checkpoint, starts again"}
 
 
 def _runner_options(args: argparse.Namespace) -> tuple[str, ...]:

@@ -250,7 +250,7 @@ def _damage(run: Path, how: str) -> None:
     ("missing", "has no checkpoint (checkpoint.msgpack); nothing to resume"),
     ("truncated", "is truncated or padded"),
     ("flipped", "is corrupt (checksum mismatch); refusing to load it"),
-    ("other-format", f"has format version {checkpoint.FORMAT_VERSION + 1}; this hmp reads version "
+    ("other-format", f"has format version {checkpoint.FORMAT_VERSION + 1}; this hmp reads versions 3, "
                      f"{checkpoint.FORMAT_VERSION}"),
     ("incomplete", "lacks parts of a checkpoint"),
     ("wrong-observation", "its observation has shape [3], expected [5]"),
@@ -270,6 +270,21 @@ def test_resume_refuses_bad_input_with_one_line_and_exit_2(reference, tmp_path, 
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
     assert (contents(run) if run.exists() else None) == before
+
+
+def test_a_version_3_checkpoint_is_read_as_taken_between_episodes(reference, tmp_path):
+    """Checkpoints of format 3 (before the episode under way was saved) still load; version 2 does not."""
+    tree = checkpoint.decode((reference / "checkpoint.msgpack").read_bytes())
+    tree["meta"] = json.dumps({k: v for k, v in json.loads(tree["meta"]).items() if k != "obs"})
+    for version in (3, 2):
+        run = tmp_path / f"v{version}"
+        run.mkdir()
+        (run / "checkpoint.msgpack").write_bytes(run_dir.Framing(b"HMPCKPT\x00", version, "checkpoint").encode(tree))
+        if version == 3:
+            assert "obs" not in checkpoint.load(run).meta and checkpoint.load(run).env_steps == 3000
+        else:
+            with pytest.raises(checkpoint.CheckpointError, match="has format version 2; this hmp reads versions 3, 4"):
+                checkpoint.load(run)
 
 
 def test_out_folder_holding_a_run_is_refused(reference, capsys):

@@ -255,6 +255,7 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, mon
         log.seek(0)
         printed = log.read()
     assert "finish dmc-cartpole-swingup/mpo: exit 130" in printed
+    assert "  dmc-cartpole-swingup/mpo: resumes from its checkpoint\n" in printed
     assert f"continue with: hmp sweep smoke --tasks {TASK} --seeds 0,1 --steps 2000 --out {out}" in printed
     assert printed.rstrip().endswith("--set checkpoint_every=1000 --parallel 1")
     assert sweep.trial_state(first, (0, 1)) == sweep.RESUME and not second.exists()
@@ -338,5 +339,6 @@ def test_ray_mode_runs_tune_trials_that_checkpoint_when_the_sweep_is_interrupted
         printed = log.read()
     assert "finish dmc-cartpole-swingup/mpo: exit 143" in printed and "continue with: hmp sweep smoke" in printed
     assert first.read_text().splitlines()[-1] == "checkpointed on SIGTERM"
+    assert "  dmc-cartpole-swingup/mpo: no checkpoint, starts again\n" in printed  # the stand-in writes none
     assert not second.exists()  # prepared (its folder, its config) but never started
     assert len(list((out / "ray" / "smoke").glob("_ray_trial_*"))) == 2  # one Tune trial per hmp trial

@@ -244,13 +244,12 @@ def _sweep_names(study: Study) -> list[str]:
     return sorted({name for figure in study.figures for name in figure.sweeps} | {e.sweep for e in study.episodes})
 
 
-def _sweep_record(study: Study, name: str) -> dict:
+def _sweep_record(study: Study, sweeps: _Sweeps, name: str) -> dict:
     """A sweep's provenance and progress: its command, commit and trials finished."""
     from hmp.sweep import SWEEP_FILE, Spec
-    folder = study.runs / name
-    record = {"sweep": name, "commit": study.commit_of(name), "started": (folder / SWEEP_FILE).is_file()}
+    record = {"sweep": name, "commit": study.commit_of(name), "started": sweeps.started(name)}
     if record["started"]:
-        spec = json.loads((folder / SWEEP_FILE).read_text())
+        spec = json.loads((study.runs / name / SWEEP_FILE).read_text())
         spec = Spec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()})
         record |= {"command": spec.command(Path(name)), "steps": spec.steps, "seeds": list(spec.seeds),
                    "trials": len(spec.tasks) * max(len(spec.variants), 1)}
@@ -267,7 +266,7 @@ def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: in
     from hmp.analysis.scores import final_returns, known_maxima, normalize
     from hmp.analysis.usage import plot_usage
 
-    records = [_sweep_record(study, name) for name in figure.sweeps]
+    records = [_sweep_record(study, sweeps, name) for name in figure.sweeps]
     started = [s for s in records if s["started"]]
     for s in started:  # a run that has just started has no evaluation row yet: counted, not read
         s["runs_starting"] = len(sweeps.runs(s["sweep"])) - len(sweeps.evaluated(s["sweep"]))
