@@ -236,8 +236,8 @@ def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator,
             obs: np.ndarray | None = None, finished: bool = False) -> dict:
     """The tree ``save`` writes; ``obs`` [O] is the observation acted on next where the episode is
     under way (an environment that ``resumes_mid_episode``), None between episodes. Refuses
-    (NonFiniteError naming the first bad leaf) to capture a
-    learner state with a NaN or Inf, so that the checkpoint on disk is always a good one."""
+    (NonFiniteError naming the first bad leaf) to capture a learner state with a NaN or Inf, so
+    that the checkpoint on disk is always a good one."""
     learner = flax.serialization.to_state_dict(jax.device_get(state))
     bad = [jax.tree_util.keystr(where) for where, leaf in jax.tree_util.tree_leaves_with_path(learner)
            if np.issubdtype(np.asarray(leaf).dtype, np.floating) and not np.isfinite(leaf).all()]
@@ -271,8 +271,8 @@ def signals_while_starting() -> Signals:
 class StopOnSignal(Signals):
     """While active, SIGINT and SIGTERM set ``signum`` (the loop then checkpoints at the next
     moment it can, see the module's docstring, and raises ``interrupted()``); a second signal
-    raises Interrupted at once. A signal kept
-    by signals_while_starting, active when this is entered, counts as the first."""
+    raises Interrupted at once. A signal kept by signals_while_starting, active when this is
+    entered, counts as the first."""
 
     def __init__(self, run: Path, loop: Loop):
         super().__init__(self._then_stop)

@@ -140,12 +140,11 @@ def test_seeds_must_share_their_config():
         hmp.train.check_group([config(0), apply_overrides(config(1), ["critic.learning_rate=1e-3"])])
 
 
-
-ANYMAL = ["--env", "anymal:walk", "--preset", "hmp-nc", "--steps", "800", "--no-progress", "--set", "eval_every=800",
-          "--set", "eval_episodes=1", "--set", "checkpoint_every=400", "--set", "learner.min_replay=50",
-          "--set", "learner.steps_per_update=8", "--set", "critic.retrace_steps=4"]  # few, short updates
-for _item in TINY:
-    ANYMAL += ["--set", _item] if not _item.startswith("learner.min_replay") else []
+ANYMAL_SETTINGS = TINY + ["eval_every=800", "eval_episodes=1", "checkpoint_every=400", "learner.min_replay=50",
+                          "learner.steps_per_update=8", "critic.retrace_steps=4"]  # few, short updates
+ANYMAL = ["--env", "anymal:walk", "--preset", "hmp-nc", "--steps", "800", "--no-progress"]
+for _item in ANYMAL_SETTINGS:
+    ANYMAL += ["--set", _item]
 
 
 def short_anymal(signal_seed=None, signal_at=None):
@@ -176,15 +175,19 @@ def test_anymal_seeds_checkpoint_mid_episode_and_resume_exactly(tmp_path, monkey
     reference, group = tmp_path / "reference", tmp_path / "group"
     monkeypatch.setattr(hmp.train, "make_env", short_anymal())
     assert main(["train", "--seeds", "3,5", "--out", str(reference)] + ANYMAL) == 0
-    signal_at = int(np.random.default_rng().integers(210, 390))  # agent steps: env steps 420-780, between
-    # the checkpoint due at 400 and the evaluation at 800
+    # The agent step to stop after: one where an episode is under way, between the checkpoint
+    # due at env step 400 and the evaluation at 800 (replay index k holds agent step k + 1).
+    ends = [checkpoint.load(reference / f"seed_{seed}").replay["end"] for seed in (3, 5)]
+    assert ends[0].tobytes() != ends[1].tobytes()  # the seeds' episodes end at different steps
+    signal_at = int(np.random.default_rng().choice([k for k in range(210, 390) if min(e[k - 1] for e in ends) == 0]))
     monkeypatch.setattr(hmp.train, "make_env", short_anymal(3, signal_at))
     assert main(["train", "--seeds", "3,5", "--out", str(group)] + ANYMAL) == 128 + signal.SIGTERM
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"hmp: stopped by SIGTERM at env step "
                                                                        f"{2 * signal_at},")
     saved = [checkpoint.load(group / f"seed_{seed}") for seed in (3, 5)]
     assert [c.env_steps for c in saved] == [2 * signal_at] * 2  # the step it was asked for
-    assert any(c.meta["obs"] is not None for c in saved)  # an episode under way
+    # The episode under way is saved with its observation; a seed whose episode ended there has none.
+    assert [c.meta["obs"] is None for c in saved] == [bool(e[signal_at - 1]) for e in ends]
 
     monkeypatch.setattr(hmp.train, "make_env", short_anymal())
     assert main(["train", "--resume", str(group), "--no-progress"]) == 0
@@ -195,6 +198,3 @@ def test_anymal_seeds_checkpoint_mid_episode_and_resume_exactly(tmp_path, monkey
         ca, cb = checkpoint.load(a), checkpoint.load(b)
         assert ca.replay["reward"].tobytes() == cb.replay["reward"].tobytes()
         assert ca.meta["env"] == cb.meta["env"]
-    # The seeds' episodes did end at different steps.
-    ends = [checkpoint.load(reference / f"seed_{seed}").replay["end"] for seed in (3, 5)]
-    assert ends[0].tobytes() != ends[1].tobytes()
