@@ -8,6 +8,7 @@ cache (conftest.compile_cache), so that only the first run pays for compiling.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -279,7 +280,7 @@ def test_a_version_3_checkpoint_is_read_as_taken_between_episodes(reference, tmp
     for version in (3, 2):
         run = tmp_path / f"v{version}"
         run.mkdir()
-        (run / "checkpoint.msgpack").write_bytes(run_dir.Framing(b"HMPCKPT\x00", version, "checkpoint").encode(tree))
+        (run / "checkpoint.msgpack").write_bytes(dataclasses.replace(checkpoint.FRAMING, version=version).encode(tree))
         if version == 3:
             assert "obs" not in checkpoint.load(run).meta and checkpoint.load(run).env_steps == 3000
         else:

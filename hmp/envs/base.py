@@ -79,9 +79,9 @@ def set_mujoco_state(model, data, state: list[float]) -> None:
     the solver's warm start (MuJoCo 3.3), and the continuation would no longer be bit for bit."""
     import mujoco
     what = mujoco.mjtState.mjSTATE_INTEGRATION
-    values = np.asarray(state, np.float64)
-    if values.shape != (mujoco.mj_stateSize(model, what),):
-        raise ValueError(f"a MuJoCo state of {values.size} values, expected {mujoco.mj_stateSize(model, what)}")
+    values, size = np.asarray(state, np.float64), mujoco.mj_stateSize(model, what)
+    if values.shape != (size,):
+        raise ValueError(f"a MuJoCo state of {values.size} values, expected {size}")
     mujoco.mj_setState(model, data, values, what)
 
 
