@@ -14,16 +14,20 @@ TINY = ["critic.layers=[32,32]", "selector.layers=[16]", "learner.batch_size=8",
 
 @pytest.fixture(scope="session", autouse=True)
 def compile_cache(tmp_path_factory):
-    """One persistent JAX compilation cache for the whole suite (and the subprocesses that are
-    pointed at it), so that a learner compiled by one test is read back by the next that builds
-    the same one (most use TINY on cartpole): only the first pays for compiling."""
+    """One persistent JAX compilation cache for the whole suite and the subprocesses it starts
+    (through the environment they inherit), so that a learner compiled by one test is read back
+    by the next that builds the same one (most use TINY on cartpole): only the first pays for
+    compiling. Under pytest-xdist each worker has its own."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache
     folder = tmp_path_factory.mktemp("jax-cache")
     previous = jax.config.jax_persistent_cache_min_compile_time_secs
     compilation_cache.set_cache_dir(str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    yield folder
+    with pytest.MonkeyPatch.context() as environ:
+        environ.setenv("JAX_COMPILATION_CACHE_DIR", str(folder))
+        environ.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+        yield folder
     compilation_cache.reset_cache()
     jax.config.update("jax_compilation_cache_dir", None)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)

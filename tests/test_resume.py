@@ -151,15 +151,14 @@ def test_sigterm_checkpoints_at_episode_end_and_resume_is_bit_exact(reference, t
     assert_replay_is_prefix(saved, checkpoint.load(reference))
 
 
-def test_sigkill_midway_then_resume_is_bit_exact(reference, compile_cache, tmp_path):
+def test_sigkill_midway_then_resume_is_bit_exact(reference, tmp_path):
     """Run C in a subprocess, killed with SIGKILL after its evaluation at env step 1500 (after the
     checkpoint at 1000): metrics.csv holds a row the checkpoint does not, which resuming drops
     and writes again."""
     run = tmp_path / "C"
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(compile_cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     with open(tmp_path / "stderr", "wb") as err:
         proc = subprocess.Popen([sys.executable, "-m", "hmp.cli", "train", "--out", str(run)] + ARGS,
-                                cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
+                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=err)
         deadline = time.time() + 100
         while time.time() < deadline and proc.poll() is None:
             if (run / "checkpoint.msgpack").exists() and (run / "metrics.csv").exists() and \

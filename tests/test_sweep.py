@@ -236,12 +236,10 @@ def test_bad_start_before_is_one_line(extra, message, tmp_path, capsys):
     assert message in error and not (tmp_path / "s").exists()
 
 
-def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, monkeypatch, capsys):
+def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, capsys):
     """Sweep in a subprocess, one trial at a time, SIGINT once the first trial's seeds have a
     checkpoint: exit 130 with the command that continues; that command finishes both trials (one
     resumed, one new) with every evaluation row written once; a third run starts nothing."""
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax-cache"))
-    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     out = tmp_path / "s"
     first, second = (out / "dmc-cartpole-swingup" / name for name in ("mpo", "hmp-nc"))
     with open(tmp_path / "sweep.out", "w+") as log, contextlib.ExitStack() as stack:
