@@ -192,6 +192,7 @@ def test_a_signal_while_starting_up_checkpoints_as_the_loop_starts(reference, tm
     Python's KeyboardInterrupt: the run checkpoints at env step 0, exits 130, and resumes to the
     same run as the uninterrupted one."""
     run = tmp_path / "E"
+    before = signal.getsignal(signal.SIGINT)  # Python's default_int_handler, or SIG_IGN in a background job
 
     def interrupted_while_made(env):
         os.kill(os.getpid(), signal.SIGINT)
@@ -204,7 +205,7 @@ def test_a_signal_while_starting_up_checkpoints_as_the_loop_starts(reference, tm
     assert err.strip().splitlines()[-1] == (f"hmp: stopped by SIGINT at env step 0, checkpoint written; "
                                             f"continue with: hmp train --resume {run}")
     assert checkpoint.load(run).env_steps == 0
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers put back
+    assert signal.getsignal(signal.SIGINT) is before  # the handlers put back
     monkeypatch.undo()
     assert main(["train", "--resume", str(run)]) == 0
     assert_same_run(reference, run)
