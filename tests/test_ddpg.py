@@ -81,7 +81,7 @@ def test_ddpg_critic_gradient_is_the_mpo_critic_gradient():
         learner, state, batches = learner_and_batches(loss)
         batch = jax.tree.map(lambda x: x[0], batches)
         trainable = (state.policy, state.critic, state.duals)
-        gradient = jax.jit(jax.grad(learner._loss, has_aux=True))  # compiled: op by op it takes minutes
+        gradient = jax.jit(jax.grad(learner._loss, has_aux=True))  # compiled: faster than op by op
         grads[loss] = gradient(trainable, state, batch, jax.random.PRNGKey(3))[0]
     for a, b in zip(jax.tree.leaves(grads["ddpg"][1]), jax.tree.leaves(grads["mpo"][1]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
