@@ -2,8 +2,10 @@
 # Issue 13: the paper's Figures 3, 4 and 7 (row 1) at 3 seeds x 100k, and Figure 2's hmp-nc on
 # cheetah-run (seed 0). Two lanes of sweeps run side by side, one trial each at a time (two trials
 # at once: 1.19x the throughput of one on the 2-core CPU VM, benchmarks/parallel_trials.py), and no
-# lane waits for the other's sweep to end. DMC and Meta-World rows first, ANYmal last (its trials
-# need the checkpoint that waits for every seed to be between episodes, 2026-12-17).
+# lane waits for the other's sweep to end. DMC and Meta-World rows first (all done by session 7),
+# ANYmal last: 2.9 hours a trial beside another, more than a session has left, so each ANYmal trial
+# may start until 10 minutes before END and is then stopped by SIGINT, checkpointing the episodes
+# under way (format 4), to resume in the next session.
 #
 # Start (or continue):  cd /work/runs/i13 && setsid nohup ./run.sh > /dev/null 2>&1 &
 #   It needs frozen code, a worktree at a fixed commit: git worktree add /work/runs/i13/code COMMIT
@@ -16,8 +18,9 @@
 #   checkpoints and the sweep exits 130).
 # A machine with an end time: END=2026-12-19T04:00Z ./run.sh gives each sweep --start-before END less
 #   its trial's expected time beside another (--minutes, 65 by default for a 3-seed DMC trial, 85
-#   for Meta-World and ANYmal, 25 for one seed): a trial starts only where it can finish, so a short
-#   trial still starts where a long one cannot. Trials left (exit 75) wait for the next start.
+#   for Meta-World, 25 for one seed; 10 for ANYmal, which resumes mid-episode): a DMC trial starts
+#   only where it can finish, so a short trial still starts where a long one cannot. Trials left
+#   (exit 75) wait for the next start. The driver does not stop anything at END: send the SIGINTs.
 set -u
 cd /work/runs/i13
 export MUJOCO_GL=egl MENAGERIE_ROOT=/work/shared/menagerie
@@ -47,15 +50,15 @@ lane_a() {
 sweep fig4-finger     nkcd  dmc:finger-spin -- hmp-nkcd rhpo ddpg
 sweep fig4-metaworld  nkcd  metaworld:push-v3 --minutes 85 -- hmp-nkcd rhpo ddpg
 sweep fig3-dmc        nc    dmc:cartpole-swingup -- hmp-nc gaussian-0.3 categorical-2
-sweep fig3-anymal     nc    anymal:walk --minutes 85 -- hmp-nc gaussian-0.3 categorical-2
+sweep fig3-anymal     nc    anymal:walk --minutes 10 -- hmp-nc gaussian-0.3 categorical-2
 }
 lane_b() {
 sweep fig4-cheetah-ddpg nkcd dmc:cheetah-run -- ddpg
 sweep fig4-components nkcd  dmc:cheetah-run -- gaussian kumaraswamy categorical discrete_gaussian
 sweep fig2-cheetah    nc    dmc:cheetah-run --seeds 0 --minutes 25 -- hmp-nc
 sweep fig4-cheetah    nkcd  dmc:cheetah-run -- hmp-nkcd rhpo
-sweep fig4-anymal     nkcd  anymal:walk --minutes 85 -- hmp-nkcd rhpo ddpg
-sweep fig7-anymal     sigma anymal:run --minutes 85 -- hmp sigma-0.3 sigma-3.0
+sweep fig4-anymal     nkcd  anymal:walk --minutes 10 -- hmp-nkcd rhpo ddpg
+sweep fig7-anymal     sigma anymal:run --minutes 10 -- hmp sigma-0.3 sigma-3.0
 }
 log "start at $(git -C /work/runs/i13/code rev-parse --short HEAD)"
 record=/work/main/docs/results/paper-figures/record.json
