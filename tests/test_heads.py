@@ -643,6 +643,24 @@ def test_eq9_pseudo_density_brute_force(kind, n_bins, dim):
             assert np.any(balls >= 2)  # overlapping balls
 
 
+@pytest.mark.parametrize("n_bins", [2, 5, 21])
+def test_eq9_gradient_counts_the_picked_bins(n_bins):
+    """The M-step differentiates Eq. 9 through the bin log-probabilities: with E-step samples
+    [N, S, D] scored against parameters [S, D, K], d sum_n log p(a_n) / d log p[s, d, k] is the
+    number of samples whose coordinate d falls to bin k (brute force, one coordinate at a time)."""
+    from hmp.heads.base import pseudo_log_density
+    c = centres(n_bins)
+    rng = np.random.default_rng([n_bins, 7])
+    n_samples, n_states, dim = 16, 5, 3
+    log_probs = rng.normal(0.0, 1.0, (n_states, dim, n_bins)).astype(np.float32)
+    actions = eq9_coordinates(rng, n_bins, n_samples * n_states * dim).reshape(n_samples, n_states, dim)
+    counts = np.zeros(log_probs.shape)
+    for n, s, d in np.ndindex(*actions.shape):
+        counts[s, d, eq9_bin(float(actions[n, s, d]), c)[0]] += 1
+    grad = jax.grad(lambda lp: pseudo_log_density(lp, jnp.asarray(actions, jnp.float32)).sum())(log_probs)
+    np.testing.assert_array_equal(np.asarray(grad), counts)
+
+
 @functools.lru_cache(maxsize=None)
 def producible_coordinates():
     """Action coordinates any head can produce: samples of every case with extreme and ordinary

@@ -1,0 +1,95 @@
+"""Learner ms per update of two code versions, measured alternately in fresh processes.
+
+    python benchmarks/ab_learner.py BEFORE AFTER [--env anymal:walk] [--presets hmp-nkcd hmp-nc]
+                                    [--seeds 3] [--rounds 2] [--calls 6] [--pause] [--json out.json]
+
+BEFORE and AFTER are folders holding an ``hmp`` package (a checkout or a git worktree at a
+commit). Each round runs BEFORE then AFTER, each in its own process with that folder first on
+PYTHONPATH, timing the jitted learner call (learner_speed.py) for every preset, one seed and
+``--seeds`` seeds vectorised. ``--pause`` stops this machine's running ``hmp.cli train``
+processes (SIGSTOP) for the measurement and resumes them after, so that trials under way do not
+share the cores with it. Prints and writes per version and round the ms per update, and the
+after / before ratio of each figure's mean over rounds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def measure(presets: list[str], env: str, seeds: int, calls: int) -> dict:
+    """In this process: {"preset/seeds": ms per update} for 1 and ``seeds`` seeds."""
+    import hmp
+    from learner_speed import learner_speed
+    out = {"hmp": hmp.__file__}
+    for preset in presets:
+        for count in (None, seeds):
+            out[f"{preset}/{count or 1}"] = learner_speed(preset, env, calls, seeds=count)["ms_per_update"]
+    return out
+
+
+def run_version(folder: str, args) -> dict:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([folder, str(HERE)]))
+    command = [sys.executable, __file__, "--measure", "--env", args.env, "--seeds", str(args.seeds),
+               "--calls", str(args.calls), "--presets", *args.presets]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def paused_trials() -> list[int]:
+    found = subprocess.run(["pgrep", "-f", "hmp.cli train"], capture_output=True, text=True).stdout.split()
+    pids = [int(p) for p in found]
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    return pids
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("before", nargs="?")
+    parser.add_argument("after", nargs="?")
+    parser.add_argument("--env", default="anymal:walk")
+    parser.add_argument("--presets", nargs="+", default=["hmp-nkcd", "hmp-nc"])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--calls", type=int, default=6)
+    parser.add_argument("--pause", action="store_true", help="SIGSTOP running `hmp.cli train` processes meanwhile")
+    parser.add_argument("--json", default="benchmarks/results/ab_learner.json")
+    parser.add_argument("--measure", action="store_true", help=argparse.SUPPRESS)  # one version, this process
+    args = parser.parse_args()
+    if args.measure:
+        print(json.dumps(measure(args.presets, args.env, args.seeds, args.calls)))
+        return
+    if not (args.before and args.after):
+        parser.error("BEFORE and AFTER folders are required")
+
+    pids = paused_trials() if args.pause else []
+    try:
+        rounds = [{name: run_version(folder, args) for name, folder in (("before", args.before), ("after", args.after))}
+                  for _ in range(args.rounds)]
+    finally:
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+    keys = [k for k in rounds[0]["before"] if k != "hmp"]
+    mean = lambda name, k: sum(r[name][k] for r in rounds) / len(rounds)
+    ratios = {k: mean("after", k) / mean("before", k) for k in keys}
+    print(f"{args.env} on {platform.node() or 'this machine'} ({os.cpu_count()} cpus); ms per update, rounds in order")
+    for k in keys:
+        cells = "  ".join(f"{r['before'][k]:7.1f} -> {r['after'][k]:7.1f}" for r in rounds)
+        print(f"{k:16s} {cells}   after/before {ratios[k]:.2f}")
+    result = {"env": args.env, "before": args.before, "after": args.after, "paused": pids,
+              "machine": platform.machine(), "cpus": os.cpu_count(), "rounds": rounds, "after_over_before": ratios}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
