@@ -44,7 +44,8 @@ def run_version(folder: str, args) -> dict:
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
-def paused_trials() -> list[int]:
+def pause_trials() -> list[int]:
+    """SIGSTOP every running `hmp.cli train` process; returns their pids."""
     found = subprocess.run(["pgrep", "-f", "hmp.cli train"], capture_output=True, text=True).stdout.split()
     pids = [int(p) for p in found]
     for pid in pids:
@@ -71,13 +72,16 @@ def main() -> None:
     if not (args.before and args.after):
         parser.error("BEFORE and AFTER folders are required")
 
-    pids = paused_trials() if args.pause else []
+    pids = pause_trials() if args.pause else []
     try:
         rounds = [{name: run_version(folder, args) for name, folder in (("before", args.before), ("after", args.after))}
                   for _ in range(args.rounds)]
     finally:
         for pid in pids:
-            os.kill(pid, signal.SIGCONT)
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:  # it ended meanwhile
+                pass
     keys = [k for k in rounds[0]["before"] if k != "hmp"]
     mean = lambda name, k: sum(r[name][k] for r in rounds) / len(rounds)
     ratios = {k: mean("after", k) / mean("before", k) for k in keys}

@@ -24,7 +24,7 @@ from scipy import integrate, special, stats
 
 from hmp.heads import (DELTA, DISCRETE_DENSITIES, CategoricalHead, DiscreteGaussianHead, GaussianHead,
                        KumaraswamyHead, make_head)
-from hmp.heads.base import sample_categorical
+from hmp.heads.base import pseudo_log_density, sample_categorical
 
 LN2 = np.log(2.0)
 KUMA_EPS = 1e-6  # the documented clip of the Kumaraswamy into the open interval (kumaraswamy._EPS)
@@ -648,7 +648,6 @@ def test_eq9_gradient_counts_the_picked_bins(n_bins):
     """The M-step differentiates Eq. 9 through the bin log-probabilities: with E-step samples
     [N, S, D] scored against parameters [S, D, K], d sum_n log p(a_n) / d log p[s, d, k] is the
     number of samples whose coordinate d falls to bin k (brute force, one coordinate at a time)."""
-    from hmp.heads.base import pseudo_log_density
     c = centres(n_bins)
     rng = np.random.default_rng([n_bins, 7])
     n_samples, n_states, dim = 16, 5, 3
