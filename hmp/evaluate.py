@@ -19,6 +19,9 @@ class EvalResult:
     # Every other scalar the env reports in info (ANYmal's forward_velocity, Gym's x_velocity, ...):
     # its mean over all evaluation steps that report it (metrics.csv column eval_info/<key>).
     info: dict[str, float] = dataclasses.field(default_factory=dict)
+    # Agent steps per episode: where a task terminates early (ANYmal's falls, Gym's), a low return
+    # is then told apart from a full-length episode with low rewards.
+    lengths: list[int] = dataclasses.field(default_factory=list)
 
     @property
     def mean(self) -> float:
@@ -28,14 +31,18 @@ class EvalResult:
     def std(self) -> float:
         return float(np.std(self.returns))
 
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths))
+
 
 def run_episodes(env, policy, params, episodes: int, num_components: int, key=None) -> EvalResult:
     """``episodes`` episodes acting with ``policy(params, obs, key, t) -> (action, component)``,
     t counting the agent steps of this call (a sampling policy folds it into ``key``)."""
     key = jax.random.PRNGKey(0) if key is None else key
-    returns, components, successes, info, t = [], [], [], {}, 0
+    returns, lengths, components, successes, info, t = [], [], [], [], {}, 0
     for _ in range(episodes):
-        obs, total, done, succeeded = env.reset(), 0.0, False, None
+        obs, total, done, succeeded, start = env.reset(), 0.0, False, None, t
         while not done:
             action, component = policy(params, obs, key, t)
             t += 1
@@ -49,8 +56,9 @@ def run_episodes(env, policy, params, episodes: int, num_components: int, key=No
                     info.setdefault(name, []).append(value)
             obs, done = step.obs, step.terminated or step.truncated
         returns.append(total)
+        lengths.append(t - start)
         if succeeded is not None:
             successes.append(float(succeeded))
     return EvalResult(returns, component_usage(components, num_components),
                       float(np.mean(successes)) if successes else None,
-                      {name: float(np.mean(values)) for name, values in info.items()})
+                      {name: float(np.mean(values)) for name, values in info.items()}, lengths)

@@ -300,6 +300,7 @@ class _Training:
             stochastic = run_episodes(seed.eval_env, self.sampled, params, first.eval_episodes, components, key)
             row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
                    "eval_return_sample": stochastic.mean, "eval_return_sample_std": stochastic.std,
+                   "eval_length": result.mean_length, "eval_length_sample": stochastic.mean_length,
                    **({"eval_success": result.success} if result.success is not None else {}),
                    **{f"eval_info/{name}": value for name, value in result.info.items()},
                    **{f"eval_usage_{c}": u for c, u in enumerate(result.usage)},

@@ -211,6 +211,7 @@ def test_evaluation_reports_anymal_forward_velocity():
         done = step.terminated or step.truncated
     assert result.info["forward_velocity"] == pytest.approx(np.mean(velocities))
     assert abs(result.info["forward_velocity"]) < 0.05 and result.success is None
+    assert result.lengths == [len(velocities)] == [1000]  # standing still, it does not fall
 
 
 def test_evaluation_success_counts_a_flag_set_at_any_step():
@@ -234,3 +235,29 @@ def test_evaluation_success_counts_a_flag_set_at_any_step():
 
     result = run_episodes(Flags(), lambda params, obs, key, t: (np.zeros(1), 0), None, 2, 1)
     assert result.success == 0.5 and result.returns == [5.0, 5.0] and result.info == {}
+
+
+def test_evaluation_counts_each_episodes_agent_steps():
+    """Episode lengths in agent steps, whether an episode terminates or is truncated: here the
+    first terminates at step 3 and the second is truncated at 7, with the policy's step counter
+    running on across them."""
+    from hmp.envs.base import Step
+    from hmp.evaluate import run_episodes
+
+    class Falls:
+        def __init__(self):
+            self.episode, self.t = 0, 0
+
+        def reset(self):
+            self.episode, self.t = self.episode + 1, 0
+            return np.zeros(2, np.float32)
+
+        def step(self, action):
+            self.t += 1
+            return Step(np.zeros(2, np.float32), 0.5, self.episode == 1 and self.t == 3, self.t == 7, {})
+
+    seen = []
+    policy = lambda params, obs, key, t: (seen.append(t), (np.zeros(1), 0))[1]  # noqa: E731
+    result = run_episodes(Falls(), policy, None, 2, 1)
+    assert result.lengths == [3, 7] and result.mean_length == 5.0 and result.returns == [1.5, 3.5]
+    assert seen == list(range(10))

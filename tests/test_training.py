@@ -76,6 +76,8 @@ def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
                    "eval_usage_0"):
         assert np.isfinite(float(last[column])), column
     assert int(last["updates"]) > 0
+    # cartpole-swingup never terminates: 1000 env steps at action repeat 2 under both rules.
+    assert float(last["eval_length"]) == float(last["eval_length_sample"]) == 500.0
     assert abs(sum(float(last[f"eval_usage_{i}"]) for i in range(4)) - 1.0) < 1e-6
     assert abs(sum(float(last[f"train_resp_{i}"]) for i in range(4)) - 1.0) < 1e-5
 
