@@ -14,6 +14,9 @@
 #   record.json, written by `hmp report docs/results/paper-figures.toml`) is restored into this
 #   folder first (`hmp restore`, which keeps runs already here), so its trials are skipped; a
 #   trial cut short resumes from its checkpoint where this machine still has it, else restarts.
+# One lane:  LANES=1 ./run.sh runs lane B's sweeps, then lane A's, one trial at a time: an ANYmal
+#   trial alone takes 1.6 hours and so finishes within a session, where two side by side (2.9
+#   hours each) would both be cut short; for a machine that does not keep /work/runs (session 8's).
 # Stop:  pkill -f "bash ./run.sh"; then one SIGINT to each `hmp.cli sweep` process (every trial
 #   checkpoints and the sweep exits 130).
 # A machine with an end time: END=2026-12-19T04:00Z ./run.sh gives each sweep --start-before END less
@@ -64,5 +67,5 @@ log "start at $(git -C /work/runs/i13/code rev-parse --short HEAD)"
 record=/work/main/docs/results/paper-figures/record.json
 if [ -f "$record" ]; then hmp restore "$record" . >> driver.log 2>&1 || exit 2; fi
 while pgrep -f "hmp.cli sweep" > /dev/null; do sleep 30; done  # sweeps left by an earlier driver first
-lane_a & lane_b & wait
+if [ "${LANES:-2}" = 1 ]; then lane_b; lane_a; else lane_a & lane_b & wait; fi
 log "all done"
