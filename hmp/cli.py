@@ -282,6 +282,7 @@ def _eval(args) -> int:
     acting = "the zero action" if args.zero_action else f"action rule {rule}: {EVAL_RULES[rule]}"
     print(f"{config.env} {config.preset}: return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} episodes "
           f"({acting})")
+    print(f"episode lengths {' '.join(map(str, result.lengths))} (agent steps)")
     if result.success is not None:
         print(f"success rate {result.success:.2f}")
     for name, value in result.info.items():

@@ -88,6 +88,7 @@ def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
         assert main(["eval", str(run), "--episodes", "2"] + (["--action", rule] if rule else [])) == 0
         out = capsys.readouterr().out
         assert "over 2 episodes" in out and words in out and "component 3 (discrete_gaussian)" in out, out
+        assert "episode lengths 500 500 (agent steps)" in out, out
 
 
 @pytest.mark.parametrize("args, message", [

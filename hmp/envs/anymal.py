@@ -27,7 +27,7 @@ Reward, in [0, 1], the product of three ``dm_control`` tolerance terms and two s
   limits  = 1 - 0.1 * share of joints within 5% of an end of their range (in [0.9, 1])
 Targets: walk 0.5 m/s; run 1.0 m/s (ANYmal C's rated top speed, the top of legged_gym's command
 range). An episode *terminates* when the base falls below 0.3 m or tilts past 60 degrees, and
-is *truncated* after 1000 agent steps (20 s).
+is *truncated* after 1000 environment steps (20 s; 500 decisions at the action repeat of 2).
 
 Checkpoints may be taken during an episode (``resumes_mid_episode``): ``get_state`` holds the
 simulation's integration state, the previous action and the step count besides the generator.

@@ -1,0 +1,47 @@
+"""Session 8's check of ANYmal walk hmp-nkcd's finished runs: how long their evaluation episodes
+last under each rule, and how often the Kumaraswamy's shapes put its mode at an end of [-1, 1].
+
+    MENAGERIE_ROOT=../shared/menagerie python docs/results/anymal-walk-nkcd-check.py [SWEEP_TASK_FOLDER]
+
+SWEEP_TASK_FOLDER defaults to /work/runs/i13/fig4-anymal/anymal-walk (the study's run folders;
+the committed record keeps metrics, not parameters). Per seed: 3 episodes by the deterministic
+rule (the mode of the most probable component) and 3 sampled, their lengths in decisions (500 at
+the action repeat of 2) and returns; then, at the 201 states of a zero-action rollout (the robot
+standing), the Kumaraswamy's median shapes per joint and the share of (state, joint) pairs with a
+shape below 1, where its mode is an end of the range. Output: anymal-walk-nkcd-check.txt.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hmp import run_dir
+from hmp.actor import Actor
+from hmp.envs import make_env
+from hmp.evaluate import run_episodes
+from hmp.networks import build_networks
+
+folder = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs/i13/fig4-anymal/anymal-walk") / "hmp-nkcd"
+for seed in range(3):
+    run = folder / f"seed_{seed}"
+    config = run_dir.read_config(run).config
+    env = make_env(config.env, 0, config.action_repeat)
+    mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
+    params = run_dir.load_policy_params(run, policy_net, env.spec.obs_dim)
+    actor = Actor(mixture, policy_net)
+    mode = run_episodes(env, actor.make_policy("mode"), params, 3, mixture.num_components)
+    sampled = run_episodes(env, actor.make_policy("sample"), params, 3, mixture.num_components, jax.random.PRNGKey(1))
+    observations = [env.reset()]
+    for _ in range(200):
+        observations.append(env.step(np.zeros(env.spec.action_dim, np.float32)).obs)
+    kumaraswamy = policy_net.apply(params, jnp.asarray(np.stack(observations)))["components"][1]  # [201, 12] each
+    a, b = np.asarray(kumaraswamy["a"]), np.asarray(kumaraswamy["b"])
+    print(f"seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
+          f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}")
+    for name, shape in (("a", a), ("b", b)):
+        print(f"  Kumaraswamy median {name} per joint: {' '.join(f'{x:.2f}' for x in np.median(shape, 0))}")
+    print(f"  share of (state, joint) pairs with a < 1 or b < 1: {np.mean((a < 1) | (b < 1)):.2f}")
