@@ -214,26 +214,30 @@ def test_evaluation_reports_anymal_forward_velocity():
     assert result.lengths == [len(velocities)] == [1000]  # standing still, it does not fall
 
 
+class Scripted:
+    """A fake env for run_episodes: ``script(episode, t) -> (reward, terminated, truncated, info)``
+    for the t-th step (from 1) of the episode-th episode (from 1)."""
+
+    def __init__(self, script):
+        self.script, self.episode, self.t = script, 0, 0
+
+    def reset(self):
+        self.episode, self.t = self.episode + 1, 0
+        return np.zeros(2, np.float32)
+
+    def step(self, action):
+        from hmp.envs.base import Step
+        self.t += 1
+        return Step(np.zeros(2, np.float32), *self.script(self.episode, self.t))
+
+
 def test_evaluation_success_counts_a_flag_set_at_any_step():
     """Meta-World's rule: an episode succeeds if info["success"] was 1 at any step, also when the
     flag is 0 again at the end; the rate is over episodes."""
-    from hmp.envs.base import Step
     from hmp.evaluate import run_episodes
-
-    class Flags:  # episode 1 succeeds at its 3rd step only, episode 2 never
-        def __init__(self):
-            self.episode, self.t = 0, 0
-
-        def reset(self):
-            self.episode, self.t = self.episode + 1, 0
-            return np.zeros(2, np.float32)
-
-        def step(self, action):
-            self.t += 1
-            flag = float(self.episode == 1 and self.t == 3)
-            return Step(np.zeros(2, np.float32), 1.0, False, self.t == 5, {"success": flag})
-
-    result = run_episodes(Flags(), lambda params, obs, key, t: (np.zeros(1), 0), None, 2, 1)
+    # Episode 1 succeeds at its 3rd step only, episode 2 never.
+    flags = Scripted(lambda episode, t: (1.0, False, t == 5, {"success": float(episode == 1 and t == 3)}))
+    result = run_episodes(flags, lambda params, obs, key, t: (np.zeros(1), 0), None, 2, 1)
     assert result.success == 0.5 and result.returns == [5.0, 5.0] and result.info == {}
 
 
@@ -241,23 +245,10 @@ def test_evaluation_counts_each_episodes_agent_steps():
     """Episode lengths in agent steps, whether an episode terminates or is truncated: here the
     first terminates at step 3 and the second is truncated at 7, with the policy's step counter
     running on across them."""
-    from hmp.envs.base import Step
     from hmp.evaluate import run_episodes
-
-    class Falls:
-        def __init__(self):
-            self.episode, self.t = 0, 0
-
-        def reset(self):
-            self.episode, self.t = self.episode + 1, 0
-            return np.zeros(2, np.float32)
-
-        def step(self, action):
-            self.t += 1
-            return Step(np.zeros(2, np.float32), 0.5, self.episode == 1 and self.t == 3, self.t == 7, {})
-
+    falls = Scripted(lambda episode, t: (0.5, episode == 1 and t == 3, t == 7, {}))
     seen = []
     policy = lambda params, obs, key, t: (seen.append(t), (np.zeros(1), 0))[1]  # noqa: E731
-    result = run_episodes(Falls(), policy, None, 2, 1)
+    result = run_episodes(falls, policy, None, 2, 1)
     assert result.lengths == [3, 7] and result.mean_length == 5.0 and result.returns == [1.5, 3.5]
     assert seen == list(range(10))
