@@ -38,7 +38,8 @@ for seed in range(3):
     observations = [env.reset()]
     for _ in range(200):
         observations.append(env.step(np.zeros(env.spec.action_dim, np.float32)).obs)
-    kumaraswamy = policy_net.apply(params, jnp.asarray(np.stack(observations)))["components"][1]  # [201, 12] each
+    k = next(i for i, head in enumerate(config.agent.components) if head.kind == "kumaraswamy")
+    kumaraswamy = policy_net.apply(params, jnp.asarray(np.stack(observations)))["components"][k]  # [201, 12] each
     a, b = np.asarray(kumaraswamy["a"]), np.asarray(kumaraswamy["b"])
     print(f"seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
           f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}")
