@@ -211,6 +211,26 @@ def test_aggregate_iqm_median_mean_against_numpy():
     assert aggregate(by_hand, reps=50).loc["h", "iqm"] == pytest.approx(3.5)
 
 
+
+def test_a_variants_intervals_ignore_other_variants_and_row_order():
+    """A report's intervals for one variant must not move when another variant's runs join it or
+    when runs are listed in another order (same seed, same scores, same interval)."""
+    rng = np.random.default_rng()
+    rows = pd.DataFrame([{"task": f"t{t}", "variant": v, "seed": s, "score": rng.uniform()}
+                         for v in ("m", "z") for t in range(3) for s in range(3)])
+    alone = aggregate(rows[rows["variant"] == "m"], reps=300).loc["m"]
+    joined = rows._append([{"task": "t0", "variant": "a", "seed": s, "score": rng.uniform()} for s in range(3)])
+    shuffled = joined.sample(frac=1.0, random_state=int(rng.integers(1 << 30)))
+    assert aggregate(shuffled, reps=300).loc["m"].to_dict() == pytest.approx(alone.to_dict())
+    assert improvement(shuffled, "m", "z", reps=300) == pytest.approx(improvement(rows, "m", "z", reps=300))
+    # The interval of the mean of task means against a stratified bootstrap by hand (numpy).
+    m = rows[rows["variant"] == "m"]
+    tasks = [m.loc[m["task"] == t, "score"].to_numpy() for t in ("t0", "t1", "t2")]
+    draws = np.mean([t[rng.integers(len(t), size=(4000, len(t)))].mean(axis=1) for t in tasks], axis=0)
+    by_hand = np.percentile(draws, [2.5, 97.5])
+    table = aggregate(m, reps=4000).loc["m"]
+    assert [table["mean_low"], table["mean_high"]] == pytest.approx(by_hand, abs=0.03)
+
 def test_episode_arrays_are_the_mixture_on_the_visited_states(sweep):
     run = sweep / "dmc-cartpole-swingup" / "mix" / "seed_0"
     T = 20

@@ -8,7 +8,7 @@ Read top to bottom:
     usage.py      selector usage over training per component
     episode.py    one deterministic episode: selector probabilities and actions (paper Figure 2)
     embedding.py  t-SNE of the visited states, coloured by the most probable component
-    aggregate.py  IQM / median / mean across tasks with stratified-bootstrap CIs (rliable)
+    aggregate.py  IQM / median / mean across tasks with stratified-bootstrap CIs (arch, seeded)
     report.py     everything above into SWEEP/report/ (``hmp report``)
     study.py      several sweeps as the paper's figures, from a study file (``hmp report STUDY.toml``)
     plotting.py   matplotlib on the Agg backend, one colour per component

@@ -1,5 +1,6 @@
 """Across tasks, per variant: interquartile mean (IQM), median and mean of normalised scores
-(scores.py), with stratified-bootstrap confidence intervals from rliable (Agarwal et al., 2021).
+(scores.py), with stratified-bootstrap confidence intervals as rliable draws them (Agarwal et al.,
+2021).
 
 - IQM: the mean of the middle 50% of all the variant's run scores, pooled over tasks (the 25%
   trimmed mean, ``rliable.metrics.aggregate_iqm``);
@@ -13,24 +14,38 @@ was run on: ``tasks`` says how many.
 same task (ties count half), averaged over tasks, with a bootstrap CI that resamples each
 variant's runs within each task independently (rliable's probability_of_improvement, which takes
 equal run counts; this one takes any).
+
+The bootstrap is arch's IndependentSamplesBootstrap, the class rliable's stratified bootstrap
+builds on, called directly: rliable's draws its indices from NumPy's global random state and
+ignores the one it is handed, so its intervals changed from one call to the next. Here each
+variant (or pair) draws from its own generator, seeded by ``seed`` and its name, on its scores
+sorted within each task: an interval depends only on that variant's scores, not on the other
+variants in a report, the order its runs were found, or what ran before in the process.
 """
 from __future__ import annotations
 
-import warnings
+import zlib
 
 import numpy as np
 import pandas as pd
-from rliable import library, metrics
+from arch.bootstrap import IndependentSamplesBootstrap
+from rliable import metrics
 
 STATISTICS = ("iqm", "median", "mean")
 
 
 def _interval_estimates(score_dict: dict, statistic, reps: int, confidence: float, seed: int):
-    """rliable's stratified-bootstrap point estimates and CIs of ``statistic`` per key."""
-    with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch now deprecates
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        return library.get_interval_estimates(score_dict, statistic, reps=reps, confidence_interval_size=confidence,
-                                              random_state=np.random.RandomState(seed))
+    """``score_dict``: key -> score arrays, one per task [runs_k]. Point estimates of
+    ``statistic`` and their percentile-bootstrap ``confidence`` intervals [2, ...] per key,
+    resampling runs within each task."""
+    points, intervals = {}, {}
+    for key, tasks in score_dict.items():
+        tasks = [np.sort(t) for t in tasks]  # the statistic ignores order; the resample then does too
+        generator = np.random.default_rng([seed, zlib.crc32(key.encode())])
+        bootstrap = IndependentSamplesBootstrap(*tasks, seed=generator)
+        points[key] = statistic(*tasks)
+        intervals[key] = bootstrap.conf_int(statistic, reps=reps, method="percentile", size=confidence)
+    return points, intervals
 
 
 def _statistics(*tasks: np.ndarray) -> np.ndarray:

@@ -211,7 +211,7 @@ def _markdown(results: dict) -> str:
                 lines += [f"![t-SNE {f['variant']}]({f['tsne_png']})", ""]
     lines += ["## Aggregate over tasks", "",
               f"Normalised scores; IQM over all runs, median and mean of the per-task means; 95% stratified-bootstrap "
-              f"confidence intervals (rliable, {results['bootstrap_reps']} replications).", "",
+              f"confidence intervals (seeded, {results['bootstrap_reps']} replications).", "",
               *table_head("| variant | tasks | runs | IQM [95% CI] | median [95% CI] | mean [95% CI] |")]
     for variant, a in results["aggregate"].items():
         cells = [f"{a[s]:.3f} [{a[s + '_low']:.3f}, {a[s + '_high']:.3f}]" for s in ("iqm", "median", "mean")]
@@ -238,7 +238,7 @@ def add_arguments(parser) -> None:
 def require_extras() -> None:
     """One line naming the pip install when a library of the report is missing."""
     from hmp.extras import require
-    for module in ("pandas", "matplotlib", "rliable", "sklearn"):
+    for module in ("pandas", "matplotlib", "rliable", "arch", "sklearn"):
         require(module, "report", "the report")
 
 

@@ -362,7 +362,7 @@ def _markdown(results: dict) -> str:
              "mean-over-seeds curve. Finished: seeds that reached their step count; a row with fewer is still "
              "training, at the steps shown. Comparisons use finished runs only: the IQM of normalised scores "
              f"(dmc and anymal: return / 1000; others: / the best variant's mean) with 95% stratified-bootstrap "
-             f"CIs ({results['bootstrap_reps']} replications, rliable), and the probability that a run of the "
+             f"CIs ({results['bootstrap_reps']} replications, seeded), and the probability that a run of the "
              "mixture beats a run of the other variant on the same task, averaged over tasks.", ""]
     for figure in results["figures"]:
         lines += [f"## {figure['title']}", ""]
