@@ -1,7 +1,8 @@
 """The run folder: resolved config, metrics CSVs, learning-curve plot, parameters.
 
     config.json      the full resolved RunConfig, the environment spec and the code that ran it
-                     (``code_version``: hmp's version, its git commit, whether hmp/ was modified)
+                     (``code_version``: hmp's version, its git commit, whether hmp/ was modified),
+                     and under "resumed" the code and env step of each ``hmp train --resume``
     metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
     learning_curve.png
     params.msgpack   final target policy and critic (what `hmp eval` loads), framed like the
@@ -215,13 +216,24 @@ def write_config(run: Path, config: RunConfig, spec) -> None:
     atomic_write(run / CONFIG, json.dumps(data, indent=2).encode())
 
 
+def record_resume(run: Path, env_steps: int, code: dict) -> None:
+    """Add to config.json's "resumed" list the code (code_version) a resume runs on and the env
+    step it continues from, so that a run that changed code midway says so."""
+    path = Path(run) / CONFIG
+    data = json.loads(path.read_text())
+    data["resumed"] = data.get("resumed", []) + [{"env_steps": env_steps, **code}]
+    atomic_write(path, json.dumps(data, indent=2).encode())
+
+
 @dataclasses.dataclass(frozen=True)
 class ConfigFile:
-    """What a run's config.json holds: its config, its environment's spec (EnvSpec as a dict) and
-    the code_version it ran on ({} for runs from before it was recorded)."""
+    """What a run's config.json holds: its config, its environment's spec (EnvSpec as a dict),
+    the code_version it started on ({} for runs from before it was recorded) and one entry per
+    resume (record_resume: env_steps and code_version)."""
     config: RunConfig
     env_spec: dict
     code: dict
+    resumed: tuple = ()
 
 
 def read_config(run: Path) -> ConfigFile:
@@ -230,7 +242,8 @@ def read_config(run: Path) -> ConfigFile:
         raise ValueError(f"{run} is not a run folder (no {CONFIG})")
     try:
         data = json.loads(path.read_text())
-        return ConfigFile(from_dict(RunConfig, data["run"]), data["env_spec"], data.get("code", {}))
+        return ConfigFile(from_dict(RunConfig, data["run"]), data["env_spec"], data.get("code", {}),
+                          tuple(data.get("resumed", ())))
     except (json.JSONDecodeError, KeyError, TypeError) as error:
         raise ValueError(f"{path} is not a readable run config ({type(error).__name__}: {error})") from None
 

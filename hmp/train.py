@@ -238,12 +238,16 @@ class _Training:
 
     def open_folders(self):
         """The first writes, once a signal checkpoints instead of killing the run: a new run's config
-        and metrics file, or a resumed run's metrics cut back to its checkpoint's rows."""
+        and metrics file, or a resumed run's metrics cut back to its checkpoint's rows and the code
+        it resumes on noted in its config."""
+        code = run_dir.code_version() if self.resume is not None else None
         for seed in self.seeds:
             if self.resume is None:
                 seed.run.mkdir(parents=True, exist_ok=True)
                 run_dir.clear(seed.run)
                 run_dir.write_config(seed.run, seed.config, self.spec)
+            else:
+                run_dir.record_resume(seed.run, seed.loop.env_steps, code)
             loggers = open_loggers(seed.config.log, seed.run, seed.config)  # after the clear: they write files
             rows = seed.loop.rows if self.resume is not None else None
             seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, rows, loggers)

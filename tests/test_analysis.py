@@ -388,6 +388,8 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
         data["code"] = {"hmp": "0.1.0", "commit": "1234567", "modified": "balance/mix/seed_0" in str(config)}
         if "balance/single/seed_0" in str(config):
             del data["code"]
+        if "swingup/mix/seed_2" in str(config):  # resumed on other code: listed too
+            data["resumed"] = [{"env_steps": 10, "hmp": "0.1.0", "commit": "7654321", "modified": False}]
         config.write_text(json.dumps(data))
     (tmp_path / "study.toml").write_text(STUDY)
     path = write_study(tmp_path / "study.toml", tmp_path / "out", reps=300, max_steps=10)
@@ -418,7 +420,7 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
         ("sweep-a", "abc1234", True), ("later", "def5678", False)]
     assert figure["sweeps"][0]["trials_finished"] == 3 and figure["sweeps"][0]["trials"] == 4
     assert figure["sweeps"][0]["runs_starting"] == 1 and "late" not in figure["tasks"]["dmc:cartpole-swingup"]["variants"]
-    assert "| sweep-a | `1234567`, `1234567+modified`, `abc1234` | 3 of 4 (1 run starting) |" in markdown
+    assert "| sweep-a | `1234567`, `1234567+modified`, `7654321`, `abc1234` | 3 of 4 (1 run starting) |" in markdown
     assert "| later | `def5678` | not started | |" in markdown
     assert "hmp sweep x --tasks dmc:cartpole-swingup dmc:cartpole-balance --seeds 0,1,2 --steps 2000" in markdown
     for (task, variant), returns in RETURNS.items():

@@ -149,6 +149,8 @@ def test_sigterm_checkpoints_at_episode_end_and_resume_is_bit_exact(reference, t
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
     assert_same_run(reference, run)
     assert_replay_is_prefix(saved, checkpoint.load(reference))
+    recorded = run_dir.read_config(run)  # the start's code, and the resume's with the step it continued from
+    assert recorded.code == run_dir.code_version() and recorded.resumed == ({"env_steps": 2000, **recorded.code},)
 
 
 def test_sigkill_midway_then_resume_is_bit_exact(reference, tmp_path):

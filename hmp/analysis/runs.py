@@ -29,6 +29,7 @@ class Run:
     config: RunConfig
     env_spec: dict  # EnvSpec as a dict: name, obs_dim, action_dim, episode_steps
     code: dict  # run_dir.code_version as recorded ({} for runs from before it was)
+    resumed: tuple = ()  # per resume: env_steps and the code_version it ran on (run_dir.record_resume)
 
     @property
     def labels(self) -> list[str]:
@@ -58,7 +59,8 @@ def find_runs(folder) -> list[Run]:
         config = recorded.config
         seeded = re.fullmatch(r"seed_\d+", path.parent.name)
         variant = path.parent.parent.name if seeded else config.preset
-        runs.append(Run(path.parent, config.env, variant, config.seed, config, recorded.env_spec, recorded.code))
+        runs.append(Run(path.parent, config.env, variant, config.seed, config, recorded.env_spec, recorded.code,
+                        recorded.resumed))
     runs.sort(key=lambda r: (r.task, r.variant, r.seed))
     for a, b in zip(runs, runs[1:]):
         if (a.task, a.variant) != (b.task, b.variant):

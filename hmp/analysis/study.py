@@ -270,7 +270,8 @@ def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: in
     started = [s for s in records if s["started"]]
     for s in started:  # a run that has just started has no evaluation row yet: counted, not read
         s["runs_starting"] = len(sweeps.runs(s["sweep"])) - len(sweeps.evaluated(s["sweep"]))
-        s["run_commits"] = sorted({_commit(r.code, s["commit"]) for r in sweeps.runs(s["sweep"])})
+        s["run_commits"] = sorted({_commit(code, s["commit"]) for r in sweeps.runs(s["sweep"])
+                                   for code in (r.code, *r.resumed)})
     runs = [run for s in started for run in sweeps.evaluated(s["sweep"])]
     entry = {"name": figure.name, "title": figure.title, "mixture": figure.mixture, "against": list(figure.against),
              "sweeps": records, "tasks": {}, "comparisons": [], "png": None, "usage": []}
