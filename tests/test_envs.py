@@ -112,6 +112,22 @@ def test_anymal_stands_at_zero_action():
     assert step.obs[8] == pytest.approx(-1.0, abs=0.01)  # gravity straight down the base's z
 
 
+def test_anymal_observes_the_base_as_it_is_after_the_step():
+    """Velocity and gravity in the base frame from the state the step ended in: the rotation of
+    the base's quaternion (by hand, numpy), not the pose one substep earlier."""
+    env = AnymalEnv("walk", seed=0)
+    env.reset()
+    rng = np.random.default_rng()
+    for _ in range(20):
+        obs = env.step(rng.uniform(-1, 1, 12)).obs
+        w, x, y, z = env._data.qpos[3:7]
+        rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        np.testing.assert_allclose(obs[6:9], -rot[2], atol=1e-6)
+        np.testing.assert_allclose(obs[0:3], 2.0 * rot.T @ env._data.qvel[:3], atol=1e-5)
+
+
 def test_anymal_pose_is_left_right_symmetric():
     env = AnymalEnv("walk", seed=0)
     data = env._data

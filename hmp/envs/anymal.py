@@ -113,8 +113,12 @@ class AnymalEnv:
         return self._observe()
 
     def _base_frame(self):
-        """(linear velocity, angular velocity, gravity direction), all in the base frame."""
-        rot = self._data.xmat[1].reshape(3, 3)  # body 1 is the base; columns are its axes in world
+        """(linear velocity, angular velocity, gravity direction), all in the base frame, at the
+        current state: the base's rotation from its quaternion in qpos (after ``mj_step`` the
+        body's ``xmat`` still holds the pose at the start of the last substep)."""
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, self._data.qpos[3:7])
+        rot = rot.reshape(3, 3)  # columns: the base's axes in the world frame
         return rot.T @ self._data.qvel[:3], self._data.qvel[3:6].copy(), -rot[2]
 
     def _observe(self) -> np.ndarray:
