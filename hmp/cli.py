@@ -250,20 +250,13 @@ def _run_training(configs, runs: list[Path], args, resume=None) -> int:
 def _eval(args) -> int:
     import jax
     import numpy as np
-    from hmp import run_dir
-    from hmp.actor import Actor
-    from hmp.envs import make_env
-    from hmp.evaluate import run_episodes
-    from hmp.networks import build_networks
+    from hmp.evaluate import load_saved, run_episodes
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
-    run = Path(args.run)
-    config = run_dir.read_config(run).config
-    env = make_env(config.env, args.seed, config.action_repeat)
-    mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
-    params = run_dir.load_policy_params(run, policy_net, env.spec.obs_dim)
+    saved = load_saved(Path(args.run), args.seed)
+    config, env, mixture, params = saved.config, saved.env, saved.mixture, saved.params
     rule = args.action or config.eval_action
-    policy = Actor(mixture, policy_net).make_policy(rule)
+    policy = saved.actor.make_policy(rule)
     if args.zero_action:
         policy = lambda params, obs, key, t: (np.zeros(env.spec.action_dim, np.float32), 0)  # noqa: E731
     recorder = None

@@ -1,12 +1,44 @@
-"""Evaluation episodes, acting by one of the rules of ``Actor.make_policy`` (mode, mean, sample)."""
+"""Evaluation episodes, acting by one of the rules of ``Actor.make_policy`` (mode, mean, sample),
+and a run folder's saved policy loaded to act (``load_saved``)."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import jax
 import numpy as np
 
-from hmp.actor import component_usage
+from hmp import run_dir
+from hmp.actor import Actor, component_usage
+from hmp.config import RunConfig
+from hmp.envs import make_env
+from hmp.envs.base import Env
+from hmp.mixture import Mixture
+from hmp.networks import Policy, build_networks
+
+
+@dataclasses.dataclass(frozen=True)
+class SavedAgent:
+    """A finished run's policy with a fresh environment of its task: what ``hmp eval``, the
+    Figure 2 episode view and analysis scripts act with."""
+    config: RunConfig
+    env: Env  # seeded with the ``seed`` given to load_saved
+    mixture: Mixture
+    policy_net: Policy
+    params: dict  # the saved target policy's parameters
+
+    @property
+    def actor(self) -> Actor:
+        return Actor(self.mixture, self.policy_net)
+
+
+def load_saved(run: Path, seed: int) -> SavedAgent:
+    """The run folder's config and params.msgpack, and an environment of its task seeded ``seed``
+    (with the run's action repeat)."""
+    config = run_dir.read_config(run).config
+    env = make_env(config.env, seed, config.action_repeat)
+    mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
+    return SavedAgent(config, env, mixture, policy_net, run_dir.load_policy_params(run, policy_net, env.spec.obs_dim))
 
 
 @dataclasses.dataclass(frozen=True)

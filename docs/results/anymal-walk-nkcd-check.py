@@ -9,6 +9,11 @@ rule (the mode of the most probable component) and 3 sampled, their lengths in d
 the action repeat of 2) and returns; then, at the 201 states of a zero-action rollout (the robot
 standing), the Kumaraswamy's median shapes per joint and the share of (state, joint) pairs with a
 shape below 1, where its mode is an end of the range. Output: anymal-walk-nkcd-check.txt.
+
+The output was written with the ANYmal environment of the runs' code (9a5f56c, as at 7c393d7).
+Since 27f04d7 the environment observes the base's orientation one physics substep later (from
+its quaternion), so on main the episodes, which the policy was trained on the old observation
+for, come out differently; the shapes at the standing states do not.
 """
 from __future__ import annotations
 
@@ -19,20 +24,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmp import run_dir
-from hmp.actor import Actor
-from hmp.envs import make_env
-from hmp.evaluate import run_episodes
-from hmp.networks import build_networks
+from hmp.evaluate import load_saved, run_episodes
 
 folder = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs/i13/fig4-anymal/anymal-walk") / "hmp-nkcd"
 for seed in range(3):
     run = folder / f"seed_{seed}"
-    config = run_dir.read_config(run).config
-    env = make_env(config.env, 0, config.action_repeat)
-    mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
-    params = run_dir.load_policy_params(run, policy_net, env.spec.obs_dim)
-    actor = Actor(mixture, policy_net)
+    saved = load_saved(run, 0)
+    config, env, mixture, policy_net, params, actor = (saved.config, saved.env, saved.mixture, saved.policy_net,
+                                                        saved.params, saved.actor)
     mode = run_episodes(env, actor.make_policy("mode"), params, 3, mixture.num_components)
     sampled = run_episodes(env, actor.make_policy("sample"), params, 3, mixture.num_components, jax.random.PRNGKey(1))
     observations = [env.reset()]

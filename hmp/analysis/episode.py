@@ -17,12 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmp import run_dir
-from hmp.actor import Actor
 from hmp.analysis.plotting import component_colors, plt, save
 from hmp.analysis.runs import component_labels
-from hmp.envs import make_env
-from hmp.networks import build_networks
+from hmp.evaluate import load_saved
 
 EVAL_SEED = 12345  # the environment seed of `hmp eval`
 
@@ -43,11 +40,9 @@ def record_episodes(run, episodes: int = 1, seed: int = EVAL_SEED, max_steps: in
     environment seeded with ``seed``; ``max_steps`` cuts each after that many agent steps."""
     if episodes < 1 or (max_steps is not None and max_steps < 1):
         raise ValueError(f"episodes and max_steps must be >= 1, got {episodes} and {max_steps}")
-    config = run_dir.read_config(run).config
-    env = make_env(config.env, seed, config.action_repeat)
-    mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
-    params = run_dir.load_policy_params(run, policy_net, env.spec.obs_dim)
-    act = Actor(mixture, policy_net).make_policy(config.eval_action)
+    saved = load_saved(run, seed)
+    config, env, mixture, policy_net, params = saved.config, saved.env, saved.mixture, saved.policy_net, saved.params
+    act = saved.actor.make_policy(config.eval_action)
     greedy = lambda params, obs: act(params, obs, None, 0)  # noqa: E731  (deterministic: no key)
 
     @jax.jit
