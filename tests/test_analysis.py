@@ -211,7 +211,6 @@ def test_aggregate_iqm_median_mean_against_numpy():
     assert aggregate(by_hand, reps=50).loc["h", "iqm"] == pytest.approx(3.5)
 
 
-
 def test_a_variants_intervals_ignore_other_variants_and_row_order():
     """A report's intervals for one variant must not move when another variant's runs join it or
     when runs are listed in another order (same seed, same scores, same interval)."""
@@ -219,7 +218,8 @@ def test_a_variants_intervals_ignore_other_variants_and_row_order():
     rows = pd.DataFrame([{"task": f"t{t}", "variant": v, "seed": s, "score": rng.uniform()}
                          for v in ("m", "z") for t in range(3) for s in range(3)])
     alone = aggregate(rows[rows["variant"] == "m"], reps=300).loc["m"]
-    joined = rows._append([{"task": "t0", "variant": "a", "seed": s, "score": rng.uniform()} for s in range(3)])
+    joined = pd.concat([rows, pd.DataFrame([{"task": "t0", "variant": "a", "seed": s, "score": rng.uniform()}
+                                            for s in range(3)])])
     shuffled = joined.sample(frac=1.0, random_state=int(rng.integers(1 << 30)))
     assert aggregate(shuffled, reps=300).loc["m"].to_dict() == pytest.approx(alone.to_dict())
     assert improvement(shuffled, "m", "z", reps=300) == pytest.approx(improvement(rows, "m", "z", reps=300))
