@@ -16,6 +16,7 @@ os.environ.setdefault("MENAGERIE_ROOT", str(Path(__file__).resolve().parents[2] 
 from hmp.cli import main  # noqa: E402
 from hmp.envs import FAMILIES, list_envs, make_env  # noqa: E402
 from hmp.envs.anymal import NOMINAL_HEIGHT, STAND, AnymalEnv  # noqa: E402
+from hmp.envs.base import Step  # noqa: E402
 from hmp.envs.gym import GymEnv  # noqa: E402
 
 EXAMPLES = {  # name -> (obs_dim, action_dim, episode_steps)
@@ -242,7 +243,6 @@ class Scripted:
         return np.zeros(2, np.float32)
 
     def step(self, action):
-        from hmp.envs.base import Step
         self.t += 1
         return Step(np.zeros(2, np.float32), *self.script(self.episode, self.t))
 
