@@ -113,6 +113,14 @@ def test_anymal_stands_at_zero_action():
     assert step.obs[8] == pytest.approx(-1.0, abs=0.01)  # gravity straight down the base's z
 
 
+def quaternion_rotation(q) -> np.ndarray:
+    """The rotation matrix of a unit quaternion (w, x, y, z), by hand."""
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
 def test_anymal_observes_the_base_as_it_is_after_the_step():
     """Velocity and gravity in the base frame from the state the step ended in: the rotation of
     the base's quaternion (by hand, numpy), not the pose one substep earlier."""
@@ -121,12 +129,39 @@ def test_anymal_observes_the_base_as_it_is_after_the_step():
     rng = np.random.default_rng()
     for _ in range(20):
         obs = env.step(rng.uniform(-1, 1, 12)).obs
-        w, x, y, z = env._data.qpos[3:7]
-        rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        rot = quaternion_rotation(env._data.qpos[3:7])
         np.testing.assert_allclose(obs[6:9], -rot[2], atol=1e-6)
         np.testing.assert_allclose(obs[0:3], 2.0 * rot.T @ env._data.qvel[:3], atol=1e-5)
+
+
+@pytest.mark.parametrize("task, target", [("walk", 0.5), ("run", 1.0)])
+def test_anymal_reward_is_the_product_of_the_factors_it_reports(task, target):
+    """Each factor in info, by hand from the state after the step (the module docstring's
+    formulas: a Gaussian tolerance of value 0.1 at its margin is 0.1 ** (distance / margin) ** 2),
+    and the reward their product."""
+    env = AnymalEnv(task, seed=0)
+    env.reset()
+    model, data, rng = env._model, env._data, np.random.default_rng()
+    low, high = model.jnt_range[1:].T  # the 12 leg joints (joint 0 is the free base)
+    soft_low, soft_high = low + 0.05 * (high - low), high - 0.05 * (high - low)
+    for _ in range(30):
+        step = env.step(rng.uniform(-1, 1, 12))
+        rot = quaternion_rotation(data.qpos[3:7])
+        v = rot.T @ data.qvel[:3]
+        joints = data.qpos[7:]
+        expected = {
+            "reward_move": 0.1 ** ((v[0] - target) / target) ** 2,
+            "reward_upright": (1 + rot[2, 2]) / 2,
+            "reward_steady": 0.5 ** (v[1] ** 2 + data.qvel[5] ** 2),
+            "reward_effort": 1 - 0.1 * np.mean((data.actuator_force / 80.0) ** 2),
+            "reward_limits": 1 - 0.1 * np.mean((joints < soft_low) | (joints > soft_high)),
+        }
+        for name, value in expected.items():
+            assert step.info[name] == pytest.approx(value, rel=1e-6, abs=1e-9), name
+        assert step.reward == pytest.approx(np.prod(list(expected.values())), rel=1e-6)
+        assert step.info["forward_velocity"] == pytest.approx(v[0])
+        if step.terminated:
+            env.reset()
 
 
 def test_anymal_pose_is_left_right_symmetric():

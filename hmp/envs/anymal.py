@@ -25,6 +25,9 @@ Reward, in [0, 1], the product of three ``dm_control`` tolerance terms and two s
   steady  = 1 when sqrt(v_y^2 + yaw_rate^2) = 0, Gaussian falling to 0.5 at 1
   effort  = 1 - 0.1 * mean_j (torque_j / 80 N m)^2                    (in [0.9, 1])
   limits  = 1 - 0.1 * share of joints within 5% of an end of their range (in [0.9, 1])
+``info`` holds the forward speed v_x (``forward_velocity``) and each factor (``reward_move``, ...),
+which evaluation logs as its mean over steps (metrics.csv ``eval_info/reward_move``, ...): where a
+return falls short, they say which factor it lost.
 Targets: walk 0.5 m/s; run 1.0 m/s (ANYmal C's rated top speed, the top of legged_gym's command
 range). An episode *terminates* when the base falls below 0.3 m or tilts past 60 degrees, and
 is *truncated* after 1000 environment steps (20 s; 500 decisions at the action repeat of 2).
@@ -142,10 +145,12 @@ class AnymalEnv:
         effort = 1.0 - 0.1 * np.mean((self._data.actuator_force / self._torque_limit) ** 2)
         joints = self._data.qpos[7:]
         limits = 1.0 - 0.1 * np.mean((joints < self._soft_low) | (joints > self._soft_high))
-        reward = float(move * (1.0 + upright) / 2.0 * steady * effort * limits)
+        terms = {"move": move, "upright": (1.0 + upright) / 2.0, "steady": steady, "effort": effort, "limits": limits}
+        reward = float(np.prod(list(terms.values())))
         terminated = bool(self._data.qpos[2] < MIN_HEIGHT or upright < MIN_UPRIGHT)
         truncated = not terminated and self._t >= self.spec.episode_steps
-        return Step(self._observe(), reward, terminated, truncated, {"forward_velocity": float(lin[0])})
+        info = {"forward_velocity": float(lin[0])} | {f"reward_{k}": float(v) for k, v in terms.items()}
+        return Step(self._observe(), reward, terminated, truncated, info)
 
     def get_state(self) -> dict:
         """The joint-noise generator, and the episode under way: the simulation, the previous
