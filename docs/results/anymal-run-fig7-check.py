@@ -1,0 +1,50 @@
+"""Session 10's check of Figure 7's finished runs on ANYmal run: where each policy's return goes.
+
+    MENAGERIE_ROOT=../shared/menagerie python docs/results/anymal-run-fig7-check.py [SWEEP_TASK_FOLDER]
+
+SWEEP_TASK_FOLDER defaults to /work/runs/i13/fig7-anymal/anymal-run (the study's run folders; the
+committed record keeps metrics, not parameters). Per variant and seed, 5 episodes by the
+deterministic rule (the mode of the most probable component) and 5 sampled: their lengths in
+decisions (500 at the action repeat of 2, fewer where the robot falls) and returns; for the
+deterministic episodes, the mean over steps of each reward factor (the environment's
+``reward_*`` info) and the share of action dimensions at an end of [-1, 1] (|a| >= 0.99).
+Output: anymal-run-fig7-check.txt.
+
+The runs trained on 9a5f56c, whose ANYmal observation took the base's orientation one physics
+substep early; this script needs main's environment (it reports the reward factors), which
+observes the state after the step, so its episodes differ a little from those the runs'
+evaluation saw.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from hmp.evaluate import load_saved, run_episodes
+
+FACTORS = ("move", "upright", "steady", "effort", "limits")
+
+folder = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs/i13/fig7-anymal/anymal-run")
+print("deterministic: factor means over steps " + ", ".join(FACTORS) + "; share of action dims at +-1")
+for variant in ("hmp", "sigma-0.3", "sigma-3.0"):
+    for seed in range(3):
+        saved = load_saved(folder / variant / f"seed_{seed}", seed)
+        actor, mixture, env = saved.actor, saved.mixture, saved.env
+        mode_policy, saturated = actor.make_policy("mode"), []
+
+        def recorded(params, obs, key, t):
+            action, component = mode_policy(params, obs, key, t)
+            saturated.append(np.mean(np.abs(np.asarray(action)) >= 0.99))
+            return action, component
+
+        mode = run_episodes(env, recorded, saved.params, 5, mixture.num_components)
+        sampled = run_episodes(env, actor.make_policy("sample"), saved.params, 5, mixture.num_components,
+                               jax.random.PRNGKey(seed))
+        factors = " ".join(f"{mode.info['reward_' + name]:.3f}" for name in FACTORS)
+        print(f"{variant} seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
+              f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}")
+        print(f"  deterministic: factors {factors}; at +-1 {np.mean(saturated):.2f}; "
+              f"forward velocity {mode.info['forward_velocity']:.2f} m/s", flush=True)
