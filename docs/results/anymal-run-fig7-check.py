@@ -7,7 +7,8 @@ committed record keeps metrics, not parameters). Per variant and seed, 5 episode
 deterministic rule (the mode of the most probable component) and 5 sampled: their lengths in
 decisions (500 at the action repeat of 2, fewer where the robot falls) and returns; for the
 deterministic episodes, the mean over steps of each reward factor (the environment's
-``reward_*`` info) and the share of action dimensions at an end of [-1, 1] (|a| >= 0.99).
+``reward_*`` info) and the share of action dimensions at an end of [-1, 1] (|a| >= 0.99); at
+their states, each Gaussian's median scale and the share of its mean's dimensions beyond ±1.
 Output: anymal-run-fig7-check.txt.
 
 The runs trained on 9a5f56c, whose ANYmal observation took the base's orientation one physics
@@ -21,6 +22,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from hmp.evaluate import load_saved, run_episodes
@@ -33,11 +35,12 @@ for variant in ("hmp", "sigma-0.3", "sigma-3.0"):
     for seed in range(3):
         saved = load_saved(folder / variant / f"seed_{seed}", seed)
         actor, mixture, env = saved.actor, saved.mixture, saved.env
-        mode_policy, saturated = actor.make_policy("mode"), []
+        mode_policy, saturated, states = actor.make_policy("mode"), [], []
 
         def recorded(params, obs, key, t):
             action, component = mode_policy(params, obs, key, t)
             saturated.append(np.mean(np.abs(np.asarray(action)) >= 0.99))
+            states.append(obs)
             return action, component
 
         mode = run_episodes(env, recorded, saved.params, 5, mixture.num_components)
@@ -47,4 +50,9 @@ for variant in ("hmp", "sigma-0.3", "sigma-3.0"):
         print(f"{variant} seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
               f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}")
         print(f"  deterministic: factors {factors}; at +-1 {np.mean(saturated):.2f}; "
-              f"forward velocity {mode.info['forward_velocity']:.2f} m/s", flush=True)
+              f"forward velocity {mode.info['forward_velocity']:.2f} m/s")
+        components = saved.policy_net.apply(saved.params, jnp.asarray(np.stack(states)))["components"]  # [S, 12] each
+        print("  at those states: " + "; ".join(
+            f"{head.kind} {i} (sigma_ini {head.sigma_ini}) median scale {np.median(c['scale']):.3f}, "
+            f"mean beyond +-1 {np.mean(np.abs(np.asarray(c['mean'])) > 1):.2f}"
+            for i, (head, c) in enumerate(zip(saved.config.agent.components, components))), flush=True)
