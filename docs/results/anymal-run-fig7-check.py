@@ -3,7 +3,8 @@
     MENAGERIE_ROOT=../shared/menagerie python docs/results/anymal-run-fig7-check.py [SWEEP_TASK_FOLDER]
 
 SWEEP_TASK_FOLDER defaults to /work/runs/i13/fig7-anymal/anymal-run (the study's run folders; the
-committed record keeps metrics, not parameters). Per variant and seed, 5 episodes by the
+committed record keeps metrics, not parameters); any sweep's anymal-run folder will do. Per
+variant (its sub-folders) and seed, 5 episodes by the
 deterministic rule (the mode of the most probable component) and 5 sampled: their lengths in
 decisions (500 at the action repeat of 2, fewer where the robot falls) and returns; for the
 deterministic episodes, the mean over steps of each reward factor (the environment's
@@ -31,9 +32,10 @@ FACTORS = ("move", "upright", "steady", "effort", "limits")
 
 folder = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs/i13/fig7-anymal/anymal-run")
 print("deterministic: factor means over steps " + ", ".join(FACTORS) + "; share of action dims at +-1")
-for variant in ("hmp", "sigma-0.3", "sigma-3.0"):
-    for seed in range(3):
-        saved = load_saved(folder / variant / f"seed_{seed}", seed)
+for variant in sorted(p.name for p in folder.iterdir() if p.is_dir()):
+    for run in sorted((folder / variant).glob("seed_*")):
+        seed = int(run.name.removeprefix("seed_"))
+        saved = load_saved(run, seed)
         actor, mixture, env = saved.actor, saved.mixture, saved.env
         mode_policy, saturated, states = actor.make_policy("mode"), [], []
 
