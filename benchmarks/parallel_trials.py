@@ -26,10 +26,15 @@ import time
 from pathlib import Path
 
 
+def measuring(steps: int) -> list[str]:
+    """--set arguments for a measured run: two evaluations (their rows time the second half) of one
+    episode each, no checkpoint."""
+    return ["--set", f"eval_every={steps // 2}", "--set", "eval_episodes=1", "--set", "checkpoint_every=1000000"]
+
+
 def _command(args, out: Path) -> list[str]:
     return [sys.executable, "-m", "hmp.cli", "train", "--env", args.env, "--preset", args.preset, "--seeds", args.seeds,
-            "--steps", str(args.steps), "--set", f"eval_every={args.steps // 2}", "--set", "eval_episodes=1",
-            "--set", "checkpoint_every=1000000", "--out", str(out), "--no-progress"]
+            "--steps", str(args.steps), *measuring(args.steps), "--out", str(out), "--no-progress"]
 
 
 def _rate(folder: Path) -> float:

@@ -25,23 +25,23 @@ import tempfile
 import time
 from pathlib import Path
 
-from parallel_trials import _rate  # the same steady-rate rule: between a run's last two evaluations
+from parallel_trials import _rate, measuring  # the same runs and steady-rate rule as parallel_trials.py
+
+from hmp.run_dir import slug
 
 
 def run_sweep(args, out: Path, backend: list[str], env: dict) -> tuple[float, list[float]]:
     """(wall seconds, steady rate of each trial) of one sweep run to its end."""
     command = [sys.executable, "-m", "hmp.cli", "sweep", args.experiment, "--tasks", args.env, "--seeds", args.seeds,
-               "--steps", str(args.steps), "--variants", *args.variants, "--out", str(out),
-               "--set", f"eval_every={args.steps // 2}", "--set", "eval_episodes=1",
-               "--set", "checkpoint_every=1000000", *backend]
+               "--steps", str(args.steps), "--variants", *args.variants, "--out", str(out), *measuring(args.steps),
+               *backend]
     start = time.perf_counter()
     done = subprocess.run(command, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - start
     if done.returncode:
         tail = (done.stderr or done.stdout).strip().splitlines()
         raise SystemExit(f"sweep {' '.join(backend)} failed ({done.returncode}): {tail[-1] if tail else ''}")
-    task = args.env.replace(":", "-")
-    return wall, [_rate(out / task / variant) for variant in args.variants]
+    return wall, [_rate(out / slug(args.env) / slug(variant)) for variant in args.variants]
 
 
 def main() -> None:
