@@ -12,10 +12,12 @@ import math
 import numbers
 from typing import ClassVar, Optional
 
-from hmp.heads import DISCRETE_DENSITIES, make_head
+from hmp.heads import BOUNDED_SUPPORTS, DISCRETE_DENSITIES, make_head
 
 ACTIVATIONS = ("elu", "leaky_relu", "tanh", "relu")
 POLICY_LOSSES = ("mpo", "ddpg")
+# How the M-step credits the mixture's components (AgentConfig.credit, docs/ALGORITHM.md).
+CREDITS = ("component", "mixture")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
 # acts at a time, the paper's Figure 2 view), or "mean", the mixture's expected action sum_i piH(i|s) E_i[a].
 EVAL_ACTIONS = ("mode", "mean")
@@ -153,8 +155,20 @@ class AgentConfig:
     # How discrete heads score an action: "paper" (Eq. 9 as printed, the bin mass) or "ball" (the
     # mass / 2 delta, for the ablation); see docs/ALGORITHM.md.
     discrete_density: str = "paper"
+    # How a bounded continuous head (Kumaraswamy) scores an action outside [-1, 1]^D: "exact"
+    # (density 0, as it is) or "clip" (the density at the nearest point inside, for the ablation).
+    bounded_support: str = "exact"
+    # How the M-step credits components: "component", each fits samples of its own head and the
+    # selector the E-step's marginal over components; "mixture", every group fits the whole mixture
+    # to mixture samples (paper Eq. 8), credit by posterior share. docs/ALGORITHM.md says why.
+    credit: str = "component"
 
     def validate(self) -> None:
+        if self.bounded_support not in BOUNDED_SUPPORTS:
+            raise ValueError(f"unknown bounded_support {self.bounded_support!r}; "
+                             f"choose from {', '.join(BOUNDED_SUPPORTS)}")
+        if self.credit not in CREDITS:
+            raise ValueError(f"unknown credit {self.credit!r}; choose from {', '.join(CREDITS)}")
         if self.discrete_density not in DISCRETE_DENSITIES:
             raise ValueError(f"unknown discrete_density {self.discrete_density!r}; "
                              f"choose from {', '.join(DISCRETE_DENSITIES)}")

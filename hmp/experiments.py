@@ -129,6 +129,17 @@ DISTRACTORS = (
     HeadConfig("discrete_gaussian", n_bins=5, sigma_ini=0.1, learning_rate=1e-7),
 )
 
+# A component that cannot learn (Adam moves a weight by about the learning rate per update, so 1e-12
+# changes nothing over a run), left at its initial distribution: uniform on [-1, 1]^D for the
+# Kumaraswamy, uniform over five bins for the categorical.
+_FROZEN_KUMARASWAMY = HeadConfig("kumaraswamy", c_ini=1.0, learning_rate=1e-12)
+_FROZEN_CATEGORICAL = HeadConfig("categorical", n_bins=5, learning_rate=1e-12)
+
+
+def _credit(agent: AgentConfig, credit: str, support: str = "exact") -> AgentConfig:
+    return dataclasses.replace(agent, credit=credit, bounded_support=support)
+
+
 _EXPERIMENTS = (
     Experiment("nc", "Section 5.2, Figure 3: a narrow Gaussian (sigma 0.3) with a bang-bang categorical "
                      "(2 bins), and the Gaussian replaced by a fine categorical (9 bins)",
@@ -160,6 +171,19 @@ _EXPERIMENTS = (
                               "(experiments.DISTRACTORS): the selector has to learn to ignore them",
                {"hmp-nkcd": _NKCD, "hmp-nkcd-distractors": dataclasses.replace(
                    _NKCD, components=_NKCD.components + DISTRACTORS)}),
+    Experiment("guard", "a standard Gaussian beside a component that cannot learn (frozen at its initial, "
+                        "uniform distribution): the mixture should learn as the Gaussian alone (mpo) does; "
+                        "under each credit assignment (docs/ALGORITHM.md)",
+               {"guard-kumaraswamy": _agent(HeadConfig(), _FROZEN_KUMARASWAMY),
+                "guard-categorical": _agent(HeadConfig(), _FROZEN_CATEGORICAL),
+                "guard-kumaraswamy-mixture": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture"),
+                "guard-kumaraswamy-clip": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture", "clip"),
+                "mpo": preset("mpo")}),
+    Experiment("credit", "hmp-nkcd under each credit assignment: per component (the default), by posterior "
+                         "share of mixture samples (paper Eq. 8), and Eq. 8 with every action clipped into "
+                         "the Kumaraswamy's support",
+               {"hmp-nkcd": _NKCD, "hmp-nkcd-mixture": _credit(_NKCD, "mixture"),
+                "hmp-nkcd-clip": _credit(_NKCD, "mixture", "clip")}),
     Experiment("smoke", "mpo and hmp-nc with tiny networks and batches: tries a sweep in seconds",
                {"mpo": _tiny(*PRESETS["mpo"]), "hmp-nc": _tiny(*PRESETS["hmp-nc"])}),
 )

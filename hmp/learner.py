@@ -112,7 +112,7 @@ class Learner:
         for i, (cfg, head) in enumerate(zip(self.config.components, self.mixture.heads)):
             for g in head.groups:
                 eps = mpo.epsilon_discrete_scale if (cfg.kind == "discrete_gaussian" and g == "scale") else per_dim[g]
-                bounds[f"c{i}.{g}"] = eps
+                bounds[self.mixture.group_key(i, g)] = eps
         return bounds
 
     def init(self, key: jax.Array, obs_dim: int) -> LearnerState:
@@ -147,11 +147,20 @@ class Learner:
         # serves both the states s_t and s'_t: [2, T, B] observations, half as many kernels.
         both = self.policy_net.apply(state.target_policy, jnp.stack([batch["obs"], batch["next_obs"]]))
         target_here, target_next = (jax.tree.map(lambda x: x[k], both) for k in (0, 1))  # [T, B] params
-        sample_keys = jax.random.split(key, mpo.num_samples)
-        actions = jax.vmap(lambda k: self.mixture.sample(k, target_next)[0])(sample_keys)  # [N, T, B, D]
+        if cfg.credit == "component":  # n samples of every component's own head, in component order
+            M, n = self.mixture.num_components, self.samples_per_component()
+            each = self.mixture.sample_each(key, target_next, n)  # [M, n, T, B, D]
+            actions, drawn = each.reshape((M * n,) + each.shape[2:]), None  # [N, T, B, D], N = M n
+        else:  # N samples of the mixture, and which component drew each
+            actions, drawn = jax.vmap(lambda k: self.mixture.sample(k, target_next))(
+                jax.random.split(key, mpo.num_samples))  # [N, T, B, D], [N, T, B]
         score_samples = looped_under_vmap(self.critic_net.apply)  # seeds one after another on a CPU
         sampled_q = score_samples(state.target_critic, batch["next_obs"], actions)  # [N, T, B]
-        next_value = sampled_q.mean(axis=0)  # [T, B]
+        if cfg.credit == "component":  # V(s') = sum_i piH(i|s') mean_j Q(s', a_ij)
+            next_value = jnp.einsum("mtb,tbm->tb", sampled_q.reshape((M, n, T, B)).mean(axis=1),
+                                    jnp.exp(target_next["selector"]))
+        else:
+            next_value = sampled_q.mean(axis=0)  # [T, B]
 
         # 2. Retrace targets.
         log_rho = self.mixture.log_prob(target_here, batch["action"]) - batch["behaviour_log_prob"]  # [T, B]
@@ -171,31 +180,73 @@ class Learner:
             q_actor = self.critic_net.apply(jax.lax.stop_gradient(critic), batch["next_obs"].reshape(T * B, -1),
                                             self.mixture.mean(online))  # [T*B]
             policy_loss = -losses.masked_mean(q_actor, flat_mask)
-            temperature_loss = multiplier_loss = 0.0
-            kls, responsibility = {}, jnp.ones(1)
+            dual_loss, kls, responsibility, own_share = 0.0, {}, jnp.ones(1), jnp.ones(1)
         else:  # E-step weights on the target's samples, then the decoupled M-step
-            flat_q = sampled_q.reshape(mpo.num_samples, T * B)
-            weights, temperature_loss = losses.e_step(flat_q, duals["temperature"], mpo.epsilon, flat_mask)
-            flat_actions = actions.reshape(mpo.num_samples, T * B, -1)
-            if mpo.action_penalization:
-                penalty_weights, penalty_loss = losses.action_penalty_weights(
-                    flat_actions, duals["penalty_temperature"], mpo.epsilon_penalty, flat_mask)
-                weights, temperature_loss = weights + penalty_weights, temperature_loss + penalty_loss
-            terms = losses.decoupled_terms(self.mixture, online, flatten(target_next), flat_actions)
-            policy_loss, multiplier_loss, kls = losses.m_step(terms, weights, duals["multipliers"], self.kl_bounds(),
-                                                              flat_mask)
-            responsibility = losses.responsibilities(self.mixture, flatten(target_next), flat_actions, weights,
-                                                     flat_mask)  # [M]
+            improve = self._component_credit if cfg.credit == "component" else self._mixture_credit
+            policy_loss, dual_loss, kls, responsibility, own_share = improve(
+                online, flatten(target_next), sampled_q.reshape(-1, T * B),
+                actions.reshape((-1, T * B) + actions.shape[3:]), drawn, duals, flat_mask)
 
-        total = policy_loss + critic_loss + temperature_loss + multiplier_loss
+        total = policy_loss + critic_loss + dual_loss
         metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss, "q_mean": jnp.sum(mask * q) / jnp.sum(mask),
                    "temperature": losses.positive(duals["temperature"]),
                    "selector_usage": jnp.exp(target_next["selector"]).mean(axis=(0, 1)),  # [M]
                    "responsibility": responsibility,  # [M]
+                   "own_share": own_share,  # [M]
                    # Per-dimension KLs and multipliers are logged as their mean over dimensions.
                    **{f"kl/{k}": jnp.mean(v) for k, v in kls.items()},
                    **{f"multiplier/{k}": jnp.mean(losses.positive(v)) for k, v in duals["multipliers"].items()}}
         return total, metrics
+
+    def samples_per_component(self) -> int:
+        """n, the E-step samples each component draws under component credit: ceil(N / M), so the
+        critic scores about as many actions per state as under mixture credit."""
+        return -(-self.config.mpo.num_samples // self.mixture.num_components)
+
+    def _mixture_credit(self, online, target, q, actions, drawn, duals, mask):
+        """Eq. 8 as written: every group fits the whole mixture to the N mixture samples.
+
+        online, target: mixture parameters over the T*B states; q [N, T*B]; actions [N, T*B, D];
+        drawn [N, T*B] the component that drew each sample; mask [T*B].
+        Returns the policy loss, the dual loss (temperatures and multipliers), the mean KLs per
+        group, the responsibilities [M] and each component's share of its own samples [M].
+        """
+        mpo = self.config.mpo
+        weights, dual_loss = losses.e_step(q, duals["temperature"], mpo.epsilon, mask)
+        if mpo.action_penalization:
+            penalty_weights, penalty_loss = losses.action_penalty_weights(
+                actions, duals["penalty_temperature"], mpo.epsilon_penalty, mask)
+            weights, dual_loss = weights + penalty_weights, dual_loss + penalty_loss
+        terms = losses.decoupled_terms(self.mixture, online, target, actions)
+        policy_loss, multiplier_loss, kls = losses.m_step(terms, weights, duals["multipliers"], self.kl_bounds(), mask)
+        return (policy_loss, dual_loss + multiplier_loss, kls,
+                losses.responsibilities(self.mixture, target, actions, weights, mask),
+                losses.own_sample_shares(self.mixture, target, actions, drawn.reshape(q.shape), mask))
+
+    def _component_credit(self, online, target, q, actions, drawn, duals, mask):
+        """Each component fits its own n samples; the selector fits q(i|s) (losses.component_e_step).
+
+        The same arguments and results as ``_mixture_credit``; here q [M n, T*B] and actions
+        [M n, T*B, D] hold component i's samples in rows i n to (i + 1) n, and drawn is unused.
+        """
+        mpo, M = self.config.mpo, self.mixture.num_components
+        q, actions = q.reshape((M, -1) + q.shape[1:]), actions.reshape((M, -1) + actions.shape[1:])
+        selector_target, weights, dual_loss = losses.component_e_step(
+            q, target["selector"], duals["temperature"], mpo.epsilon, mask)
+        if mpo.action_penalization:  # the out-of-bounds cost's E-step, on the same joint
+            cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)  # [M, n, T*B]
+            penalty_target, penalty_weights, penalty_loss = losses.component_e_step(
+                cost, target["selector"], duals["penalty_temperature"], mpo.epsilon_penalty, mask)
+            selector_target, weights = selector_target + penalty_target, weights + penalty_weights
+            dual_loss = dual_loss + penalty_loss
+        term_weights = {"selector": selector_target} | {
+            self.mixture.group_key(i, g): weights[i] for i, head in enumerate(self.mixture.heads) for g in head.groups}
+        terms = losses.component_terms(self.mixture, online, target, actions)
+        policy_loss, multiplier_loss, kls = losses.m_step(terms, term_weights, duals["multipliers"], self.kl_bounds(),
+                                                          mask)
+        responsibility = losses.masked_mean(selector_target.T, mask)  # [M], sums to 1 (2 with the penalty)
+        return (policy_loss, dual_loss + multiplier_loss, kls, responsibility / jnp.sum(responsibility),
+                jnp.ones(M))
 
     def update(self, state: LearnerState, batch: dict) -> tuple[LearnerState, dict]:
         key, step_key = jax.random.split(state.key)

@@ -1,9 +1,20 @@
 """MPO policy-improvement losses for a mixture: E-step temperature dual and decoupled M-step.
 
 Shape legend: N action samples per state, B states (any flattened batch), D action dims,
-M mixture components. Dual variables are stored unconstrained and used as softplus(x) + 1e-8.
-KL direction: KL(target || online), as the reference MPO does in its M-step. Every component group
-is constrained per action dimension (one multiplier and bound each, [D]); the selector has one.
+M mixture components, n samples per component. Dual variables are stored unconstrained and used
+as softplus(x) + 1e-8. KL direction: KL(target || online), as the reference MPO does in its M-step.
+Every component group is constrained per action dimension (one multiplier and bound each, [D]); the
+selector has one.
+
+Two ways to credit the mixture's components (AgentConfig.credit, docs/ALGORITHM.md):
+- "mixture" (paper Eq. 8): N samples of the whole mixture; every group fits the mixture density
+  to all of them (``e_step``, ``decoupled_terms``), so a sample's credit goes to the components
+  by their posterior share of it.
+- "component": n samples of each component's own head; each component fits its own samples with
+  weights normalised within them, and the selector fits the E-step's marginal over components,
+  q(i|s) proportional to piH(i|s) E_{a ~ pi_i}[exp(Q(s, a) / eta)] (``component_e_step``,
+  ``component_terms``). It is MPO on the joint action (i, a), with the component's samples
+  weighted as if it acted alone.
 """
 from __future__ import annotations
 
@@ -24,6 +35,33 @@ def positive(raw: jax.Array) -> jax.Array:
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     """Mean of x [B, ...] over the states where mask [B] is 1 -> [...]."""
     return jnp.tensordot(mask, x, axes=(0, 0)) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def component_e_step(q: jax.Array, log_selector: jax.Array, raw_temperature: jax.Array, epsilon: float,
+                     mask: jax.Array):
+    """The E-step on the joint (component i, action a), from n samples of each component's head.
+
+    q [M, n, B] critic values, the n samples of component i in row i; log_selector [B, M] the
+    target selector's log piH(i|s); mask [B] valid states. The non-parametric policy is
+    q(i, a|s) proportional to piH(i|s) pi_i(a|s) exp(Q(s, a) / eta) (Eq. 4 on the joint); the
+    samples come from the uniform choice of i, so each has importance weight piH(i|s) / n against it.
+    Returns:
+      selector_target [M, B]: q(i|s), the E-step weight of component i's samples (sums to 1);
+      component_weights [M, n, B]: softmax over each component's own n samples of Q / eta, the
+        weights of an MPO E-step on that component alone;
+      loss: the temperature dual eta (epsilon + mean_B log sum_{i,j} piH(i|s) / n exp(Q_ij / eta))
+        (Eq. 5, importance-weighted), whose gradient trains eta only.
+    No gradient flows from the weights.
+    """
+    temperature = positive(raw_temperature)
+    n = q.shape[1]
+    scaled = sg(q) / temperature  # [M, n, B]
+    joint = sg(log_selector).T[:, None, :] - jnp.log(n) + scaled  # [M, n, B] log of the weights, unnormalised
+    log_norm = jax.nn.logsumexp(joint, axis=(0, 1))  # [B]
+    selector_target = sg(jnp.exp(jax.nn.logsumexp(joint, axis=1) - log_norm))  # [M, B]
+    component_weights = sg(jax.nn.softmax(scaled, axis=1))  # [M, n, B]
+    loss = temperature * (epsilon + masked_mean(log_norm, mask))
+    return selector_target, component_weights, loss
 
 
 def e_step(q: jax.Array, raw_temperature: jax.Array, epsilon: float, mask: jax.Array):
@@ -48,7 +86,7 @@ def decoupled_terms(mixture: Mixture, online: MixtureParams, target: MixturePara
     online, target: mixture parameters over B states; actions [N, B, D].
     Returns {group name: (log_prob [N, B], kl)}, kl [B] for the selector and [B, D] per dimension for
     a component's group. Each term depends on its own group only, so at online = target the
-    gradients of the terms add up to the full gradient (DESIGN-NOTES).
+    gradients of the terms add up to the full gradient (tested).
     """
     target = sg(target)
     target_logw = target["selector"]  # [B, M]
@@ -61,13 +99,34 @@ def decoupled_terms(mixture: Mixture, online: MixtureParams, target: MixturePara
         for group in head.groups:
             mixed = dict(target["components"][i], **{group: online["components"][i][group]})
             log_probs = target_log_probs.at[..., i].set(head.log_prob(mixed, actions))  # [N, B, M]
-            terms[f"c{i}.{group}"] = (jax.nn.logsumexp(target_logw + log_probs, axis=-1),
+            terms[mixture.group_key(i, group)] = (jax.nn.logsumexp(target_logw + log_probs, axis=-1),
                                       head.kl(target["components"][i], mixed))
     return terms
 
 
-def m_step(terms: dict, weights: jax.Array, raw_multipliers: dict, bounds: dict, mask: jax.Array):
+def component_terms(mixture: Mixture, online: MixtureParams, target: MixtureParams, actions: jax.Array):
+    """The decoupled terms under component credit: each component's groups scored on its own samples.
+
+    online, target: mixture parameters over B states; actions [M, n, B, D], row i drawn from
+    component i's target head. Returns {group name: (log_prob, kl)}: for the selector, log piH(i|s)
+    online as [M, B] (to be weighted by the E-step's selector target) and the categorical KL [B];
+    for group p of component i, log pi_i(a|s) with only p online on the n samples of row i, [n, B],
+    and KL(target || that head) [B, D]. Each term depends on its own group only.
+    """
+    target = sg(target)
+    terms = {"selector": (online["selector"].T, categorical_kl(target["selector"], online["selector"]))}
+    for i, head in enumerate(mixture.heads):
+        for group in head.groups:
+            mixed = dict(target["components"][i], **{group: online["components"][i][group]})
+            terms[mixture.group_key(i, group)] = (head.log_prob(mixed, actions[i]), head.kl(target["components"][i], mixed))
+    return terms
+
+
+def m_step(terms: dict, weights, raw_multipliers: dict, bounds: dict, mask: jax.Array):
     """Weighted maximum likelihood with Lagrangian KL constraints per group (Eq. 8).
+
+    terms {group: (log_prob [S, B], kl)}; weights [S, B], shared by every term, or a dict giving
+    each term its own weights (component credit: the selector's [M, B], a component's [n, B]).
 
     A component group's KL [B, D] is constrained per dimension: its multiplier is [D] and each
     dimension's state-averaged KL is held to the bound epsilon_p on its own; the selector's KL [B]
@@ -78,7 +137,8 @@ def m_step(terms: dict, weights: jax.Array, raw_multipliers: dict, bounds: dict,
     for name, (log_prob, kl) in terms.items():
         multiplier = positive(raw_multipliers[name])  # [] or [D]
         mean_kl = masked_mean(kl, mask)  # [] or [D]
-        nll = -masked_mean(jnp.sum(weights * log_prob, axis=0), mask)
+        term_weights = weights[name] if isinstance(weights, dict) else weights
+        nll = -masked_mean(jnp.sum(term_weights * log_prob, axis=0), mask)
         policy_loss += nll + jnp.sum(sg(multiplier) * mean_kl)
         dual_loss += jnp.sum(multiplier * (bounds[name] - sg(mean_kl)))
         kls[name] = mean_kl
@@ -93,11 +153,25 @@ def responsibilities(mixture: Mixture, target: MixtureParams, actions: jax.Array
     of each E-step sample a [N, B, D], averaged with the E-step weights [N, B] over samples and
     valid states. A component whose share is ~0 gets no gradient, whatever Q says.
     """
-    target = sg(target)
-    log_joint = target["selector"] + mixture.component_log_probs(target, actions)  # [N, B, M]
-    posterior = jax.nn.softmax(log_joint, axis=-1)  # [N, B, M]
     weight = weights * mask  # [N, B]
-    return jnp.einsum("nb,nbm->m", weight, posterior) / jnp.maximum(jnp.sum(weight), 1e-12)
+    return jnp.einsum("nb,nbm->m", weight, posterior(mixture, target, actions)) / jnp.maximum(jnp.sum(weight), 1e-12)
+
+
+def posterior(mixture: Mixture, target: MixtureParams, actions: jax.Array) -> jax.Array:
+    """r_i(a) = piH(i|s) pi_i(a|s) / sum_j piH(j|s) pi_j(a|s) under the target mixture: actions
+    [N, B, D] -> [N, B, M]. Zero for a component whose density is 0 at a (outside its support)."""
+    target = sg(target)
+    return jax.nn.softmax(target["selector"] + mixture.component_log_probs(target, actions), axis=-1)
+
+
+def own_sample_shares(mixture: Mixture, target: MixtureParams, actions: jax.Array, drawn: jax.Array,
+                      mask: jax.Array) -> jax.Array:
+    """Each component's share of its own samples under mixture credit -> [M]: the mean posterior
+    r_i(a) over the E-step samples a [N, B, D] that component i drew (drawn [N, B] indices), on valid
+    states. 1 means it keeps all it produced; ~0, a component starving. 0 where it drew none."""
+    own = jax.nn.one_hot(drawn, mixture.num_components) * mask[None, :, None]  # [N, B, M]
+    kept = jnp.sum(own * posterior(mixture, target, actions), axis=(0, 1))
+    return kept / jnp.maximum(jnp.sum(own, axis=(0, 1)), 1.0)
 
 
 def action_penalty_weights(actions: jax.Array, raw_temperature: jax.Array, epsilon: float, mask: jax.Array):

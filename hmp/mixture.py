@@ -61,6 +61,17 @@ class Mixture:
         means = jnp.stack([head.mean(p) for head, p in zip(self.heads, params["components"])], axis=-2)  # [..., M, D]
         return jnp.sum(jnp.exp(params["selector"])[..., None] * means, axis=-2)
 
+    @staticmethod
+    def group_key(component: int, group: str) -> str:
+        """The name of component ``component``'s parameter group ``group``: "c{i}.{group}"."""
+        return f"c{component}.{group}"
+
     def group_names(self) -> list[str]:
         """Names of the decoupled parameter groups: "selector", then "c{i}.{group}"."""
-        return ["selector"] + [f"c{i}.{g}" for i, head in enumerate(self.heads) for g in head.groups]
+        return ["selector"] + [self.group_key(i, g) for i, head in enumerate(self.heads) for g in head.groups]
+
+    def sample_each(self, key: jax.Array, params: MixtureParams, n: int) -> jax.Array:
+        """n actions from every component's own head: [M, n, ..., D] (component credit's E-step)."""
+        keys = jax.random.split(key, self.num_components)
+        return jnp.stack([jax.vmap(lambda k: head.sample(k, p))(jax.random.split(k, n))
+                          for head, k, p in zip(self.heads, keys, params["components"])])

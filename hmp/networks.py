@@ -121,9 +121,11 @@ class Critic(nn.Module):
 
 
 def build_mixture(config: AgentConfig, action_dim: int) -> Mixture:
-    """Heads as configured, discrete ones scored by ``config.discrete_density``."""
+    """Heads as configured, discrete ones scored by ``config.discrete_density``, bounded continuous
+    ones by ``config.bounded_support``."""
     return Mixture(tuple(make_head(c.kind, action_dim, sigma_ini=c.sigma_ini, c_ini=c.c_ini, n_bins=c.n_bins,
-                                   discrete_density=config.discrete_density) for c in config.components))
+                                   discrete_density=config.discrete_density, bounded_support=config.bounded_support)
+                         for c in config.components))
 
 
 def build_networks(config: AgentConfig, action_dim: int) -> tuple[Mixture, Policy, Critic]:

@@ -39,7 +39,7 @@ __all__ = ["NonFiniteError", "train", "train_seeds"]
 
 
 # Learner metrics with one value per component [M], and the metrics.csv columns they become.
-_PER_COMPONENT = {"selector_usage": "train_usage", "responsibility": "train_resp"}
+_PER_COMPONENT = {"selector_usage": "train_usage", "responsibility": "train_resp", "own_share": "train_self"}
 
 
 def _scalar_metrics(metrics: dict) -> dict:

@@ -678,9 +678,12 @@ def producible_coordinates():
 
 
 @ALL
-def test_every_head_scores_every_producible_action_finitely(kind, kw, dim):
+def test_every_head_scores_every_producible_action_safely(kind, kw, dim):
     """E-step samples, replayed actions and Retrace ratios come from the whole mixture: every head
-    must give finite log-densities and gradients on every action any head can produce."""
+    scores every action any head can produce, with finite gradients. The log-density is finite
+    wherever the head has support: everywhere for the Gaussian and (by Eq. 9's mapping) the
+    discrete heads; inside [-1, 1]^D, the ends included, for the Kumaraswamy, which gives exactly
+    -inf (density 0) to an action further outside in any dimension."""
     coords = producible_coordinates()
     rng = np.random.default_rng(13)
     ends = coords[np.abs(coords) > 0.999]
@@ -690,9 +693,42 @@ def test_every_head_scores_every_producible_action_finitely(kind, kw, dim):
     raw = rng.normal(0.0, 4.0, (N_STATE, head.raw_size()))
     raw[:2], raw[2:4] = -30.0, 30.0
     out = run(head, raw, pool=pool)
-    assert np.all(np.isfinite(out["pool"]))
+    inside = np.all(np.abs(pool) <= 1.0 + KUMA_EPS, axis=-1)  # [N_POOL, N_STATE]
+    assert inside.any() and not inside.all()
+    if kind == "kumaraswamy":
+        assert np.all(np.isfinite(out["pool"][inside]))
+        assert np.all(out["pool"][~inside] == -np.inf)
+    else:
+        assert np.all(np.isfinite(out["pool"]))
     for group, g in out["pool_grad"].items():
         assert np.all(np.isfinite(g)), group
+
+
+@pytest.mark.parametrize("dim", [1, 3])
+def test_kumaraswamy_outside_its_support_against_the_exact_value(dim):
+    """log f at fresh random actions: the float64 density inside the box (the ends moved in by
+    1e-6), -inf outside it by more than 1e-6 in any one dimension; with support "clip", every
+    action is scored at its clipped point (the ablation's former behaviour)."""
+    rng = np.random.default_rng(dim)
+    head, clipped = make_head("kumaraswamy", dim), make_head("kumaraswamy", dim, bounded_support="clip")
+    raw = rng.normal(0.0, 1.0, (N_STATE, head.raw_size()))
+    actions = rng.uniform(-0.999, 0.999, (N_POOL, N_STATE, dim))
+    out_dim = rng.integers(0, dim, (N_POOL // 2, N_STATE))
+    beyond = rng.choice([-1.0, 1.0], (N_POOL // 2, N_STATE)) * rng.uniform(1.0 + 1e-5, 3.0, (N_POOL // 2, N_STATE))
+    np.put_along_axis(actions[: N_POOL // 2], out_dim[..., None], beyond[..., None], axis=-1)
+    actions[-8:] = rng.choice([-1.0, 1.0], (8, N_STATE, dim))  # bang-bang ends: inside, moved in
+    a, b = (softplus(raw[:, :dim]) / LN2 + 1e-2, softplus(raw[:, dim:]) / LN2 + 1e-2)
+
+    def density(action):  # x as the float32 head clips it (at 1 - 1e-6 float32 and float64 differ by 1%)
+        x = np.float64(np.clip((np.float32(action) + np.float32(1)) / np.float32(2), np.float32(KUMA_EPS),
+                               np.float32(1 - KUMA_EPS)))
+        return (np.log(a * b) + (a - 1) * np.log(x) + (b - 1) * np.log1p(-(x**a)) - LN2).sum(-1)
+
+    got = run(head, raw, pool=actions)["pool"]
+    assert np.all(got[: N_POOL // 2] == -np.inf)
+    np.testing.assert_allclose(got[N_POOL // 2:], density(actions[N_POOL // 2:]), rtol=1e-4, atol=1e-3)
+    got_clip = run(clipped, raw, pool=actions)["pool"]
+    np.testing.assert_allclose(got_clip, density(actions), rtol=1e-4, atol=1e-3)
 
 
 # ----- KL ------------------------------------------------------------------------------------------

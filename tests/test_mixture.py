@@ -103,7 +103,9 @@ def ref_component_log_prob(kind, kw, raw, action):
         x32 = np.clip(((np.float32(action) + np.float32(1)) / np.float32(2)), np.float32(KUMA_EPS),
                       np.float32(1 - KUMA_EPS))
         x = np.float64(x32)
-        return (np.log(a * b) + (a - 1) * np.log(x) + (b - 1) * np.log1p(-(x**a)) - LN2).sum(-1)
+        log_density = (np.log(a * b) + (a - 1) * np.log(x) + (b - 1) * np.log1p(-(x**a)) - LN2).sum(-1)
+        # Density 0 outside [-1, 1]^D (beyond the 1e-6 tolerance at the ends) in any dimension.
+        return np.where(np.all(np.abs(action) <= 1.0 + KUMA_EPS, axis=-1), log_density, -np.inf)
     c = centres(kw["n_bins"])
     if kind == "categorical":
         log_p = special.log_softmax(raw.reshape(raw.shape[0], dim, kw["n_bins"]), -1)

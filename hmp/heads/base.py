@@ -5,7 +5,9 @@ Shape legend: ... any batch dims (states, samples), D action dims, K bins per di
 A head is a frozen dataclass holding hyperparameters only. Its *distribution parameters* are a
 dict ``{group name: array}``; each group is one decoupled KL constraint in the M-step
 (paper Eq. 8). Every head scores every action in R^D, because E-step samples, replayed actions
-and Retrace ratios come from the whole mixture (DESIGN-NOTES "supports and densities").
+and Retrace ratios come from the whole mixture: discrete heads map an action into their support
+(paper Eq. 9); a bounded continuous head gives density 0 (log -inf) outside [-1, 1]^D
+(docs/ALGORITHM.md, "Actions, supports and densities").
 """
 from __future__ import annotations
 
@@ -22,6 +24,11 @@ DELTA = 0.1
 # the bin's mass; "ball" divides it by the ball's length 2 DELTA (a density per unit action, the
 # normalisation this project used before; kept for the ablation).
 DISCRETE_DENSITIES = ("paper", "ball")
+# How a bounded continuous head (the Kumaraswamy) scores an action outside [-1, 1]^D
+# (AgentConfig.bounded_support): "exact", density 0 there, as the density is; "clip", the density
+# at the nearest point inside (every action clipped into the box first; kept for the ablation: it
+# credits the head with an unbounded Gaussian's samples beyond the bounds, docs/ALGORITHM.md).
+BOUNDED_SUPPORTS = ("exact", "clip")
 
 
 class Head(Protocol):
@@ -38,7 +45,8 @@ class Head(Protocol):
         """One action [..., D]: inside [-1, 1]^D, except the Gaussian's, which is unbounded."""
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
-        """Log-density (pseudo-density for discrete heads) of action [..., D] -> [...]."""
+        """Log-density (pseudo-density for discrete heads) of action [..., D] -> [...]; -inf where a
+        bounded continuous head's density is 0 (outside its support)."""
 
     def mode(self, params: Params) -> jax.Array:
         """Deterministic action [..., D] that maximises the (pseudo-)density."""
@@ -70,6 +78,16 @@ def nearest_bin(action: jax.Array, n_bins: int) -> jax.Array:
     """
     position = (jnp.clip(action, -1.0, 1.0) + 1.0) / 2.0 * (n_bins - 1)
     return jnp.clip(jnp.round(position), 0, n_bins - 1).astype(jnp.int32)
+
+
+def inside_box(action: jax.Array, tolerance: float) -> jax.Array:
+    """Whether action [..., D] lies in [-1 - tolerance, 1 + tolerance]^D -> bool [...]."""
+    return jnp.all(jnp.abs(action) <= 1.0 + tolerance, axis=-1)
+
+
+def check_support(support: str) -> None:
+    if support not in BOUNDED_SUPPORTS:
+        raise ValueError(f"unknown bounded_support {support!r}; choose from {', '.join(BOUNDED_SUPPORTS)}")
 
 
 def check_density(density: str) -> None:

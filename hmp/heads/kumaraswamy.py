@@ -14,10 +14,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmp.heads.base import Params, scaled_softplus
+from hmp.heads.base import Params, check_support, inside_box, scaled_softplus
 
-# Actions are clipped into the open interval before scoring: the density is 0 or infinite at the
-# ends of [0, 1] when a shape parameter differs from 1, and bang-bang heads produce exactly +-1.
+# Actions within _EPS of an end of the range move inside the open interval before scoring: the
+# density is 0 or infinite at the ends of [0, 1] when a shape parameter differs from 1, and
+# bang-bang heads produce exactly +-1. Actions further outside are outside the support (density 0)
+# under the default support "exact"; "clip" moves every action inside (the former behaviour).
 _EPS = 1e-6
 _NODES, _WEIGHTS = np.polynomial.legendre.leggauss(64)
 _U_NODES = jnp.asarray((_NODES + 1.0) / 2.0, jnp.float32)  # [Q] quadrature points in (0, 1)
@@ -51,11 +53,13 @@ class KumaraswamyHead:
 
     action_dim: int
     c_ini: float = 1.0
+    support: str = "exact"  # base.BOUNDED_SUPPORTS
     groups: tuple[str, ...] = ("a", "b")
 
     def __post_init__(self):
         if not self.c_ini > 0:
             raise ValueError(f"kumaraswamy c_ini must be > 0, got {self.c_ini}")
+        check_support(self.support)
 
     def raw_size(self) -> int:
         return 2 * self.action_dim
@@ -69,8 +73,14 @@ class KumaraswamyHead:
         return 2.0 * _inverse_cdf(params["a"], params["b"], u) - 1.0
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
+        """log f on [-1, 1]^D; -inf for an action outside the box by more than _EPS in any dimension
+        (support "exact"). The -inf is a constant branch of a where: no NaN reaches a gradient, and a
+        mixture's logsumexp gives the component zero weight for that action."""
         x = (action + 1.0) / 2.0
-        return jnp.sum(_log_density_unit(params["a"], params["b"], x) - jnp.log(2.0), axis=-1)
+        log_density = jnp.sum(_log_density_unit(params["a"], params["b"], x) - jnp.log(2.0), axis=-1)
+        if self.support == "clip":
+            return log_density
+        return jnp.where(inside_box(action, _EPS), log_density, -jnp.inf)
 
     def mode(self, params: Params) -> jax.Array:
         # The interior mode exists for a > 1 and b > 1; otherwise the density peaks at an end.

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The credit-assignment runs (docs/results/credit/): the guard against a component that cannot
+# learn and hmp-nkcd under each credit assignment, 3 seeds x 100k env steps per trial, two lanes
+# side by side (one trial each at a time). Resumable: run it again and finished trials are skipped,
+# a trial cut short resumes from its last checkpoint.
+#
+#   RUNS=DIR CODE=WORKTREE docs/results/scripts/credit.sh
+#
+# RUNS: the folder that holds the sweeps (default runs/credit). CODE: a worktree of the repository
+# at the commit under test (git worktree add CODE COMMIT), so edits made while it runs do not reach
+# the runs (default: this checkout). Stop: SIGINT each `hmp.cli sweep` (each trial checkpoints).
+set -u
+RUNS=${RUNS:-runs/credit}
+CODE=$(cd "${CODE:-$(dirname "$0")/../../..}" && pwd)
+mkdir -p "$RUNS" && cd "$RUNS"
+export MUJOCO_GL=${MUJOCO_GL:-egl} OMP_NUM_THREADS=1 PYTHONPATH=$CODE
+log() { echo "$(date -u +%FT%TZ) $*" >> driver.log; }
+sweep() {  # sweep OUT EXPERIMENT TASK VARIANT...
+  local out=$1 experiment=$2 task=$3; shift 3
+  python -m hmp.cli sweep "$experiment" --tasks "$task" --seeds 0-2 --steps 100000 --out "$out" \
+      --variants "$@" --parallel 1 >> "$out.log" 2>&1
+  log "$out $* exit $?"
+}
+log "start at $(git -C "$CODE" rev-parse --short HEAD)"
+{ sweep guard-cheetah guard dmc:cheetah-run guard-kumaraswamy guard-categorical
+  sweep guard-finger guard dmc:finger-spin guard-kumaraswamy guard-categorical mpo; } &
+{ sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd hmp-nkcd-mixture; } &
+wait
+log "all done"
