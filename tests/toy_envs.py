@@ -60,7 +60,27 @@ class ToyBroken(ToyReach):
         raise RuntimeError("the simulator licence is missing")
 
 
-for _name in ("ToyReach", "ToyDiscrete", "ToyImage", "ToyUnbounded", "ToyBroken"):
+class ToySigns(gymnasium.Env):
+    """A contextual bandit in six action dimensions: each step shows a fresh sign pattern s in
+    {-1, 1}^6 and pays mean_d s_d a_d. A policy that learns pushes its action towards s (about 0.6
+    a step for a sigma-1 Gaussian whose mean sits at s); a uniform policy earns 0 on average."""
+
+    def __init__(self):
+        self.observation_space = spaces.Box(-1, 1, (6,))
+        self.action_space = spaces.Box(-1, 1, (6,))
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.signs = self.np_random.choice([-1.0, 1.0], 6)
+        return self.signs.astype(np.float32), {}
+
+    def step(self, action):
+        reward = float(np.mean(self.signs * np.asarray(action, np.float64)))
+        self.signs = self.np_random.choice([-1.0, 1.0], 6)
+        return self.signs.astype(np.float32), reward, False, False, {}
+
+
+for _name in ("ToyReach", "ToyDiscrete", "ToyImage", "ToyUnbounded", "ToyBroken", "ToySigns"):
     gymnasium.register(f"{_name}-v0", entry_point=f"toy_envs:{_name}", max_episode_steps=50)
 
 

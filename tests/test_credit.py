@@ -1,0 +1,212 @@
+"""The mixture's credit assignment: a component that cannot learn must not take the credit for
+what another produced (docs/ALGORITHM.md, "Credit assignment").
+
+Numerical checks against float64 numpy on fresh random inputs, the posterior shares at
+initialisation against an independent computation, gradients with samples outside the box, and a
+guard: a short training of a Gaussian beside a frozen component.
+"""
+from __future__ import annotations
+
+import csv
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import special, stats
+
+from conftest import TINY
+from hmp import losses
+from hmp.cli import main
+from hmp.heads import make_head
+from hmp.mixture import Mixture
+
+M, n, B, D = 3, 5, 7, 2
+
+
+def softplus(x):
+    return np.logaddexp(0.0, x)
+
+
+# ----- the E-step on the joint (component, action) ----------------------------------------------
+@jax.jit
+def component_e_step_eval(q, log_selector, raw, epsilon, mask):
+    selector_target, weights, loss = losses.component_e_step(q, log_selector, raw, epsilon, mask)
+    grad = jax.grad(lambda r: losses.component_e_step(q, log_selector, r, epsilon, mask)[2])(raw)
+    return selector_target, weights, loss, grad
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_component_e_step_against_numpy(seed):
+    """q(i, a|s) proportional to piH(i|s) pi_i(a|s) exp(Q / eta), from n samples of each component:
+    the selector target is the weight of each component's samples, the component weights the
+    softmax within its own samples, and the dual eta eps + eta mean_s log sum_ij piH(i) / n e^(Q/eta)
+    with the derivative of that expression in the raw temperature."""
+    rng = np.random.default_rng(seed)
+    q = rng.normal(0.0, rng.uniform(0.1, 5.0), (M, n, B)) + rng.normal(0.0, 10.0, (1, 1, B))
+    log_selector = special.log_softmax(rng.normal(0.0, 2.0, (B, M)), axis=-1)
+    raw, epsilon = rng.normal(), rng.uniform(0.01, 0.5)
+    mask = (rng.random(B) < 0.7).astype(np.float64)
+    mask[0] = 1.0
+    out = component_e_step_eval(*(jnp.asarray(x, jnp.float32) for x in (q, log_selector, raw, epsilon, mask)))
+    selector_target, weights, loss, grad = (np.asarray(x, np.float64) for x in out)
+
+    def dual(raw_):
+        eta = softplus(raw_) + 1e-8
+        joint = log_selector.T[:, None, :] - np.log(n) + q / eta  # [M, n, B]
+        log_norm = special.logsumexp(joint, axis=(0, 1))
+        return eta * epsilon + eta * np.sum(mask * log_norm) / mask.sum(), joint, log_norm
+
+    want_loss, joint, log_norm = dual(raw)
+    posterior = np.exp(joint - log_norm)  # [M, n, B], sums to 1 over (M, n)
+    np.testing.assert_allclose(selector_target, posterior.sum(axis=1), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(selector_target.sum(0), 1.0, rtol=1e-5)
+    eta = softplus(raw) + 1e-8
+    np.testing.assert_allclose(weights, special.softmax(q / eta, axis=1), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(loss, want_loss, rtol=1e-5)
+    h = 1e-5
+    np.testing.assert_allclose(grad, (dual(raw + h)[0] - dual(raw - h)[0]) / (2 * h), rtol=1e-3, atol=1e-5)
+
+
+def test_component_e_step_with_one_component_is_mpo():
+    """One component: the weights and the dual are the plain E-step's (Eqs. 4-5)."""
+    rng = np.random.default_rng(7)
+    q = jnp.asarray(rng.normal(0.0, 3.0, (1, 20, B)), jnp.float32)
+    mask = jnp.ones(B)
+    target, weights, loss = losses.component_e_step(q, jnp.zeros((B, 1)), jnp.float32(0.3), 0.1, mask)
+    plain_weights, plain_loss = losses.e_step(q[0], jnp.float32(0.3), 0.1, mask)
+    np.testing.assert_allclose(weights[0], plain_weights, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(loss, plain_loss, rtol=1e-6)
+    np.testing.assert_allclose(target, 1.0, rtol=1e-6)
+
+
+# ----- the M-step's terms under component credit ---------------------------------------------------
+MIXTURE = Mixture((make_head("gaussian", D, sigma_ini=0.5), make_head("kumaraswamy", D),
+                   make_head("categorical", D, n_bins=5)))
+
+
+def params(raw_selector, raws):
+    return {"selector": jax.nn.log_softmax(raw_selector, axis=-1),
+            "components": tuple(h.params(r) for h, r in zip(MIXTURE.heads, raws))}
+
+
+def test_component_terms_score_each_component_on_its_own_samples():
+    """Each group's term is its own head with only that group online, on that component's own
+    samples, and depends on that group alone; the selector's is log piH(i|s) online."""
+    rng = np.random.default_rng(3)
+    raw = lambda: (jnp.asarray(rng.normal(size=(B, M)), jnp.float32),
+                   tuple(jnp.asarray(rng.normal(size=(B, h.raw_size())), jnp.float32) for h in MIXTURE.heads))
+    online, target = params(*raw()), params(*raw())
+    actions = MIXTURE.sample_each(jax.random.key(0), target, n)  # [M, n, B, D]
+    assert actions.shape == (M, n, B, D)
+    terms = losses.component_terms(MIXTURE, online, target, actions)
+    assert set(terms) == set(MIXTURE.group_names())
+    np.testing.assert_allclose(terms["selector"][0], online["selector"].T, rtol=1e-6)
+    for i, head in enumerate(MIXTURE.heads):
+        for g in head.groups:
+            mixed = dict(target["components"][i], **{g: online["components"][i][g]})
+            log_prob, kl = terms[MIXTURE.group_key(i, g)]
+            np.testing.assert_allclose(log_prob, head.log_prob(mixed, actions[i]), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(kl, head.kl(target["components"][i], mixed), rtol=1e-6, atol=1e-7)
+    # Gradient isolation: the term of group p moves group p only.
+    for name in MIXTURE.group_names():
+        grad = jax.grad(lambda o: jnp.sum(losses.component_terms(MIXTURE, o, target, actions)[name][0]))(online)
+        for path, leaf in jax.tree_util.tree_flatten_with_path(grad)[0]:
+            keys = [getattr(p, "key", getattr(p, "idx", None)) for p in path]
+            owner = "selector" if keys[0] == "selector" else MIXTURE.group_key(keys[1], keys[2])
+            assert (np.abs(np.asarray(leaf)).max() > 0) == (owner == name), (name, owner)
+
+
+# ----- the posterior of a uniform Kumaraswamy against a sigma-1 Gaussian's samples -----------------
+@pytest.mark.parametrize("dim", [1, 6])
+def test_posterior_of_uniform_kumaraswamy_against_a_gaussians_samples(dim):
+    """At a uniform selector, the share of a sigma-1 Gaussian's own samples that the mixture
+    posterior credits to it, against scipy's densities on the same samples and against the closed
+    form of the part outside the box. With exact support every sample outside [-1, 1]^D is the
+    Gaussian's (probability 1 - 0.6827^D: 0.32 at D = 1, 0.90 at D = 6); clipping every action
+    into the Kumaraswamy's interval hands most of them to it."""
+    mixture = {s: Mixture((make_head("gaussian", dim), make_head("kumaraswamy", dim, bounded_support=s)))
+               for s in ("exact", "clip")}
+    states, samples = 64, 200
+    rng = np.random.default_rng(dim)
+    mean = rng.normal(0.0, 0.1, (states, dim))
+    raw = np.concatenate([mean, np.zeros((states, dim))], -1).astype(np.float32)  # scale exactly 1 + 1e-6
+    target = {"selector": jnp.log(jnp.full((states, 2), 0.5)),
+              "components": (mixture["exact"].heads[0].params(jnp.asarray(raw)),
+                             mixture["exact"].heads[1].params(jnp.zeros((states, 2 * dim))))}
+    actions = (mean + rng.normal(size=(samples, states, dim))).astype(np.float32)  # the Gaussian's samples
+    gauss = stats.norm.logpdf(np.float64(actions), mean, 1.0 + 1e-6).sum(-1)  # [S, B]
+    # The initial Kumaraswamy: both shapes 1 + 0.01 (the head's floor), near-uniform on the box.
+    c = 1.0 + 1e-2
+    x = np.float64(np.clip((actions + np.float32(1)) / np.float32(2), np.float32(1e-6), np.float32(1 - 1e-6)))
+    kuma_clip = (np.log(c * c) + (c - 1.0) * np.log(x) + (c - 1.0) * np.log1p(-(x**c)) - np.log(2.0)).sum(-1)
+    inside = np.all(np.abs(actions) <= 1.0, axis=-1)
+    kuma = {"exact": np.where(inside, kuma_clip, -np.inf), "clip": kuma_clip}
+    for support, m in mixture.items():
+        got = np.asarray(losses.posterior(m, target, jnp.asarray(actions)), np.float64)[..., 0]
+        want = special.expit(gauss - kuma[support])
+        np.testing.assert_allclose(got, want, rtol=3e-4, atol=1e-5)
+    share = {s: float(np.mean(special.expit(gauss - kuma[s]))) for s in kuma}
+    outside = 1.0 - (stats.norm.cdf(1.0) - stats.norm.cdf(-1.0)) ** dim
+    assert share["exact"] >= outside - 3.0 / np.sqrt(states * samples)
+    # Measured: 0.59 against 0.35 at D = 1; 0.91 against 0.03 at D = 6.
+    assert share["exact"] > (0.55 if dim == 1 else 0.9) and share["clip"] < (0.4 if dim == 1 else 0.05), share
+
+
+# ----- gradients with samples outside the box -----------------------------------------------------
+@pytest.mark.parametrize("credit", ["mixture", "component"])
+def test_gradients_stay_finite_with_samples_outside_the_box(credit):
+    """A Kumaraswamy (log-density -inf outside the box) beside a wide Gaussian whose samples fall
+    far outside: the M-step loss and every gradient finite under either credit."""
+    rng = np.random.default_rng(11)
+    mixture = Mixture((make_head("gaussian", 6, sigma_ini=3.0), make_head("kumaraswamy", 6, c_ini=0.5)))
+    raw = lambda: (jnp.asarray(rng.normal(size=(B, 2)), jnp.float32),
+                   tuple(jnp.asarray(rng.normal(size=(B, h.raw_size())), jnp.float32) for h in mixture.heads))
+    online = {"selector": jax.nn.log_softmax(raw()[0]), "components": tuple(
+        h.params(r) for h, r in zip(mixture.heads, raw()[1]))}
+    target = jax.tree.map(lambda x: x + 0.01, online)
+    mask = jnp.ones(B)
+    bounds = {name: 1e-3 for name in mixture.group_names()}
+    multipliers = {name: jnp.zeros(()) if name == "selector" else jnp.zeros(6) for name in mixture.group_names()}
+    if credit == "mixture":
+        actions, _ = jax.vmap(lambda k: mixture.sample(k, target))(jax.random.split(jax.random.key(1), 20))
+        assert np.mean(np.any(np.abs(np.asarray(actions)) > 1.0, -1)) > 0.5
+        weights, _ = losses.e_step(jnp.asarray(rng.normal(size=(20, B)), jnp.float32), jnp.float32(0.0), 0.1, mask)
+        loss = lambda o: losses.m_step(losses.decoupled_terms(mixture, o, target, actions), weights, multipliers,
+                                       bounds, mask)[0]
+    else:
+        actions = mixture.sample_each(jax.random.key(1), target, 10)
+        q = jnp.asarray(rng.normal(size=(2, 10, B)), jnp.float32)
+        selector_target, weights, _ = losses.component_e_step(q, target["selector"], jnp.float32(0.0), 0.1, mask)
+        term_weights = {name: selector_target if name == "selector" else weights[int(name[1])]
+                        for name in mixture.group_names()}
+        loss = lambda o: losses.m_step(losses.component_terms(mixture, o, target, actions), term_weights,
+                                       multipliers, bounds, mask)[0]
+    value, grad = jax.value_and_grad(loss)(online)
+    assert np.isfinite(float(value))
+    for leaf in jax.tree.leaves(grad):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+# ----- the guard: a Gaussian beside a component that cannot learn ---------------------------------
+FROZEN = {"kumaraswamy": "kumaraswamy:learning_rate=1e-12", "categorical": "categorical:n_bins=5,learning_rate=1e-12"}
+
+
+@pytest.mark.parametrize("frozen", list(FROZEN))
+def test_a_component_that_cannot_learn_does_not_take_the_gaussians_credit(frozen, tmp_path):
+    """A sigma-1 Gaussian beside a frozen, uniform component on a six-dimensional bandit
+    (toy_envs.ToySigns): the Gaussian learns to push towards the signs, and its responsibility
+    (train_resp_0, the share of the E-step weight credited to it) rises above one half. With the
+    Kumaraswamy scoring every action clipped into its interval and credit by posterior share, the
+    frozen head took almost all of it and the mixture acted at random."""
+    run = tmp_path / "run"
+    args = ["train", "--env", "gym:toy_envs:ToySigns-v0", "--mixture", "gaussian:sigma_ini=1.0", FROZEN[frozen],
+            "--steps", "5000", "--out", str(run), "--no-progress", "--set", "eval_every=2500",
+            "--set", "eval_episodes=2", "--set", "action_repeat=1"]
+    for item in TINY + ["mpo.num_samples=8"]:
+        args += ["--set", item]
+    assert main(args) == 0
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    last = rows[-1]
+    assert float(last["train_resp_0"]) > 0.5, last["train_resp_0"]
+    assert float(last["eval_return_sample"]) > 5.0, last["eval_return_sample"]  # 50 steps at about 0.1 or more
