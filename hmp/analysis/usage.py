@@ -1,9 +1,10 @@
 """Selector usage and responsibilities over training, per component, mean over seeds.
 
-Three measures from metrics.csv: ``eval_usage_i``, the share of evaluation steps on which
+Four measures from metrics.csv: ``eval_usage_i``, the share of evaluation steps on which
 component i was the most probable; ``train_usage_i``, the mean selector probability of component
-i in the learner's batch; and ``train_resp_i``, its responsibility, the share of the E-step weight
-that the M-step attributes to it. A variant gets one panel per measure its rows have: the learner
+i in the learner's batch; ``train_resp_i``, its responsibility, the share of the E-step weight
+that the M-step attributes to it; and ``train_self_i``, the share of its own samples it is
+credited with (drawn as lines: the shares do not add up). A variant gets one panel per measure its rows have: the learner
 columns are absent or empty before learning starts (a short run may have none), and runs older
 than the responsibilities have no ``train_resp`` columns.
 """
@@ -18,7 +19,9 @@ from hmp.analysis.runs import Run, by_variant
 from hmp.run_dir import slug
 
 MEASURES = {"eval_usage": "most probable in evaluation", "train_usage": "mean selector probability (training)",
-            "train_resp": "responsibility: share of the M-step's weight (training)"}
+            "train_resp": "responsibility: share of the M-step's weight (training)",
+            "train_self": "own-sample share: credit for its own samples (training)"}
+STACKED = ("eval_usage", "train_usage", "train_resp")  # shares that add up to 1 over components
 
 
 def mean_usage(metrics: pd.DataFrame, task: str, variant: str, measure: str, components: int) -> pd.DataFrame:
@@ -45,7 +48,11 @@ def plot_usage(metrics: pd.DataFrame, runs: list[Run], out: Path) -> dict[tuple[
         axes = axes[:, 0]
         for ax, (measure, title) in zip(axes, measures.items()):
             usage = mean_usage(metrics, task, variant, measure, len(labels))
-            ax.stackplot(usage.index, usage.to_numpy().T, labels=labels, colors=component_colors(len(labels)))
+            if measure in STACKED:
+                ax.stackplot(usage.index, usage.to_numpy().T, labels=labels, colors=component_colors(len(labels)))
+            else:
+                for values, label, color in zip(usage.to_numpy().T, labels, component_colors(len(labels))):
+                    ax.plot(usage.index, values, label=label, color=color)
             ax.set(ylabel="share", ylim=(0, 1), title=title)
         axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
         axes[-1].set_xlabel("environment steps")
