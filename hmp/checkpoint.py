@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmp import run_dir
-from hmp.config import RunConfig, from_dict, to_dict
+from hmp.config import RunConfig, from_saved, to_dict
 from hmp.signals import Signals
 
 FILENAME = run_dir.CHECKPOINT
@@ -169,7 +169,7 @@ class Checkpoint:
 
     @property
     def config(self) -> RunConfig:
-        return from_dict(RunConfig, self.meta["config"])
+        return from_saved(self.meta["config"])
 
     @property
     def env_steps(self) -> int:

@@ -102,7 +102,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def _read_config_file(file: str):
     import json
-    from hmp.config import RunConfig, from_dict
+    from hmp.config import RunConfig, from_dict, from_saved
     try:
         data = json.loads(Path(file).read_text())
     except OSError as error:
@@ -110,7 +110,7 @@ def _read_config_file(file: str):
     except json.JSONDecodeError as error:
         raise ValueError(f"--config {file} is not JSON ({error})") from None
     if isinstance(data, dict) and "run" in data and "env_spec" in data:  # a run folder's config.json
-        data = data["run"]
+        return from_saved(data["run"])
     return from_dict(RunConfig, data)
 
 

@@ -288,6 +288,20 @@ def from_dict(cls, data: dict):
     return _coerce(cls, data, cls.__name__)
 
 
+# Agent fields added after runs were first saved, with the value that reproduces how a run saved
+# without them trained: such a run resumes (and reads back) as it ran, not under today's defaults.
+_SAVED_BEFORE = {"credit": "mixture", "bounded_support": "clip"}
+
+
+def from_saved(data: dict) -> RunConfig:
+    """A RunConfig from a run's saved config (config.json's "run", a checkpoint's config), the
+    fields it predates set as that run trained (_SAVED_BEFORE)."""
+    agent = data.get("agent") if isinstance(data, dict) else None
+    if isinstance(agent, dict):
+        data = dict(data, agent={**{k: v for k, v in _SAVED_BEFORE.items() if k not in agent}, **agent})
+    return from_dict(RunConfig, data)
+
+
 def _coerce(tp, value, where: str):
     import typing
     origin, args = typing.get_origin(tp), typing.get_args(tp)

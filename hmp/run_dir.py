@@ -33,7 +33,7 @@ from typing import ClassVar
 import flax.serialization
 
 from hmp import __version__
-from hmp.config import RunConfig, from_dict, to_dict
+from hmp.config import RunConfig, from_saved, to_dict
 
 CONFIG, METRICS, CURVE, PARAMS = "config.json", "metrics.csv", "learning_curve.png", "params.msgpack"
 CHECKPOINT, LOCK, FINISHED = "checkpoint.msgpack", "lock", "finished.json"
@@ -242,7 +242,7 @@ def read_config(run: Path) -> ConfigFile:
         raise ValueError(f"{run} is not a run folder (no {CONFIG})")
     try:
         data = json.loads(path.read_text())
-        return ConfigFile(from_dict(RunConfig, data["run"]), data["env_spec"], data.get("code", {}),
+        return ConfigFile(from_saved(data["run"]), data["env_spec"], data.get("code", {}),
                           tuple(data.get("resumed", ())))
     except (json.JSONDecodeError, KeyError, TypeError) as error:
         raise ValueError(f"{path} is not a readable run config ({type(error).__name__}: {error})") from None

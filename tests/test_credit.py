@@ -210,3 +210,24 @@ def test_a_component_that_cannot_learn_does_not_take_the_gaussians_credit(frozen
     last = rows[-1]
     assert float(last["train_resp_0"]) > 0.5, last["train_resp_0"]
     assert float(last["eval_return_sample"]) > 5.0, last["eval_return_sample"]  # 50 steps at about 0.1 or more
+
+
+# ----- runs saved before the credit options ---------------------------------------------------------
+def test_a_run_saved_before_the_credit_options_reads_back_as_it_trained():
+    """A saved config without agent.credit and agent.bounded_support (the study's committed runs)
+    reads back as that agent trained (mixture credit, every action clipped), so a resume continues
+    the same algorithm; a config saved now keeps its values."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    from hmp.config import RunConfig, from_saved, to_dict
+    from hmp.presets import preset
+    record = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper-figures" / "record.json"
+    saved = json.loads(json.loads(record.read_text())["files"]["fig4-cheetah/dmc-cheetah-run/hmp-nkcd/seed_0/config.json"])
+    assert "credit" not in saved["run"]["agent"]
+    old = from_saved(saved["run"])
+    assert (old.agent.credit, old.agent.bounded_support) == ("mixture", "clip")
+    assert old.agent.components == preset("hmp-nkcd").components  # the rest as saved
+    new = RunConfig(agent=dataclasses.replace(RunConfig().agent, credit="mixture"))
+    assert from_saved(to_dict(new)) == new and from_saved(to_dict(RunConfig())) == RunConfig()
