@@ -57,7 +57,7 @@ COUNT, POSITIVE = Range(1), Range(0, low_open=True)  # integers >= 1; rates, sca
 class HeadConfig:
     """One low-level component: its distribution family, hyperparameters, network and optimiser."""
 
-    kind: str = "gaussian"  # one of HEAD_KINDS
+    kind: str = "gaussian"  # a kind of hmp.heads.HEADS
     sigma_ini: float = 1.0  # gaussian, discrete_gaussian: initial scale; deterministic: exploration noise
     c_ini: float = 1.0  # kumaraswamy: initial value of both shape parameters
     n_bins: int = 5  # categorical, discrete_gaussian: bins per action dimension

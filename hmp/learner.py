@@ -68,12 +68,28 @@ class LearnerState(NamedTuple):
     actor_policy: dict
     critic: dict
     target_critic: dict
-    duals: dict  # {"temperature", "penalty_temperature", "multipliers": {group: raw}}
+    duals: losses.Duals
     policy_opt: optax.OptState
     critic_opt: optax.OptState
     dual_opt: optax.OptState
     updates: jax.Array  # int32 scalar, updates done
     key: jax.Array
+
+
+class LearnerMetrics(NamedTuple):
+    """What one update reports (a call reports their mean over its K updates); metrics.csv names a
+    per-component field's columns train_usage_i, train_resp_i, train_self_i, a dict field's
+    ``<field>/<group>``."""
+
+    critic_loss: jax.Array
+    policy_loss: jax.Array
+    q_mean: jax.Array  # mean Q(s_t, a_t) over the valid steps
+    temperature: jax.Array  # eta, the E-step's temperature
+    selector_usage: jax.Array  # [M] mean target selector probability on the batch
+    responsibility: jax.Array  # [M] share of the E-step weight credited to each component
+    own_share: jax.Array  # [M] each component's credit for its own samples (1 under component credit)
+    kl: dict  # group -> mean KL(target || online), over dimensions for a component group
+    multiplier: dict  # group -> mean Lagrange multiplier, over dimensions for a component group
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,16 +120,11 @@ class Learner:
 
     def kl_bounds(self) -> dict:
         """epsilon_p for every group: the selector's on its KL, a component group's on each action
-        dimension's KL (the losses give every dimension its own multiplier)."""
+        dimension's KL (the losses give every dimension its own multiplier), read from the MPOConfig
+        field the group's head names for it."""
         mpo = self.config.mpo
-        per_dim = {"mean": mpo.epsilon_mean, "scale": mpo.epsilon_scale, "logits": mpo.epsilon_logits,
-                   "a": mpo.epsilon_shape, "b": mpo.epsilon_shape}
-        bounds = {"selector": self.config.selector.epsilon}
-        for i, (cfg, head) in enumerate(zip(self.config.components, self.mixture.heads)):
-            for g in head.groups:
-                eps = mpo.epsilon_discrete_scale if (cfg.kind == "discrete_gaussian" and g == "scale") else per_dim[g]
-                bounds[self.mixture.group_key(i, g)] = eps
-        return bounds
+        return {"selector": self.config.selector.epsilon} | {
+            key: getattr(mpo, c.epsilon) for key, c in self.mixture.constraints().items()}
 
     def init(self, key: jax.Array, obs_dim: int) -> LearnerState:
         key_policy, key_critic, key = jax.random.split(key, 3)
@@ -123,13 +134,13 @@ class Learner:
         critic = self.critic_net.init(key_critic, obs, action)
         mpo = self.config.mpo
         dim = self.mixture.heads[0].action_dim
-        # One stored multiplier for the selector, one per action dimension [D] for every component group.
-        multipliers = {g: jnp.full((), mpo.init_multiplier, jnp.float32) if g == "selector" else
-                       jnp.full((dim,), mpo.init_scale_multiplier if g.endswith(".scale") else mpo.init_multiplier,
-                                jnp.float32)
-                       for g in self.mixture.group_names()}
-        duals = {"temperature": jnp.float32(mpo.init_temperature),
-                 "penalty_temperature": jnp.float32(mpo.init_temperature), "multipliers": multipliers}
+        # One stored multiplier for the selector, one per action dimension [D] for every component
+        # group, each starting at the MPOConfig value its head names.
+        multipliers = {"selector": jnp.full((), mpo.init_multiplier, jnp.float32)} | {
+            key: jnp.full((dim,), getattr(mpo, c.init_multiplier), jnp.float32)
+            for key, c in self.mixture.constraints().items()}
+        duals = losses.Duals(multipliers, penalty_temperature=jnp.float32(mpo.init_temperature),
+                             temperature=jnp.float32(mpo.init_temperature))
         copy = lambda tree: jax.tree.map(jnp.copy, tree)  # distinct buffers: the state is donated
         return LearnerState(policy, copy(policy), copy(policy), critic, copy(critic), duals,
                             self._policy_optimizer(policy).init(policy), self._critic_optimizer().init(critic),
@@ -179,74 +190,28 @@ class Learner:
         if cfg.policy_loss == "ddpg":  # deterministic policy gradient; the critic is held fixed here
             q_actor = self.critic_net.apply(jax.lax.stop_gradient(critic), batch["next_obs"].reshape(T * B, -1),
                                             self.mixture.mean(online))  # [T*B]
-            policy_loss = -losses.masked_mean(q_actor, flat_mask)
-            dual_loss, kls, responsibility, own_share = 0.0, {}, jnp.ones(1), jnp.ones(1)
+            improvement = losses.Improvement(-losses.masked_mean(q_actor, flat_mask), 0.0, {}, jnp.ones(1), jnp.ones(1))
         else:  # E-step weights on the target's samples, then the decoupled M-step
-            improve = self._component_credit if cfg.credit == "component" else self._mixture_credit
-            policy_loss, dual_loss, kls, responsibility, own_share = improve(
-                online, flatten(target_next), sampled_q.reshape(-1, T * B),
-                actions.reshape((-1, T * B) + actions.shape[3:]), drawn, duals, flat_mask)
+            improve = losses.component_credit if cfg.credit == "component" else losses.mixture_credit
+            improvement = improve(self.mixture, online, flatten(target_next), sampled_q.reshape(-1, T * B),
+                                  actions.reshape((-1, T * B) + actions.shape[3:]),
+                                  None if drawn is None else drawn.reshape(-1, T * B), duals, mpo,
+                                  self.kl_bounds(), flat_mask)
 
-        total = policy_loss + critic_loss + dual_loss
-        metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss, "q_mean": jnp.sum(mask * q) / jnp.sum(mask),
-                   "temperature": losses.positive(duals["temperature"]),
-                   "selector_usage": jnp.exp(target_next["selector"]).mean(axis=(0, 1)),  # [M]
-                   "responsibility": responsibility,  # [M]
-                   "own_share": own_share,  # [M]
-                   # Per-dimension KLs and multipliers are logged as their mean over dimensions.
-                   **{f"kl/{k}": jnp.mean(v) for k, v in kls.items()},
-                   **{f"multiplier/{k}": jnp.mean(losses.positive(v)) for k, v in duals["multipliers"].items()}}
+        total = improvement.policy_loss + critic_loss + improvement.dual_loss
+        metrics = LearnerMetrics(
+            critic_loss=critic_loss, policy_loss=improvement.policy_loss, q_mean=jnp.sum(mask * q) / jnp.sum(mask),
+            temperature=losses.positive(duals.temperature),
+            selector_usage=jnp.exp(target_next["selector"]).mean(axis=(0, 1)),
+            responsibility=improvement.responsibility, own_share=improvement.own_share,
+            kl={k: jnp.mean(v) for k, v in improvement.kl.items()},
+            multiplier={k: jnp.mean(losses.positive(v)) for k, v in duals.multipliers.items()})
         return total, metrics
 
     def samples_per_component(self) -> int:
         """n, the E-step samples each component draws under component credit: ceil(N / M), so the
         critic scores about as many actions per state as under mixture credit."""
         return -(-self.config.mpo.num_samples // self.mixture.num_components)
-
-    def _mixture_credit(self, online, target, q, actions, drawn, duals, mask):
-        """Eq. 8 as written: every group fits the whole mixture to the N mixture samples.
-
-        online, target: mixture parameters over the T*B states; q [N, T*B]; actions [N, T*B, D];
-        drawn [N, T*B] the component that drew each sample; mask [T*B].
-        Returns the policy loss, the dual loss (temperatures and multipliers), the mean KLs per
-        group, the responsibilities [M] and each component's share of its own samples [M].
-        """
-        mpo = self.config.mpo
-        weights, dual_loss = losses.e_step(q, duals["temperature"], mpo.epsilon, mask)
-        if mpo.action_penalization:
-            penalty_weights, penalty_loss = losses.action_penalty_weights(
-                actions, duals["penalty_temperature"], mpo.epsilon_penalty, mask)
-            weights, dual_loss = weights + penalty_weights, dual_loss + penalty_loss
-        terms = losses.decoupled_terms(self.mixture, online, target, actions)
-        policy_loss, multiplier_loss, kls = losses.m_step(terms, weights, duals["multipliers"], self.kl_bounds(), mask)
-        return (policy_loss, dual_loss + multiplier_loss, kls,
-                losses.responsibilities(self.mixture, target, actions, weights, mask),
-                losses.own_sample_shares(self.mixture, target, actions, drawn.reshape(q.shape), mask))
-
-    def _component_credit(self, online, target, q, actions, drawn, duals, mask):
-        """Each component fits its own n samples; the selector fits q(i|s) (losses.component_e_step).
-
-        The same arguments and results as ``_mixture_credit``; here q [M n, T*B] and actions
-        [M n, T*B, D] hold component i's samples in rows i n to (i + 1) n, and drawn is unused.
-        """
-        mpo, M = self.config.mpo, self.mixture.num_components
-        q, actions = q.reshape((M, -1) + q.shape[1:]), actions.reshape((M, -1) + actions.shape[1:])
-        selector_target, weights, dual_loss = losses.component_e_step(
-            q, target["selector"], duals["temperature"], mpo.epsilon, mask)
-        if mpo.action_penalization:  # the out-of-bounds cost's E-step, on the same joint
-            cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)  # [M, n, T*B]
-            penalty_target, penalty_weights, penalty_loss = losses.component_e_step(
-                cost, target["selector"], duals["penalty_temperature"], mpo.epsilon_penalty, mask)
-            selector_target, weights = selector_target + penalty_target, weights + penalty_weights
-            dual_loss = dual_loss + penalty_loss
-        term_weights = {"selector": selector_target} | {
-            self.mixture.group_key(i, g): weights[i] for i, head in enumerate(self.mixture.heads) for g in head.groups}
-        terms = losses.component_terms(self.mixture, online, target, actions)
-        policy_loss, multiplier_loss, kls = losses.m_step(terms, term_weights, duals["multipliers"], self.kl_bounds(),
-                                                          mask)
-        responsibility = losses.masked_mean(selector_target.T, mask)  # [M], sums to 1 (2 with the penalty)
-        return (policy_loss, dual_loss + multiplier_loss, kls, responsibility / jnp.sum(responsibility),
-                jnp.ones(M))
 
     def update(self, state: LearnerState, batch: dict) -> tuple[LearnerState, dict]:
         key, step_key = jax.random.split(state.key)

@@ -18,13 +18,38 @@ Two ways to credit the mixture's components (AgentConfig.credit, docs/ALGORITHM.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
+from hmp.config import MPOConfig
 from hmp.heads.base import categorical_kl
 from hmp.mixture import Mixture, MixtureParams
 
 sg = jax.lax.stop_gradient
+
+
+class Duals(NamedTuple):
+    """MPO's dual variables, stored unconstrained (``positive`` maps them to their values).
+
+    The fields are in the alphabetical order in which a dict of the same keys flattens, so that an
+    optimiser state over them lays its moments out as checkpoints of that dict did.
+    """
+
+    multipliers: dict  # group name -> [] for the selector, [D] for a component group (one per dimension)
+    penalty_temperature: jax.Array  # the action penalty's E-step temperature
+    temperature: jax.Array  # eta, the E-step temperature (Eq. 5)
+
+
+class Improvement(NamedTuple):
+    """One policy-improvement step's losses and what it credited to whom."""
+
+    policy_loss: jax.Array  # the M-step's weighted NLL and multiplier-weighted KLs (multipliers stopped)
+    dual_loss: jax.Array  # the temperatures' and multipliers' losses (everything else stopped)
+    kl: dict  # group name -> mean KL, [] or [D]
+    responsibility: jax.Array  # [M] share of the E-step weight credited to each component
+    own_share: jax.Array  # [M] each component's share of its own samples (``own_sample_shares``)
 
 
 def positive(raw: jax.Array) -> jax.Array:
@@ -181,3 +206,50 @@ def action_penalty_weights(actions: jax.Array, raw_temperature: jax.Array, epsil
     """
     cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)  # [N, B]
     return e_step(cost, raw_temperature, epsilon, mask)
+
+
+# ----- one policy-improvement step under each credit assignment (AgentConfig.credit) ---------------
+def mixture_credit(mixture: Mixture, online: MixtureParams, target: MixtureParams, q: jax.Array, actions: jax.Array,
+                   drawn: jax.Array, duals: Duals, mpo: MPOConfig, bounds: dict, mask: jax.Array) -> Improvement:
+    """Eq. 8 as written: every group fits the whole mixture to the N mixture samples.
+
+    online, target: mixture parameters over B states; q [N, B] target-critic values of actions
+    [N, B, D]; drawn [N, B] the component that drew each; bounds {group: epsilon}; mask [B].
+    """
+    weights, dual_loss = e_step(q, duals.temperature, mpo.epsilon, mask)
+    if mpo.action_penalization:
+        penalty_weights, penalty_loss = action_penalty_weights(actions, duals.penalty_temperature,
+                                                               mpo.epsilon_penalty, mask)
+        weights, dual_loss = weights + penalty_weights, dual_loss + penalty_loss
+    terms = decoupled_terms(mixture, online, target, actions)
+    policy_loss, multiplier_loss, kls = m_step(terms, weights, duals.multipliers, bounds, mask)
+    return Improvement(policy_loss, dual_loss + multiplier_loss, kls,
+                       responsibilities(mixture, target, actions, weights, mask),
+                       own_sample_shares(mixture, target, actions, drawn, mask))
+
+
+def component_credit(mixture: Mixture, online: MixtureParams, target: MixtureParams, q: jax.Array,
+                     actions: jax.Array, drawn, duals: Duals, mpo: MPOConfig, bounds: dict,
+                     mask: jax.Array) -> Improvement:
+    """Each component fits its own samples; the selector fits q(i|s) (``component_e_step``).
+
+    The arguments of ``mixture_credit``, with q [M n, B] and actions [M n, B, D] holding component
+    i's n samples in rows i n to (i + 1) n (``Mixture.sample_each``); drawn is not used.
+    """
+    M = mixture.num_components
+    q, actions = q.reshape((M, -1) + q.shape[1:]), actions.reshape((M, -1) + actions.shape[1:])
+    selector_target, weights, dual_loss = component_e_step(q, target["selector"], duals.temperature, mpo.epsilon,
+                                                           mask)
+    if mpo.action_penalization:  # the out-of-bounds cost's E-step, on the same joint
+        cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)  # [M, n, B]
+        penalty_target, penalty_weights, penalty_loss = component_e_step(
+            cost, target["selector"], duals.penalty_temperature, mpo.epsilon_penalty, mask)
+        selector_target, weights = selector_target + penalty_target, weights + penalty_weights
+        dual_loss = dual_loss + penalty_loss
+    term_weights = {"selector": selector_target} | {
+        mixture.group_key(i, g): weights[i] for i, head in enumerate(mixture.heads) for g in head.groups}
+    terms = component_terms(mixture, online, target, actions)
+    policy_loss, multiplier_loss, kls = m_step(terms, term_weights, duals.multipliers, bounds, mask)
+    responsibility = masked_mean(selector_target.T, mask)  # [M], sums to 1 (2 with the penalty)
+    return Improvement(policy_loss, dual_loss + multiplier_loss, kls, responsibility / jnp.sum(responsibility),
+                       jnp.ones(M))

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from hmp.heads import Head
-from hmp.heads.base import sample_categorical
+from hmp.heads.base import Constraint, sample_categorical
 
 MixtureParams = dict
 
@@ -68,7 +68,11 @@ class Mixture:
 
     def group_names(self) -> list[str]:
         """Names of the decoupled parameter groups: "selector", then "c{i}.{group}"."""
-        return ["selector"] + [self.group_key(i, g) for i, head in enumerate(self.heads) for g in head.groups]
+        return ["selector"] + list(self.constraints())
+
+    def constraints(self) -> dict[str, Constraint]:
+        """Every component group's key "c{i}.{group}" and the constraint its head declares for it."""
+        return {self.group_key(i, g): c for i, head in enumerate(self.heads) for g, c in head.groups.items()}
 
     def sample_each(self, key: jax.Array, params: MixtureParams, n: int) -> jax.Array:
         """n actions from every component's own head: [M, n, ..., D] (component credit's E-step)."""

@@ -42,13 +42,15 @@ __all__ = ["NonFiniteError", "train", "train_seeds"]
 _PER_COMPONENT = {"selector_usage": "train_usage", "responsibility": "train_resp", "own_share": "train_self"}
 
 
-def _scalar_metrics(metrics: dict) -> dict:
-    """Host copies of one seed's learner metrics; per-component ones split into one column each."""
+def _scalar_metrics(metrics) -> dict:
+    """Host copies of one seed's learner metrics (learner.LearnerMetrics): per-component ones split
+    into one column each, per-group ones named ``<field>/<group>``."""
     out = {}
-    for name, value in metrics.items():
-        value = np.asarray(value)
-        if name in _PER_COMPONENT:
-            out |= {f"{_PER_COMPONENT[name]}_{i}": float(v) for i, v in enumerate(value)}
+    for name, value in metrics._asdict().items():
+        if isinstance(value, dict):
+            out |= {f"{name}/{group}": float(v) for group, v in value.items()}
+        elif name in _PER_COMPONENT:
+            out |= {f"{_PER_COMPONENT[name]}_{i}": float(v) for i, v in enumerate(np.asarray(value))}
         else:
             out[name] = float(value)
     return out

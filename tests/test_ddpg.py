@@ -105,4 +105,4 @@ def test_ddpg_actor_climbs_a_fixed_critic():
     for a, b in zip(jax.tree.leaves(critic), jax.tree.leaves(state.critic)):
         np.testing.assert_allclose(a, b, atol=1e-6)
     assert q_of_actor(state) > before + 1e-3
-    assert np.isfinite(float(metrics["policy_loss"]))
+    assert np.isfinite(float(metrics.policy_loss))

@@ -64,7 +64,7 @@ LOG_NORMALISER = {"paper": 0.0, "ball": np.log(2.0 * DELTA)}
 def discrete_head(kind, dim, kw, density):
     """A discrete head scored by ``density``, built the way the networks build it (make_head)."""
     head = make_head(kind, dim, discrete_density=density, **kw)
-    assert head.density == density
+    assert head.discrete_density == density
     return head
 
 
@@ -226,8 +226,8 @@ def test_params_match_reference_and_start_at_initial_distribution(kind, kw, dim)
     lambda: make_head("beta", 2),
     lambda: make_head("categorical", 2, discrete_density="mass"),
     lambda: make_head("discrete_gaussian", 2, discrete_density="Paper"),
-    lambda: CategoricalHead(3, n_bins=5, density="density"),
-    lambda: DiscreteGaussianHead(1, n_bins=5, density=""),
+    lambda: CategoricalHead(3, n_bins=5, discrete_density="density"),
+    lambda: DiscreteGaussianHead(1, n_bins=5, discrete_density=""),
 ])
 def test_invalid_hyperparameters_raise(bad):
     with pytest.raises(ValueError):
@@ -245,7 +245,7 @@ def test_smallest_valid_hyperparameters_build():
 def test_discrete_density_options_and_gaussian_has_no_clipping_switch():
     assert DISCRETE_DENSITIES == ("paper", "ball")
     for kind in ("categorical", "discrete_gaussian"):
-        assert make_head(kind, 2).density == "paper"  # Eq. 9 as printed is the default
+        assert make_head(kind, 2).discrete_density == "paper"  # Eq. 9 as printed is the default
         for density in DISCRETE_DENSITIES:
             assert make_head(kind, 2, discrete_density=density).density == density
     # Gaussian samples are always unbounded now: neither the head nor make_head take clip_samples.
@@ -596,7 +596,7 @@ def eq9_coordinates(rng, n_bins, size):
 def eq9_scores(kind, n_bins, params, actions):
     """log_prob of actions [A, S, D] under both densities of one discrete head: {density: [A, S]}."""
     heads = [make_head(kind, actions.shape[-1], n_bins=n_bins, discrete_density=d) for d in DISCRETE_DENSITIES]
-    return {head.density: head.log_prob(params, actions) for head in heads}
+    return {head.discrete_density: head.log_prob(params, actions) for head in heads}
 
 
 @pytest.mark.parametrize("dim", [1, 3])

@@ -37,7 +37,7 @@ def test_critic_loss_decreases_on_fixed_data():
     losses = []
     for _ in range(60):
         state, metrics = step_fn(state, batches)
-        losses.append(float(metrics["critic_loss"]))
+        losses.append(float(metrics.critic_loss))
     assert all(np.isfinite(losses))
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
 
@@ -135,7 +135,7 @@ def test_unconditional_selector_ignores_the_state_and_still_learns_its_logits():
     before = np.asarray(state.policy["params"]["selector"]["logits"]).copy()
     for _ in range(5):
         state, metrics = step_fn(state, batch)
-    assert np.isfinite(float(metrics["policy_loss"]))
+    assert np.isfinite(float(metrics.policy_loss))
     assert not np.allclose(np.asarray(state.policy["params"]["selector"]["logits"]), before)
 
 

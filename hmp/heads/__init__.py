@@ -1,28 +1,43 @@
-"""Low-level heads of the mixture, one family per module, all behind ``hmp.heads.base.Head``."""
-from hmp.heads.base import BOUNDED_SUPPORTS, DELTA, DISCRETE_DENSITIES, Head
+"""Low-level heads of the mixture, one family per module, all behind ``hmp.heads.base.Head``.
+
+``HEADS`` is the kind registry: a kind's name (``HeadConfig.kind``, ``--mixture KIND:...``) and
+its head class. A head class is a frozen dataclass whose first field is ``action_dim``; its other
+fields are hyperparameters taken by name from the head's config (HeadConfig's fields, and the
+agent-wide ``discrete_density`` and ``bounded_support``). A new kind is one module defining such a
+class (its groups, with the constraint each uses, are its own) and ``register_head``.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from hmp.heads.base import BOUNDED_SUPPORTS, DELTA, DISCRETE_DENSITIES, Constraint, Head
 from hmp.heads.categorical import CategoricalHead
 from hmp.heads.deterministic import DeterministicHead
 from hmp.heads.discrete_gaussian import DiscreteGaussianHead
 from hmp.heads.gaussian import GaussianHead
 from hmp.heads.kumaraswamy import KumaraswamyHead
 
-HEAD_KINDS = ("gaussian", "kumaraswamy", "categorical", "discrete_gaussian", "deterministic")
+HEADS: dict[str, type] = {"gaussian": GaussianHead, "kumaraswamy": KumaraswamyHead, "categorical": CategoricalHead,
+                          "discrete_gaussian": DiscreteGaussianHead, "deterministic": DeterministicHead}
 
-__all__ = ["BOUNDED_SUPPORTS", "DELTA", "DISCRETE_DENSITIES", "HEAD_KINDS", "Head", "make_head", "CategoricalHead", "DeterministicHead", "DiscreteGaussianHead", "GaussianHead",
-           "KumaraswamyHead"]
+__all__ = ["BOUNDED_SUPPORTS", "DELTA", "DISCRETE_DENSITIES", "HEADS", "CategoricalHead", "Constraint",
+           "DeterministicHead", "DiscreteGaussianHead", "GaussianHead", "Head", "KumaraswamyHead", "make_head",
+           "register_head"]
 
 
-def make_head(kind: str, action_dim: int, *, sigma_ini: float = 1.0, c_ini: float = 1.0,
-              n_bins: int = 5, discrete_density: str = "paper", bounded_support: str = "exact") -> Head:
-    """Build a head of the named family with the hyperparameters it uses."""
-    if kind == "gaussian":
-        return GaussianHead(action_dim, sigma_ini=sigma_ini)
-    if kind == "kumaraswamy":
-        return KumaraswamyHead(action_dim, c_ini=c_ini, support=bounded_support)
-    if kind == "categorical":
-        return CategoricalHead(action_dim, n_bins=n_bins, density=discrete_density)
-    if kind == "discrete_gaussian":
-        return DiscreteGaussianHead(action_dim, n_bins=n_bins, sigma_ini=sigma_ini, density=discrete_density)
-    if kind == "deterministic":
-        return DeterministicHead(action_dim, sigma_ini=sigma_ini)
-    raise ValueError(f"unknown head kind {kind!r}; choose from {', '.join(HEAD_KINDS)}")
+def register_head(kind: str, head_class: type) -> None:
+    """Make ``kind`` a head kind built by ``head_class`` (see the module docstring)."""
+    if not (dataclasses.is_dataclass(head_class) and dataclasses.fields(head_class)[0].name == "action_dim"):
+        raise TypeError(f"head kind {kind!r}: {head_class.__name__} must be a dataclass whose first field is "
+                        "action_dim")
+    HEADS[kind] = head_class
+
+
+def make_head(kind: str, action_dim: int, **hyperparameters) -> Head:
+    """A head of the named kind; of ``hyperparameters`` (sigma_ini=, c_ini=, n_bins=, discrete_density=,
+    bounded_support=, ...) it takes those its class has fields for, the rest keep their defaults."""
+    if kind not in HEADS:
+        raise ValueError(f"unknown head kind {kind!r}; choose from {', '.join(HEADS)}")
+    head_class = HEADS[kind]
+    names = {field.name for field in dataclasses.fields(head_class)} - {"action_dim"}
+    return head_class(action_dim, **{k: v for k, v in hyperparameters.items() if k in names})

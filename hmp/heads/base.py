@@ -11,12 +11,20 @@ and Retrace ratios come from the whole mixture: discrete heads map an action int
 """
 from __future__ import annotations
 
-from typing import Protocol
+from typing import ClassVar, Mapping, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
 
 Params = dict[str, jax.Array]
+
+
+class Constraint(NamedTuple):
+    """How the M-step constrains one parameter group of a head: the names of the MPOConfig fields
+    that hold its KL bound (per action dimension) and its multiplier's initial stored value."""
+
+    epsilon: str
+    init_multiplier: str = "init_multiplier"
 
 # Radius of the ball around each bin value inside which an action takes that bin's mass (paper Eq. 9).
 DELTA = 0.1
@@ -33,7 +41,8 @@ BOUNDED_SUPPORTS = ("exact", "clip")
 
 class Head(Protocol):
     action_dim: int
-    groups: tuple[str, ...]
+    # The parameter groups, each one decoupled KL constraint of the M-step (Eq. 8), in order.
+    groups: ClassVar[Mapping[str, Constraint]]
 
     def raw_size(self) -> int:
         """Width of the network output this head reads."""

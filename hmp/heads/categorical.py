@@ -2,26 +2,27 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 
-from hmp.heads.base import (Params, categorical_kl, check_density, mean_bins, mode_bins, pseudo_log_density,
+from hmp.heads.base import (Constraint, Params, categorical_kl, check_density, mean_bins, mode_bins, pseudo_log_density,
                             sample_bins)
 
 
 @dataclasses.dataclass(frozen=True)
 class CategoricalHead:
-    """Logits [..., D, K] over K bin values evenly spread on [-1, 1]; scored by Eq. 9 (``density``)."""
+    """Logits [..., D, K] over K bin values evenly spread on [-1, 1]; scored by Eq. 9 (``discrete_density``)."""
 
     action_dim: int
     n_bins: int = 5
-    density: str = "paper"  # base.DISCRETE_DENSITIES
-    groups: tuple[str, ...] = ("logits",)
+    discrete_density: str = "paper"  # base.DISCRETE_DENSITIES
+    groups: ClassVar[dict[str, Constraint]] = {"logits": Constraint("epsilon_logits")}
 
     def __post_init__(self):
         if not (isinstance(self.n_bins, int) and self.n_bins >= 2):
             raise ValueError(f"categorical n_bins must be an integer >= 2, got {self.n_bins}")
-        check_density(self.density)
+        check_density(self.discrete_density)
 
     def raw_size(self) -> int:
         return self.action_dim * self.n_bins
@@ -34,7 +35,7 @@ class CategoricalHead:
         return sample_bins(key, params["logits"])
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
-        return pseudo_log_density(jax.nn.log_softmax(params["logits"], axis=-1), action, self.density)
+        return pseudo_log_density(jax.nn.log_softmax(params["logits"], axis=-1), action, self.discrete_density)
 
     def mode(self, params: Params) -> jax.Array:
         return mode_bins(params["logits"])

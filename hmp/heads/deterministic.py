@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 
-from hmp.heads.base import Params
+from hmp.heads.base import Constraint, Params
 
 _LOG_SQRT_2PI = 0.5 * jnp.log(2.0 * jnp.pi)
 
@@ -23,7 +24,7 @@ class DeterministicHead:
 
     action_dim: int
     sigma_ini: float = 0.2
-    groups: tuple[str, ...] = ("mean",)
+    groups: ClassVar[dict[str, Constraint]] = {"mean": Constraint("epsilon_mean")}
 
     def __post_init__(self):
         if not self.sigma_ini > 0:

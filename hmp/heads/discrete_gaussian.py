@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 
-from hmp.heads.base import (Params, bin_centres, categorical_kl, check_density, mean_bins, mode_bins,
+from hmp.heads.base import (Constraint, Params, bin_centres, categorical_kl, check_density, mean_bins, mode_bins,
                             pseudo_log_density, sample_bins, scaled_softplus)
 
 
@@ -20,15 +21,17 @@ class DiscreteGaussianHead:
     action_dim: int
     n_bins: int = 5
     sigma_ini: float = 1.0
-    density: str = "paper"  # base.DISCRETE_DENSITIES
-    groups: tuple[str, ...] = ("mean", "scale")
+    discrete_density: str = "paper"  # base.DISCRETE_DENSITIES
+    # Five coarse bins need a looser scale bound than the Gaussian's to sharpen at all.
+    groups: ClassVar[dict[str, Constraint]] = {"mean": Constraint("epsilon_mean"),
+                                               "scale": Constraint("epsilon_discrete_scale", "init_scale_multiplier")}
 
     def __post_init__(self):
         if not (isinstance(self.n_bins, int) and self.n_bins >= 2):
             raise ValueError(f"discrete_gaussian n_bins must be an integer >= 2, got {self.n_bins}")
         if not self.sigma_ini > 0:
             raise ValueError(f"discrete_gaussian sigma_ini must be > 0, got {self.sigma_ini}")
-        check_density(self.density)
+        check_density(self.discrete_density)
 
     def raw_size(self) -> int:
         return 2 * self.action_dim
@@ -46,7 +49,7 @@ class DiscreteGaussianHead:
         return sample_bins(key, self.bin_log_probs(params))
 
     def log_prob(self, params: Params, action: jax.Array) -> jax.Array:
-        return pseudo_log_density(self.bin_log_probs(params), action, self.density)
+        return pseudo_log_density(self.bin_log_probs(params), action, self.discrete_density)
 
     def mode(self, params: Params) -> jax.Array:
         return mode_bins(self.bin_log_probs(params))

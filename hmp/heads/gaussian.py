@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 
-from hmp.heads.base import Params, scaled_softplus
+from hmp.heads.base import Constraint, Params, scaled_softplus
 
 _LOG_SQRT_2PI = 0.5 * jnp.log(2.0 * jnp.pi)
 
@@ -22,7 +23,8 @@ class GaussianHead:
 
     action_dim: int
     sigma_ini: float = 1.0
-    groups: tuple[str, ...] = ("mean", "scale")
+    groups: ClassVar[dict[str, Constraint]] = {"mean": Constraint("epsilon_mean"),
+                                               "scale": Constraint("epsilon_scale", "init_scale_multiplier")}
 
     def __post_init__(self):
         if not self.sigma_ini > 0:

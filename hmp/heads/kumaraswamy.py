@@ -9,12 +9,13 @@ large Monte-Carlo estimate).
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmp.heads.base import Params, check_support, inside_box, scaled_softplus
+from hmp.heads.base import Constraint, Params, check_support, inside_box, scaled_softplus
 
 # Actions within _EPS of an end of the range move inside the open interval before scoring: the
 # density is 0 or infinite at the ends of [0, 1] when a shape parameter differs from 1, and
@@ -53,13 +54,13 @@ class KumaraswamyHead:
 
     action_dim: int
     c_ini: float = 1.0
-    support: str = "exact"  # base.BOUNDED_SUPPORTS
-    groups: tuple[str, ...] = ("a", "b")
+    bounded_support: str = "exact"  # base.BOUNDED_SUPPORTS
+    groups: ClassVar[dict[str, Constraint]] = {"a": Constraint("epsilon_shape"), "b": Constraint("epsilon_shape")}
 
     def __post_init__(self):
         if not self.c_ini > 0:
             raise ValueError(f"kumaraswamy c_ini must be > 0, got {self.c_ini}")
-        check_support(self.support)
+        check_support(self.bounded_support)
 
     def raw_size(self) -> int:
         return 2 * self.action_dim
@@ -78,7 +79,7 @@ class KumaraswamyHead:
         mixture's logsumexp gives the component zero weight for that action."""
         x = (action + 1.0) / 2.0
         log_density = jnp.sum(_log_density_unit(params["a"], params["b"], x) - jnp.log(2.0), axis=-1)
-        if self.support == "clip":
+        if self.bounded_support == "clip":
             return log_density
         return jnp.where(inside_box(action, _EPS), log_density, -jnp.inf)
 
