@@ -347,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
                 "restore": _restore, "envs": _envs, "presets": _presets, "experiments": _experiments}
     try:
         args = _build_parser().parse_args(argv)
+        if args.command in ("train", "sweep"):  # compiled learners kept for the next run (HMP_COMPILE_CACHE)
+            from hmp import compile_cache
+            compile_cache.enable()
         return commands[args.command](args)
     except (_UsageError, ValueError, FileNotFoundError) as error:  # FileNotFoundError: e.g. no robot model
         print(f"hmp: error: {error}", file=sys.stderr)
