@@ -30,12 +30,14 @@ class Actor:
 
         "mode": the mode of the most probable component, which is the component returned (one
         component acts at a time, the paper's Figure 2 view; the default). "mean": the mixture's
-        expected action sum_i piH(i|s) E_i[a], with the most probable component. "sample": a
+        expected action sum_i piH(i|s) E_i[a], with the most probable component. "median": the
+        per-dimension median of the most probable component (inside the range where a bounded
+        head's mode sits at an end). "sample": a
         component drawn from the selector, then an action from it, with the key folded with the
         evaluation step t.
         """
-        if rule not in ("mode", "mean", "sample"):
-            raise ValueError(f"unknown evaluation action {rule!r}; choose from mode, mean, sample")
+        if rule not in ("mode", "median", "mean", "sample"):
+            raise ValueError(f"unknown evaluation action {rule!r}; choose from mode, median, mean, sample")
 
         def policy(params, obs, key, t):
             dist = self.policy_net.apply(params, obs)
@@ -43,6 +45,8 @@ class Actor:
                 return self.mixture.sample(jax.random.fold_in(key, t), dist)
             if rule == "mode":
                 return self.mixture.mode(dist)
+            if rule == "median":
+                return self.mixture.median(dist)
             return self.mixture.mean(dist), jnp.argmax(dist["selector"], axis=-1)
 
         return jax.jit(policy)

@@ -19,7 +19,8 @@ from pathlib import Path
 
 USAGE_ERROR, NON_FINITE = 2, 3
 # The acting rules of `hmp eval --action` (Actor.make_policy), as the output names them.
-EVAL_RULES = {"mode": "the mode of the most probable component", "mean": "the mixture's expected action",
+EVAL_RULES = {"mode": "the mode of the most probable component",
+              "median": "the per-dimension median of the most probable component", "mean": "the mixture's expected action",
               "sample": "a component drawn from the selector, then an action from it"}
 
 
@@ -70,7 +71,8 @@ def _build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=10)
     ev.add_argument("--seed", type=int, default=12345)
     ev.add_argument("--action", choices=tuple(EVAL_RULES), help="how the policy acts: mode (of the most probable "
-                    "component), mean (the mixture's expected action) or sample; default: the run's eval_action")
+                    "component), median (of the same component), mean (the mixture's expected action) or sample; "
+                    "default: the run's eval_action")
     ev.add_argument("--video", metavar="FILE.mp4", help="also render the episodes offscreen to a video (MUJOCO_GL=egl "
                     "or osmesa), each frame bordered in the colour of the component that acted")
     ev.add_argument("--video-frames", type=int, default=1000, help="render at most this many frames (default 1000)")
@@ -80,7 +82,7 @@ def _build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser("export", help="serialise a run's deterministic policy with jax.export (runs with jax alone)")
     ex.add_argument("run", help="run folder written by `hmp train` (finished: it has params.msgpack)")
     ex.add_argument("--out", required=True, help="file to write, e.g. policy.jaxexport (and a .json beside it)")
-    ex.add_argument("--action", choices=("mode", "mean"), help="deterministic rule (default: the run's eval_action)")
+    ex.add_argument("--action", choices=("mode", "median", "mean"), help="deterministic rule (default: the run's eval_action)")
 
     from hmp import sweep
     from hmp.analysis import report

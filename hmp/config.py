@@ -19,8 +19,10 @@ POLICY_LOSSES = ("mpo", "ddpg")
 # How the M-step credits the mixture's components (AgentConfig.credit, docs/ALGORITHM.md).
 CREDITS = ("component", "mixture")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
-# acts at a time, the paper's Figure 2 view), or "mean", the mixture's expected action sum_i piH(i|s) E_i[a].
-EVAL_ACTIONS = ("mode", "mean")
+# acts at a time, the paper's Figure 2 view), "median", that component's per-dimension median (inside
+# the range where a bounded head's mode is at an end), or "mean", the mixture's expected action
+# sum_i piH(i|s) E_i[a].
+EVAL_ACTIONS = ("mode", "median", "mean")
 LOGGERS = ("tensorboard", "wandb")  # RunConfig.log; hmp/loggers.py writes them
 # The largest run seed: JAX's PRNGKey and the environments take 32-bit seeds, and the evaluation
 # environments' seeds (train.evaluation_seed) are drawn from [2^31, 2^32), above every run seed.

@@ -51,6 +51,14 @@ class Mixture:
         modes = jnp.stack([head.mode(p) for head, p in zip(self.heads, params["components"])], axis=-2)
         return jnp.take_along_axis(modes, component[..., None, None], axis=-2)[..., 0, :], component
 
+    def median(self, params: MixtureParams) -> tuple[jax.Array, jax.Array]:
+        """The per-dimension median of the most probable component (``eval_action=median``): as
+        ``mode``, except that a Kumaraswamy whose shape falls below 1 acts inside the range rather
+        than at its end. Returns action [..., D] and the component index [...]."""
+        component = jnp.argmax(params["selector"], axis=-1)
+        medians = jnp.stack([head.median(p) for head, p in zip(self.heads, params["components"])], axis=-2)
+        return jnp.take_along_axis(medians, component[..., None, None], axis=-2)[..., 0, :], component
+
     def mean(self, params: MixtureParams) -> jax.Array:
         """The mixture's expected action sum_i piH(i|s) E_i[a]: [..., D].
 

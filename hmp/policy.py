@@ -36,7 +36,7 @@ class Policy:
     config: RunConfig
     obs_dim: int
     action_dim: int
-    rule: str  # the deterministic rule: "mode" or "mean"
+    rule: str  # the deterministic rule: "mode", "median" or "mean"
     params: dict
     _deterministic: object = dataclasses.field(repr=False)
     _sampled: object = dataclasses.field(repr=False)
@@ -61,12 +61,12 @@ class Policy:
 
 def load_policy(run, action: str | None = None) -> Policy:
     """The final policy of a finished run folder (its params.msgpack), acting by ``action``
-    ("mode" or "mean"; default the run's eval_action)."""
+    ("mode", "median" or "mean"; default the run's eval_action)."""
     recorded = run_dir.read_config(run)
     config, spec = recorded.config, recorded.env_spec
     rule = action or config.eval_action
-    if rule not in ("mode", "mean"):
-        raise ValueError(f"deterministic action rule must be mode or mean, got {rule!r}")
+    if rule not in ("mode", "median", "mean"):
+        raise ValueError(f"deterministic action rule must be mode, median or mean, got {rule!r}")
     mixture, policy_net, _ = build_networks(config.agent, spec["action_dim"])
     actor = Actor(mixture, policy_net)
     params = jax.tree.map(jnp.asarray, run_dir.load_policy_params(run, policy_net, spec["obs_dim"]))

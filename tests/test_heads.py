@@ -907,3 +907,32 @@ def test_discrete_mode_is_most_probable_bin(kind, kw, dim):
         # ... and maximises the pseudo-density (Eq. 9: the largest bin mass per dimension).
         want = ref["log_probs"].max(-1).sum(-1)
         np.testing.assert_allclose(out["log_prob_mode"], want, rtol=1e-6, atol=1e-5)
+
+
+# ----- median ----------------------------------------------------------------------------------------
+@ALL
+def test_median_splits_the_executed_actions_mass_in_half(kind, kw, dim):
+    """Per dimension, against float64: the Kumaraswamy's median solves F(x) = 1/2; the Gaussian's
+    is clip(mean), the executed action's median; a discrete head's is the first bin whose
+    cumulative mass reaches 1/2. Unlike the mode, the Kumaraswamy's stays inside the range."""
+    head = make_head(kind, dim, **kw)
+    rng = np.random.default_rng(31)
+    raw = rng.normal(0.0, 2.0, (N_STATE, head.raw_size())).astype(np.float32)
+    p = head.params(jnp.asarray(raw))
+    got = np.asarray(head.median(p), np.float64)
+    assert got.shape == (N_STATE, dim)
+    if kind == "kumaraswamy":
+        a, b = (np.float64(p["a"]), np.float64(p["b"]))
+        x = (got + 1.0) / 2.0
+        interior = (x > 1e-4) & (x < 1.0 - 1e-4)  # nearer an end, float32 and the 1e-6 clip decide
+        assert interior.mean() > 0.8
+        np.testing.assert_allclose((1.0 - (1.0 - x**a) ** b)[interior], 0.5, atol=2e-4)
+        assert np.all(np.abs(got) < 1.0)
+    elif kind == "gaussian":
+        np.testing.assert_allclose(got, np.clip(np.float64(p["mean"]), -1, 1), rtol=1e-6)
+    else:
+        log_probs = np.float64(head.bin_log_probs(p) if kind == "discrete_gaussian" else
+                               jax.nn.log_softmax(p["logits"], axis=-1))
+        cdf = np.cumsum(np.exp(log_probs), -1)
+        want = centres(kw["n_bins"])[np.minimum((cdf < 0.5).sum(-1), kw["n_bins"] - 1)]
+        np.testing.assert_allclose(got, want, atol=1e-6)

@@ -60,6 +60,10 @@ class Head(Protocol):
     def mode(self, params: Params) -> jax.Array:
         """Deterministic action [..., D] that maximises the (pseudo-)density."""
 
+    def median(self, params: Params) -> jax.Array:
+        """Per-dimension median [..., D] of the executed action (a deterministic action that, unlike
+        the mode, stays inside the range when a bounded density piles up at an end)."""
+
     def mean(self, params: Params) -> jax.Array:
         """Expected sampled action [..., D] (what the environment executes, on average)."""
 
@@ -140,6 +144,13 @@ def sample_categorical(key: jax.Array, log_probs: jax.Array) -> jax.Array:
 def sample_bins(key: jax.Array, log_probs: jax.Array) -> jax.Array:
     """Sample a bin per dimension from log_probs [..., D, K] and return its value [..., D]."""
     return bin_centres(log_probs.shape[-1])[sample_categorical(key, log_probs)]
+
+
+def median_bins(log_probs: jax.Array) -> jax.Array:
+    """Value [..., D] of the median bin per dimension: the first whose cumulative mass reaches 1/2."""
+    cdf = jnp.cumsum(jnp.exp(log_probs), axis=-1)
+    index = jnp.minimum(jnp.sum(cdf < 0.5, axis=-1), log_probs.shape[-1] - 1)
+    return bin_centres(log_probs.shape[-1])[index]
 
 
 def mean_bins(log_probs: jax.Array) -> jax.Array:

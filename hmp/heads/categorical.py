@@ -6,7 +6,7 @@ from typing import ClassVar
 
 import jax
 
-from hmp.heads.base import (Constraint, Params, categorical_kl, check_density, mean_bins, mode_bins, pseudo_log_density,
+from hmp.heads.base import (Constraint, Params, categorical_kl, check_density, mean_bins, median_bins, mode_bins, pseudo_log_density,
                             sample_bins)
 
 
@@ -39,6 +39,9 @@ class CategoricalHead:
 
     def mode(self, params: Params) -> jax.Array:
         return mode_bins(params["logits"])
+
+    def median(self, params: Params) -> jax.Array:
+        return median_bins(jax.nn.log_softmax(params["logits"], axis=-1))
 
     def mean(self, params: Params) -> jax.Array:
         return mean_bins(jax.nn.log_softmax(params["logits"], axis=-1))

@@ -47,6 +47,9 @@ class DeterministicHead:
     def mode(self, params: Params) -> jax.Array:
         return params["mean"]
 
+    def median(self, params: Params) -> jax.Array:
+        return params["mean"]
+
     def mean(self, params: Params) -> jax.Array:
         return params["mean"]
 

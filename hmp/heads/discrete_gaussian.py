@@ -7,7 +7,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from hmp.heads.base import (Constraint, Params, bin_centres, categorical_kl, check_density, mean_bins, mode_bins,
+from hmp.heads.base import (Constraint, Params, bin_centres, categorical_kl, check_density, mean_bins, median_bins, mode_bins,
                             pseudo_log_density, sample_bins, scaled_softplus)
 
 
@@ -53,6 +53,9 @@ class DiscreteGaussianHead:
 
     def mode(self, params: Params) -> jax.Array:
         return mode_bins(self.bin_log_probs(params))
+
+    def median(self, params: Params) -> jax.Array:
+        return median_bins(self.bin_log_probs(params))
 
     def mean(self, params: Params) -> jax.Array:
         return mean_bins(self.bin_log_probs(params))

@@ -48,6 +48,10 @@ class GaussianHead:
     def mode(self, params: Params) -> jax.Array:
         return jnp.clip(params["mean"], -1.0, 1.0)
 
+    def median(self, params: Params) -> jax.Array:
+        """The executed action clip(a) has median clip(mean): the mode."""
+        return self.mode(params)
+
     def mean(self, params: Params) -> jax.Array:
         """E[clip(a, -1, 1)] in closed form: the action the environment executes, on average."""
         mean, scale = params["mean"], params["scale"]

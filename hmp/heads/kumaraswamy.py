@@ -93,6 +93,10 @@ class KumaraswamyHead:
         x = jnp.take_along_axis(candidates, best[None], axis=0)[0]
         return 2.0 * x - 1.0
 
+    def median(self, params: Params) -> jax.Array:
+        """F(x) = 1 - (1 - x^a)^b = 1/2 at x = (1 - 2^(-1/b))^(1/a), mapped onto [-1, 1]."""
+        return 2.0 * _inverse_cdf(params["a"], params["b"], jnp.full_like(params["a"], 0.5)) - 1.0
+
     def mean(self, params: Params) -> jax.Array:
         # E[x] = b B(1 + 1/a, b), mapped onto [-1, 1].
         a, b = params["a"], params["b"]
