@@ -210,3 +210,27 @@ def test_looped_under_vmap_gives_vmaps_values_one_call_per_seed():
     jaxpr, plain = (str(jax.make_jaxpr(f)(params, x)) for f in (looped, jax.vmap(fn, in_axes=in_axes)))
     assert "scan" in jaxpr and "([], []))" in jaxpr
     assert "scan" not in plain and "([0], [0]))" in plain
+
+
+@pytest.mark.parametrize("name, credit", [(name, "component") for name in
+                                          ("mpo", "rhpo", "hmp-nc", "hmp-nkcd", "ddpg", "hmp-random:seed=1,k=5")]
+                         + [("hmp-nkcd", "mixture")])
+def test_every_preset_trains(name, credit):
+    """A few learner calls of every preset (and of hmp-nkcd under Eq. 8's mixture credit): finite
+    losses and state, every component's parameters (and a mixture's selector's) moved,
+    responsibilities a distribution over the components."""
+    cfg, learner, state, replay, rng = learner_on_random_data(name, [f"credit={credit}"], 0, 300)
+    step_fn = learner.make_step()
+    before = jax.tree.map(np.asarray, state.policy)
+    for _ in range(3):
+        state, metrics = step_fn(state, replay.sample(rng, cfg.learner.batch_size, cfg.learner.updates_per_call))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(state))
+    assert np.isfinite(float(metrics.policy_loss)) and np.isfinite(float(metrics.critic_loss))
+    for part, params in state.policy["params"].items():
+        if part == "selector" and len(cfg.components) == 1:  # one component: log piH = 0 whatever the logit
+            continue
+        moved = max(float(np.abs(np.asarray(a) - b).max()) for a, b in
+                    zip(jax.tree.leaves(params), jax.tree.leaves(before["params"][part])))
+        assert moved > 0.0, part
+    responsibility = np.asarray(metrics.responsibility)
+    assert responsibility.shape == (len(cfg.components),) and abs(responsibility.sum() - 1.0) < 1e-5
