@@ -136,20 +136,43 @@ def save_all(runs: list[Path], trees: list[dict]) -> None:
     write = uuid.uuid4().hex  # names this group write's pending files
     for run, tree in zip(runs, trees):
         run_dir.atomic_write(Path(run) / run_dir.PENDING.format(write), encode(tree))
-    run_dir.atomic_write(Path(runs[0]).parent / run_dir.GROUP_MANIFEST, json.dumps({"write": write}).encode())
+    manifest = {"write": write, "folders": [Path(run).name for run in runs]}
+    run_dir.atomic_write(Path(runs[0]).parent / run_dir.GROUP_MANIFEST, json.dumps(manifest).encode())
     recover_group(runs)  # committed: rename the pending files into place
+
+
+def _manifest(group: Path) -> dict | None:
+    """The group's checkpoint manifest (``save_all``), None where there is none; CheckpointError
+    where it cannot be read."""
+    manifest = Path(group) / run_dir.GROUP_MANIFEST
+    try:
+        data = json.loads(manifest.read_text())
+        if not isinstance(data, dict) or not isinstance(data["write"], str):
+            raise TypeError("not a map with a write id")
+        return data
+    except FileNotFoundError:
+        return None
+    except (ValueError, KeyError, TypeError) as error:
+        raise CheckpointError(f"{manifest} is not a readable checkpoint group ({error}); refusing to resume") from None
+
+
+def check_group_folders(group: Path) -> None:
+    """Refuse (CheckpointError) to resume a group one of whose seed folders is gone: the manifest
+    names the folders its last checkpoint was written to (manifests of older versions name none)."""
+    manifest = _manifest(group)
+    folders = (manifest or {}).get("folders", [])
+    missing = [name for name in folders if not (Path(group) / name).is_dir()]
+    if missing:
+        one = len(missing) == 1
+        raise CheckpointError(f"{group} was checkpointed as a group of {', '.join(folders)}, but {', '.join(missing)} "
+                              f"{'is' if one else 'are'} missing; put {'it' if one else 'them'} back to resume the group")
 
 
 def recover_group(runs: list[Path]) -> None:
     """Finish or undo a group write that stopped part-way: the pending files of the committed
     write (the one checkpoints.json names) are renamed into place, any others deleted."""
-    manifest = Path(runs[0]).parent / run_dir.GROUP_MANIFEST
-    try:
-        committed = run_dir.PENDING.format(json.loads(manifest.read_text())["write"])
-    except FileNotFoundError:
-        committed = None
-    except (ValueError, KeyError, TypeError) as error:
-        raise CheckpointError(f"{manifest} is not a readable checkpoint group ({error}); refusing to resume") from None
+    manifest = _manifest(Path(runs[0]).parent)
+    committed = None if manifest is None else run_dir.PENDING.format(manifest["write"])
     for run in runs:
         for file in run_dir.pending_files(run):
             if file.name == committed:
@@ -299,6 +322,13 @@ class StopOnSignal(Signals):
         # os.write, not print: a handler may run while the main thread is printing (tqdm).
         os.write(2, f"\nhmp: {name}: writing a checkpoint at the next step that allows one (send it again to "
                     f"stop at once)\n".encode())
+
+    def finishing(self) -> None:
+        """A signal that came in the last episode: the run has done its steps, so it evaluates and
+        finishes (a second signal still stops at once, keeping the checkpoint just written)."""
+        name = signal.Signals(self.signum).name
+        os.write(2, f"hmp: {name} came during the last episode: the run finished its steps, so it evaluates "
+                    f"the final policy and finishes instead of stopping\n".encode())
 
     def interrupted(self) -> Interrupted:
         name = signal.Signals(self.signum).name

@@ -81,6 +81,7 @@ def _build_parser() -> argparse.ArgumentParser:
     ex.add_argument("run", help="run folder written by `hmp train` (finished: it has params.msgpack)")
     ex.add_argument("--out", required=True, help="file to write, e.g. policy.jaxexport (and a .json beside it)")
     ex.add_argument("--action", choices=("mode", "mean"), help="deterministic rule (default: the run's eval_action)")
+    ex.add_argument("--overwrite", action="store_true", help="replace an existing --out file (never a run's own files)")
 
     from hmp import sweep
     from hmp.analysis import report
@@ -165,30 +166,57 @@ def _train_new(args) -> int:
         group = Path(config.out or f"runs/{env_slug}-{preset_slug}-seeds{args.seeds}-{stamp}")
         configs = [dataclasses.replace(config, seed=s, out=str(group / f"seed_{s}")) for s in seeds]
         runs = [group / f"seed_{s}" for s in seeds]
-    for run in runs:
-        if run.exists() and not run.is_dir():
-            raise ValueError(f"--out {run} is a file, not a folder")
-        holder = run_dir.lock_holder(run)
-        if holder is not None:
-            raise run_dir.in_use(run, holder)
-        if run_dir.holds_run(run) and not args.overwrite:
-            where = run if seeds is None else run.parent
-            raise ValueError(f"{run} already holds a run; continue it with `{checkpoint.resume_command(where)}` "
-                             "or start it again with --overwrite")
+    stale = _check_out(runs, None if seeds is None else runs[0].parent, args.overwrite)
     with run_dir.locked(runs):
+        for folder in stale:  # --overwrite: the other runs in the folder go, so that none is taken for the new one's
+            run_dir.remove_run(folder)
+        if seeds is None:
+            (runs[0] / run_dir.GROUP_MANIFEST).unlink(missing_ok=True)
         return _run_training(configs, runs, args)
 
 
-def seed_folders(folder: Path) -> list[Path]:
-    """The seed_<s> run folders of a --seeds folder, by seed."""
-    found = [p for p in Path(folder).glob("seed_*") if p.is_dir() and p.name[5:].isdigit()]
-    return sorted(found, key=lambda p: int(p.name[5:]))
+def _check_out(runs: list[Path], group: Path | None, overwrite: bool) -> list[Path]:
+    """Refuse (ValueError) an --out that is a file, is in use, or holds another run or --seeds group
+    (unless ``overwrite``). ``group``: the --seeds folder of ``runs``, None for a single run.
+    Returns the stale runs --overwrite removes: a group's seed folders under a single run's folder,
+    a single run in a group's folder, the seeds of an earlier group that this one does not train."""
+    from hmp import run_dir
+    if group is None:
+        stale = run_dir.seed_folders(runs[0])
+    else:
+        stale = [group] * run_dir.holds_run(group) + [run for run in run_dir.seed_folders(group) if run not in runs]
+    for folder in runs + stale:
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"--out {folder} is a file, not a folder")
+        holder = run_dir.lock_holder(folder)
+        if holder is not None:
+            raise run_dir.in_use(folder, holder)
+    if overwrite:
+        return stale
+    where = runs[0] if group is None else group
+    if group is not None and run_dir.holds_run(group):
+        raise _holds(group, "already holds a run", [group])
+    if any(run_dir.holds_run(run) for run in runs):
+        raise _holds(where, "already holds a run", runs if group is not None else runs[:1])
+    if run_dir.holds_group(where):
+        names = ", ".join(run.name for run in run_dir.group_runs(where)) or "its checkpoint manifest"
+        raise _holds(where, f"holds a --seeds group ({names})", run_dir.group_runs(where))
+    return stale
+
+
+def _holds(folder: Path, what: str, runs: list[Path]) -> ValueError:
+    """--out ``folder`` holds ``runs``: the one line that says how to go on (a resume only where
+    there is a checkpoint to resume from and the runs have not finished)."""
+    from hmp import checkpoint, run_dir
+    resumable = any(checkpoint.path(run).is_file() for run in runs) and not all(map(run_dir.finished, runs))
+    how = f"continue it with `{checkpoint.resume_command(folder)}` or " if resumable else ""
+    return ValueError(f"{folder} {what}; {how}start it again with --overwrite (or give another --out)")
 
 
 def _resume(args) -> int:
-    """Checks, in order: no conflicting flags, the folder, its lock, its configs, their checkpoints
-    (exit 2 each)."""
-    from hmp import run_dir
+    """Checks, in order: no conflicting flags, the folder, a group's seed folders, its lock, its
+    configs, their checkpoints (exit 2 each)."""
+    from hmp import checkpoint, run_dir
     flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
              "--seeds": args.seeds, "--config": args.config, "--steps": args.steps, "--out": args.out,
              "--set": args.overrides or None, "--overwrite": args.overwrite or None, "--log": args.log}
@@ -198,7 +226,10 @@ def _resume(args) -> int:
     folder = Path(args.resume)
     if not folder.is_dir():
         raise ValueError(f"no run folder at {folder}")
-    runs = [folder] if (folder / run_dir.CONFIG).exists() or not seed_folders(folder) else seed_folders(folder)
+    group = run_dir.group_runs(folder)
+    runs = [folder] if (folder / run_dir.CONFIG).exists() or not run_dir.holds_group(folder) else group
+    if runs != [folder]:
+        checkpoint.check_group_folders(folder)
     with run_dir.locked(runs):  # before reading: no other process may be writing the checkpoints
         return _resume_locked(folder, runs, args)
 
@@ -223,14 +254,18 @@ def _resume_locked(folder: Path, runs: list[Path], args) -> int:
         print(f"{folder} already finished ({saved[0].env_steps} of {configs[0].steps} env steps); nothing to resume")
         return 0
     if any(s.finished for s in saved) or len({s.env_steps for s in saved}) != 1:
-        raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume them one by one "
-                         f"with `{checkpoint.resume_command(runs[0])}`")
+        behind = [run for run, s in zip(runs, saved) if not s.finished]
+        commands = "; ".join(f"`{checkpoint.resume_command(run)}`" for run in behind)
+        raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume the unfinished "
+                         f"ones one by one: {commands}")
     return _run_training(configs, runs, args, resume=saved)
 
 
 def _run_training(configs, runs: list[Path], args, resume=None) -> int:
     from hmp.checkpoint import Interrupted, NonFiniteError
-    from hmp.train import train_seeds
+    from hmp.train import never_learns, train_seeds
+    if never_learns(configs[0]):
+        print(f"hmp: note: {never_learns(configs[0])}")
     try:
         results = train_seeds(configs, runs, progress=not args.no_progress, resume=resume)
     except NonFiniteError as error:
@@ -243,7 +278,8 @@ def _run_training(configs, runs: list[Path], args, resume=None) -> int:
         best = max(rows, key=lambda r: r["eval_return"])
         print(f"run folder: {run}")
         print(f"  seed {config.seed}: final eval return {rows[-1]['eval_return']:.1f} at {rows[-1]['env_steps']} "
-              f"env steps; best {best['eval_return']:.1f} at {best['env_steps']}; wall {rows[-1]['wall_time_s']:.0f} s")
+              f"env steps; best {best['eval_return']:.1f} at {best['env_steps']}; {rows[-1]['updates']} learner "
+              f"updates; wall {rows[-1]['wall_time_s']:.0f} s")
     return 0
 
 
@@ -290,7 +326,7 @@ def _eval(args) -> int:
 
 def _export(args) -> int:
     from hmp.policy import export
-    meta = export(args.run, args.out, args.action)
+    meta = export(args.run, args.out, args.action, overwrite=args.overwrite)
     print(f"wrote {args.out} ({meta['obs_dim']} observation dims -> {meta['action_dim']} action dims in [-1, 1], "
           f"rule {meta['rule']}; sha256 {meta['sha256'][:12]}...) and {args.out}.json")
     return 0

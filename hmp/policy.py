@@ -74,10 +74,26 @@ def load_policy(run, action: str | None = None) -> Policy:
                   actor.make_policy("sample"))
 
 
-def export(run, out, action: str | None = None) -> dict:
+def check_export_target(out, overwrite: bool = False) -> None:
+    """Refuse (ValueError) to export onto a folder, onto a file of a run folder (its parameters,
+    checkpoint, config, ...: ``run_dir.RUN_FILES``), or onto an existing file unless ``overwrite``;
+    the same for the description beside it."""
+    out = Path(out)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder; give a file name, e.g. {out / 'policy.jaxexport'}")
+    for file in (out, out.with_name(out.name + ".json")):
+        if file.name in run_dir.RUN_FILES + (run_dir.LOCK,) and run_dir.holds_run(file.parent):
+            raise ValueError(f"--out: {file} is a file of the run folder {file.parent}; export elsewhere")
+        if file.exists() and not overwrite:
+            raise ValueError(f"{file} exists; give --overwrite to replace it")
+
+
+def export(run, out, action: str | None = None, overwrite: bool = False) -> dict:
     """Serialise the deterministic policy of ``run`` with ``jax.export`` (parameters baked in,
     any batch size) to ``out``, and describe it in ``out`` + ".json" (shapes, rule, SHA-256 of the
-    file, versions). Returns that description."""
+    file, versions). Returns that description. ``overwrite``: replace existing files (see
+    ``check_export_target``)."""
+    check_export_target(out, overwrite)
     policy = load_policy(run, action)
 
     def act(obs):  # [B, O] -> [B, D]

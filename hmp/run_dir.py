@@ -178,6 +178,31 @@ def holds_run(run: Path) -> bool:
     return any((Path(run) / name).exists() for name in RUN_FILES)
 
 
+def seed_folders(folder: Path) -> list[Path]:
+    """The seed_<s> folders of a --seeds group folder, by seed (with a run in them or not)."""
+    found = [p for p in Path(folder).glob("seed_*") if p.is_dir() and p.name[5:].isdigit()]
+    return sorted(found, key=lambda p: int(p.name[5:]))
+
+
+def group_runs(folder: Path) -> list[Path]:
+    """The seed_<s> folders of ``folder`` that hold a run, by seed."""
+    return [run for run in seed_folders(folder) if holds_run(run)]
+
+
+def holds_group(folder: Path) -> bool:
+    """Whether ``folder`` holds a --seeds group: seed_<s> runs or a group checkpoint manifest."""
+    return bool(group_runs(folder)) or (Path(folder) / GROUP_MANIFEST).is_file()
+
+
+def remove_run(folder: Path) -> None:
+    """Remove a stale run that ``hmp train --overwrite`` replaces: its files (``clear``), its lock
+    and the folder itself where nothing else is left in it."""
+    clear(folder)
+    (Path(folder) / LOCK).unlink(missing_ok=True)
+    with contextlib.suppress(OSError):  # other files (a sweep's train.log, tensorboard/): the folder stays
+        Path(folder).rmdir()
+
+
 def clear(run: Path) -> None:
     """Remove an earlier run's files, so that none of them is taken for the new run's: those of
     RUN_FILES, pending group checkpoints and the group manifest above a seed_<s> folder."""

@@ -92,6 +92,25 @@ class _Seed:
         return self.obs is None or getattr(self.env, "resumes_mid_episode", False)
 
 
+def first_learner_call(config: RunConfig) -> int:
+    """The agent step of the run's first learner call: the first multiple of the call period
+    (steps_per_update x updates_per_call agent steps) once the replay holds ``min_replay``."""
+    lp = config.agent.learner
+    period = lp.steps_per_update * lp.updates_per_call
+    return math.ceil(lp.min_replay / period) * period
+
+
+def never_learns(config: RunConfig) -> str | None:
+    """Why a run with this config would end before its first learner call, None where it learns."""
+    agent_steps, first = math.ceil(config.steps / config.action_repeat), first_learner_call(config)
+    if agent_steps >= first:
+        return None
+    return (f"the learner never runs: {agent_steps} agent steps (steps / action_repeat) do not reach "
+            f"learner.min_replay {config.agent.learner.min_replay}" + (
+                "" if first == config.agent.learner.min_replay else f" and the learner call at agent step {first}")
+            + "; raise --steps or lower learner.min_replay to train")
+
+
 def check_group(configs: list[RunConfig]) -> None:
     """Seeds trained together must differ in their seed alone (one network shape, one schedule)."""
     if not configs:
@@ -271,7 +290,9 @@ class _Training:
                 self.fetch_metrics()
             with self.timer("checkpoint"):
                 self.save_checkpoints()
-        if stop.signum:
+        if stop.signum and loop.env_steps >= self.first.steps:  # the steps are done: evaluate and finish instead
+            stop.finishing()
+        elif stop.signum:
             raise stop.interrupted()
 
     def reset_episodes(self):
@@ -283,13 +304,18 @@ class _Training:
                     raise self.non_finite(f"observation from the environment's reset{self.where(seed)}")
 
     def evaluate_if_due(self):
-        if self.loop.env_steps < self.loop.next_eval:
+        """Every ``eval_every`` env steps from 0, and at the end, so that the last row is the final policy's."""
+        loop = self.loop
+        due = loop.env_steps >= loop.next_eval
+        final = loop.env_steps >= self.first.steps and not (loop.rows and loop.rows[-1]["env_steps"] == loop.env_steps)
+        if not (due or final):
             return
         with self.timer("learner"):
             self.fetch_metrics()
         with self.timer("evaluation"):
             self.evaluate()
-        self.loop.next_eval += self.first.eval_every
+        if due:
+            loop.next_eval += self.first.eval_every
         self.sync_counters()
 
     def evaluate(self):
