@@ -60,7 +60,7 @@ import numpy as np
 
 from hmp import run_dir
 from hmp.config import RunConfig, from_dict, to_dict
-from hmp.signals import Signals
+from hmp.signals import Signals, SignalStop
 
 FILENAME = run_dir.CHECKPOINT
 # 2: per-dimension KL multipliers ([D] per component group); 3: the actor's parameters (actor_policy);
@@ -80,7 +80,7 @@ class NonFiniteError(RuntimeError):
     """A NaN or Inf in a loss, a parameter or the environment's output stopped the run."""
 
 
-class Interrupted(Exception):
+class Interrupted(SignalStop):
     """A signal stopped the run; ``status`` is the exit status, 128 + the signal number."""
 
     def __init__(self, message: str, signum: int):

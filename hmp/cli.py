@@ -5,19 +5,28 @@ Bad input (unknown environment, preset or config key, a value outside its field'
 head parameters, an --out folder holding another run or locked by another process, a missing or
 corrupt checkpoint or parameters file) prints one line on stderr and exits with status 2 before
 anything is written; so does a filesystem error (no space, read-only, ...), naming the file and
-how to go on. A NaN or Inf during training exits with status 3, a run stopped by SIGINT / SIGTERM
-with 128 + the signal number, after writing a checkpoint.
+how to go on. An environment whose own code fails (its reset or step raises, or returns an
+observation of another shape or a reward that is not a number) exits with status 1 and one line
+naming it, the step and the exception, what is kept and how to resume. A NaN or Inf during
+training exits with status 3, a run stopped by SIGINT / SIGTERM with 128 + the signal number,
+after writing a checkpoint. Anything else is a bug in hmp: a traceback, and Python's status 1.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import os
 import shlex
 import sys
 import time
+import traceback
 from pathlib import Path
 
-USAGE_ERROR, NON_FINITE = 2, 3
+from hmp.envs.base import EnvFault
+
+# Exit statuses besides 0 and 128 + a signal's number (README, "Exit status").
+FAULT, USAGE_ERROR, NON_FINITE = 1, 2, 3
 # The acting rules of `hmp eval --action` (Actor.make_policy), as the output names them.
 EVAL_RULES = {"mode": "the mode of the most probable component", "mean": "the mixture's expected action",
               "sample": "a component drawn from the selector, then an action from it"}
@@ -286,9 +295,11 @@ def _run_training(configs, runs: list[Path], args, resume=None) -> int:
 def _eval(args) -> int:
     import jax
     import numpy as np
-    from hmp.evaluate import load_saved, run_episodes
+    from hmp.evaluate import cap_note, episode_cap, load_saved, run_episodes
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
+    if not 0 <= args.seed < 2**32:  # the environments' seeds are 32-bit
+        raise ValueError(f"--seed must be in [0, {2**32 - 1}], got {args.seed}")
     saved = load_saved(Path(args.run), args.seed)
     config, env, mixture, params = saved.config, saved.env, saved.mixture, saved.params
     rule = args.action or config.eval_action
@@ -304,8 +315,10 @@ def _eval(args) -> int:
             raise ValueError("--video-frames must be >= 1")
         recorder = Recorder(env, policy, mixture.num_components, max_frames=args.video_frames)
         env, policy = recorder, recorder.policy
+    if cap_note(config, env.spec):
+        print(cap_note(config, env.spec))
     result = run_episodes(env, policy, params, args.episodes, mixture.num_components,
-                          jax.random.PRNGKey(args.seed))
+                          jax.random.PRNGKey(args.seed), episode_cap(config, env.spec))
     if recorder is not None:
         print(f"wrote {args.video} ({recorder.write(args.video)} frames of {recorder.size[0]}x{recorder.size[1]})")
     acting = "the zero action" if args.zero_action else f"action rule {rule}: {EVAL_RULES[rule]}"
@@ -378,19 +391,52 @@ def _sweep(args) -> int:
     return sweep.main(args)
 
 
+def _raised_by_hmp(error: BaseException) -> bool:
+    """Whether a raise statement of hmp's own code raised ``error``: a check of the input, which
+    says what is wrong in its message. A ValueError from inside a library hmp calls is a bug."""
+    frames = traceback.extract_tb(error.__traceback__)
+    if not frames:
+        return True
+    package = Path(__file__).resolve().parent
+    return Path(frames[-1].filename).resolve().is_relative_to(package) and (
+        (frames[-1].line or "").lstrip().startswith("raise"))
+
+
+def _closed_stdout() -> int:
+    """The reader of stdout went away (``hmp envs | head``): not an error. Later writes, Python's
+    flush at exit included, go to /dev/null (as Python's documentation on SIGPIPE advises)."""
+    with contextlib.suppress(OSError, ValueError):  # stdout without a file descriptor (captured)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; returns its exit status: 0, FAULT (an environment's code failed: one line
+    naming it), USAGE_ERROR (bad input, one line), NON_FINITE, or 128 + a signal's number. Any
+    other exception is a bug in hmp and propagates with its traceback (Python's exit status 1)."""
     commands = {"train": _train, "eval": _eval, "export": _export, "sweep": _sweep, "report": _report,
                 "restore": _restore, "envs": _envs, "presets": _presets, "experiments": _experiments}
     try:
         args = _build_parser().parse_args(argv)
         return commands[args.command](args)
-    except (_UsageError, ValueError, FileNotFoundError) as error:  # FileNotFoundError: e.g. no robot model
+    except EnvFault as error:
+        print(f"hmp: error: {error}", file=sys.stderr)
+        return FAULT
+    except ValueError as error:
+        if not _raised_by_hmp(error):
+            raise
         print(f"hmp: error: {error}", file=sys.stderr)
         return USAGE_ERROR
+    except (_UsageError, FileNotFoundError) as error:  # FileNotFoundError: e.g. no robot model
+        print(f"hmp: error: {error}", file=sys.stderr)
+        return USAGE_ERROR
+    except BrokenPipeError:
+        return _closed_stdout()
     except OSError as error:  # outside training (which says what its checkpoint keeps): folders, eval, report, sweep
         command = shlex.join(["hmp", *(sys.argv[1:] if argv is None else argv)])
-        print(f"hmp: error: {error.filename or 'a file'}: {error.strerror or error}; what was written before is kept; "
-              f"once that is fixed, run the command again: {command}", file=sys.stderr)
+        what = f"{error.filename}: {error.strerror or error}" if error.filename else str(error)
+        print(f"hmp: error: {what}; what was written before is kept; once that is fixed, run the command again: "
+              f"{command}", file=sys.stderr)
         return USAGE_ERROR
     except KeyboardInterrupt:  # outside training (which checkpoints first), e.g. while compiling
         print("hmp: interrupted", file=sys.stderr)

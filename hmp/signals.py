@@ -12,6 +12,11 @@ import threading
 HANDLED = (signal.SIGINT, signal.SIGTERM)
 
 
+class SignalStop(Exception):
+    """Raised by a handler here, wherever the main thread is (an environment's step, say): code
+    that wraps the errors of the code it calls lets these through."""
+
+
 class Signals:
     """While active, SIGINT and SIGTERM are appended to ``received`` and passed to ``then``, in
     place of the handlers before, which are put back after. Main thread only (signal handlers live

@@ -28,8 +28,8 @@ from hmp import checkpoint, run_dir
 from hmp.actor import Actor
 from hmp.checkpoint import NonFiniteError
 from hmp.config import RunConfig
-from hmp.envs import make_env
-from hmp.evaluate import run_episodes
+from hmp.envs import EnvFault, make_env
+from hmp.evaluate import cap_note, episode_cap, run_episodes
 from hmp.learner import Learner
 from hmp.loggers import open_loggers
 from hmp.networks import build_networks
@@ -230,7 +230,7 @@ class _Training:
         first, loop = self.first, self.loop
         bar = tqdm(total=first.steps, initial=loop.env_steps, unit="env step", disable=not progress,
                    dynamic_ncols=True)
-        with checkpoint.StopOnSignal(self.group_run, loop) as stop, bar, self.storage_errors():
+        with checkpoint.StopOnSignal(self.group_run, loop) as stop, bar, self.storage_errors(), self.env_faults():
             self.open_folders()
             while True:
                 if all(seed.capturable for seed in self.seeds):
@@ -270,6 +270,8 @@ class _Training:
             loggers = open_loggers(seed.config.log, seed.run, seed.config)  # after the clear: they write files
             rows = seed.loop.rows if self.resume is not None else None
             seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, rows, loggers)
+        if cap_note(self.first, self.spec):
+            print(cap_note(self.first, self.spec))
         if self.resume is not None and not getattr(self.seeds[0].env, "exact_resume", True):
             print(f"hmp: note: {self.spec.name} does not let its random state be captured; the run continues from "
                   "its checkpoint, but not bit-for-bit as the uninterrupted run would have", file=sys.stderr)
@@ -324,10 +326,12 @@ class _Training:
         first, loop, components = self.first, self.loop, self.mixture.num_components
         for i, seed in enumerate(self.seeds):
             params = seed_slice(self.state.target_policy, i)
-            result = run_episodes(seed.eval_env, self.deterministic, params, first.eval_episodes, components)
+            cap = episode_cap(first, self.spec)
+            result = run_episodes(seed.eval_env, self.deterministic, params, first.eval_episodes, components,
+                                  max_steps=cap)
             # The stochastic return: its own key stream per seed and evaluation, so resumes repeat it.
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed.config.seed), 2), loop.env_steps)
-            stochastic = run_episodes(seed.eval_env, self.sampled, params, first.eval_episodes, components, key)
+            stochastic = run_episodes(seed.eval_env, self.sampled, params, first.eval_episodes, components, key, cap)
             row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
                    "eval_return_sample": stochastic.mean, "eval_return_sample_std": stochastic.std,
                    "eval_length": result.mean_length, "eval_length_sample": stochastic.mean_length,
@@ -440,14 +444,27 @@ class _Training:
                 if loop.saved_at is not None else f"no checkpoint was written yet; metrics so far are in {self.group_run}")
         return NonFiniteError(f"non-finite {what} (env step {loop.env_steps}); {kept}")
 
+    def kept(self, once: str = "") -> str:
+        """What is kept of the run and how to go on, ``once`` the cause is fixed."""
+        if self.loop.saved_at is None:
+            return f"no checkpoint was written yet; {once}start again with --overwrite"
+        return (f"the checkpoint at env step {self.loop.saved_at} is kept; {once}continue with: "
+                f"{checkpoint.resume_command(self.group_run)}")
+
     @contextlib.contextmanager
     def storage_errors(self):
         """A filesystem error (no space, read-only, ...) as one line: the file, what is kept, how to go on."""
         try:
             yield
         except OSError as error:
-            loop = self.loop
-            kept = (f"the checkpoint at env step {loop.saved_at} is kept; continue with: "
-                    f"{checkpoint.resume_command(self.group_run)}" if loop.saved_at is not None else
-                    "no checkpoint was written yet; start again with --overwrite")
-            raise ValueError(f"cannot write {error.filename}: {error.strerror}; {kept}") from None
+            raise ValueError(f"cannot write {error.filename}: {error.strerror}; {self.kept()}") from None
+
+    @contextlib.contextmanager
+    def env_faults(self):
+        """An environment's fault (envs.base.EnvFault: it raised, or returned an observation of another
+        shape, a reward that is not a number) as one line: which environment, call and env step, the
+        exception, what is kept and how to go on once it is fixed."""
+        try:
+            yield
+        except EnvFault as error:
+            raise EnvFault(f"{error} at env step {self.loop.env_steps}; {self.kept('once it is fixed, ')}") from None

@@ -9,7 +9,9 @@ from __future__ import annotations
 import errno
 import os
 import signal
+import subprocess
 import sys
+from pathlib import Path
 
 import jax.numpy as jnp
 import pytest
@@ -125,6 +127,27 @@ def test_filesystem_errors_are_one_line_naming_the_file(args, message, tmp_path,
     err = one_error_line(capsys)
     assert message in err and str(tmp_path) in err and "run the command again: hmp " in err, err
     assert sorted(str(p) for p in tmp_path.rglob("*")) == before  # nothing written, no staging folder left
+
+
+@pytest.mark.parametrize("command", [["presets"], ["train", "--print-config"]])
+def test_a_closed_stdout_is_not_an_error(command):
+    """`hmp presets | head -0`: the reader is gone before hmp writes; it exits 0 without a word."""
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    process = subprocess.Popen([sys.executable, "-m", "hmp.cli", *command], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, env=env)
+    process.stdout.close()  # before the interpreter has even imported hmp
+    err = process.stderr.read().decode()
+    assert process.wait(timeout=120) == 0 and err == "", err
+
+
+def test_an_os_error_that_names_no_file_says_what_it_is(monkeypatch, capsys):
+    def no_cluster(args):
+        raise ConnectionError("could not connect to the Ray cluster at bogus:1")
+
+    monkeypatch.setattr(sweep, "main", no_cluster)
+    assert main(sweep_args("sweeps/never") + ["--ray-address", "bogus:1"]) == 2
+    err = one_error_line(capsys)
+    assert err.startswith("hmp: error: could not connect to the Ray cluster at bogus:1; ") and "a file" not in err, err
 
 
 def sweep_args(out) -> list[str]:

@@ -104,3 +104,54 @@ def make_broken_dm_env():
 
 def make_not_an_env():
     return "not an environment"
+
+
+class ToyRaises(ToyReach):
+    """Its step raises on its 158th call (the 8th step of its fourth episode), as a user's simulator
+    with a bug would."""
+
+    def step(self, action):
+        if len(self.actions) == 157:
+            raise KeyError("joint_7")
+        return super().step(action)
+
+
+class ToyShapeChange(ToyReach):
+    """Its observation grows by one entry in the middle of an episode."""
+
+    def step(self, action):
+        obs, *rest = super().step(action)
+        if len(self.actions) == 20:
+            self.observation_space = spaces.Dict({"goal": spaces.Box(-1, 1, (3,)), "pos": spaces.Box(-5, 5, (2,))})
+            obs["goal"] = np.zeros(3, np.float32)
+        return obs, *rest
+
+
+class ToyArrayReward(ToyReach):
+    """Its reward is a one-element array instead of a number."""
+
+    def step(self, action):
+        obs, reward, *rest = super().step(action)
+        return obs, np.array([reward]), *rest
+
+
+class ToyOldApi(ToyReach):
+    """The old Gym API: step returns (obs, reward, done, info)."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs, reward, terminated or truncated, info
+
+
+class ToyNoTimeLimit(ToyReach):
+    """Ends its own episodes (truncated after 30 steps) but is registered without max_episode_steps."""
+
+    def step(self, action):
+        obs, reward, terminated, _, info = super().step(action)
+        return obs, reward, terminated, len(self.actions) % 30 == 0, info
+
+
+# Environments with a fault in their own code, one each (tests/test_env_faults.py).
+for _name in ("ToyRaises", "ToyShapeChange", "ToyArrayReward", "ToyOldApi"):
+    gymnasium.register(f"{_name}-v0", entry_point=f"toy_envs:{_name}", max_episode_steps=50)
+gymnasium.register("ToyNoTimeLimit-v0", entry_point="toy_envs:ToyNoTimeLimit")

@@ -16,7 +16,7 @@ from typing import Callable
 # Headless machines: no X display for GLFW; rendering (hmp eval --video) goes through EGL or OSMesa.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from hmp.envs.base import ActionRepeat, Env, EnvSpec, Step
+from hmp.envs.base import ActionRepeat, Checked, Env, EnvFault, EnvSpec, Step
 
 FAMILIES = ("dmc", "gym", "metaworld", "anymal")  # the families with a list of names (`hmp envs`)
 OPEN_FAMILIES = ("gym", "dmenv")  # families that take names beyond any list
@@ -105,7 +105,8 @@ def make_env(name: str, seed: int = 0, action_repeat: int = 1) -> Env:
         env = getattr(_module(family), _ENV_CLASS[family])(task, seed)
     else:
         raise _unknown(name)
+    env = Checked(env)
     return ActionRepeat(env, action_repeat) if action_repeat > 1 else env
 
 
-__all__ = ["ActionRepeat", "Env", "EnvSpec", "FAMILIES", "OPEN_FAMILIES", "Step", "list_envs", "make_env", "register"]
+__all__ = ["ActionRepeat", "Env", "EnvFault", "EnvSpec", "FAMILIES", "OPEN_FAMILIES", "Step", "list_envs", "make_env", "register"]

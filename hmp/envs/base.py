@@ -14,9 +14,12 @@ where several seeds train together and their episodes end early at different ste
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import Protocol
 
 import numpy as np
+
+from hmp.signals import SignalStop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,7 +27,7 @@ class EnvSpec:
     name: str
     obs_dim: int
     action_dim: int
-    episode_steps: int  # environment steps before the time limit truncates an episode
+    episode_steps: int | None  # environment steps before the time limit truncates an episode; None: no limit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +63,63 @@ class Env(Protocol):
 
     # Optional (hmp eval --video): render(height, width) -> [H, W, 3] uint8, offscreen.
     # Optional: resumes_mid_episode (default False), True where get_state captures an episode under way.
+
+
+class EnvFault(Exception):
+    """An environment's own code raised, or returned what hmp cannot use: a fault in that code
+    (exit status 1), where hmp says which environment, which call and which step."""
+
+
+class Checked:
+    """An environment as ``make_env`` returns it: an exception from its ``reset`` or ``step``, an
+    observation of another shape than its spec's or a reward that is not a number becomes an
+    EnvFault naming the environment, the call and the step of the episode. Everything else is
+    the environment's own."""
+
+    def __init__(self, env: Env):
+        self.env, self.spec, self._t = env, env.spec, 0
+
+    def __getattr__(self, name):  # optional attributes (render, exact_resume, ...) as the environment has them
+        if name == "env" or name.startswith("__"):  # not set yet (copy, pickle): no recursion
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    def reset(self) -> np.ndarray:
+        self._t = 0
+        return self._obs(self._call("reset()", self.env.reset), "reset()")
+
+    def step(self, action: np.ndarray) -> Step:
+        self._t += 1
+        step = self._call("step()", self.env.step, action)
+        if not isinstance(step.reward, numbers.Real):
+            raise self.fault(f"step() returned a reward of type {type(step.reward).__name__}"
+                             f"{_shape(step.reward)}; expected a number")
+        self._obs(step.obs, "step()")
+        return step
+
+    def _call(self, what: str, call, *args):
+        try:
+            return call(*args)
+        except SignalStop:
+            raise
+        except EnvFault as error:  # the adapter's own check (hmp.envs.gym): located here
+            raise self.fault(str(error)) from None
+        except Exception as error:
+            raise self.fault(f"{what} raised {type(error).__name__}: {error}") from error
+
+    def _obs(self, obs, what: str) -> np.ndarray:
+        shape = np.shape(obs)
+        if shape != (self.spec.obs_dim,):
+            raise self.fault(f"{what} returned an observation of shape {shape}, expected ({self.spec.obs_dim},)")
+        return obs
+
+    def fault(self, what: str) -> EnvFault:
+        where = "at its reset" if self._t == 0 else f"at step {self._t} of its episode"
+        return EnvFault(f"environment {self.spec.name}: {what} ({where})")
+
+
+def _shape(value) -> str:
+    return f" of shape {np.shape(value)}" if np.ndim(value) else ""
 
 
 def mujoco_state(model, data) -> list[float]:

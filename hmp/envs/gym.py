@@ -26,7 +26,16 @@ import difflib
 
 import numpy as np
 
-from hmp.envs.base import EnvSpec, Step, check_action_bounds, render_gymnasium, rescale, scalar_info
+from hmp.envs.base import EnvFault, EnvSpec, Step, check_action_bounds, render_gymnasium, rescale, scalar_info
+
+
+_STEP_API = ("step() returned {}; Gymnasium's API (which hmp needs) returns (obs, reward, terminated, truncated, "
+             "info), the old Gym API 4 values")
+
+
+def _what(result) -> str:
+    """What an environment's call returned, for a message: "4 values", or its type."""
+    return f"{len(result)} values" if isinstance(result, tuple) else f"a {type(result).__name__}"
 
 
 def task_names() -> list[str]:
@@ -107,22 +116,35 @@ class GymEnv:
             limit = limit or env.get_wrapper_attr("_max_episode_steps")
         except AttributeError:
             pass
-        if not limit:  # evaluation episodes would never end where the environment does not terminate
-            raise ValueError(f"{name}: has no time limit; register it with max_episode_steps or wrap it in "
-                             "gymnasium.wrappers.TimeLimit")
-        self.spec = EnvSpec(name, int(spaces.flatdim(self._obs_space)), int(space.shape[0]), int(limit))
+        # No time limit: its episodes end when it says so, and evaluations cut them (RunConfig.eval_max_steps).
+        self.spec = EnvSpec(name, int(spaces.flatdim(self._obs_space)), int(space.shape[0]),
+                            int(limit) if limit else None)
 
     def _flatten(self, obs) -> np.ndarray:
         from gymnasium import spaces
         return np.asarray(spaces.flatten(self._obs_space, obs), np.float32).ravel()
 
     def reset(self) -> np.ndarray:
-        obs, _ = self._env.reset(seed=self._seed)
+        result = self._env.reset(seed=self._seed)
+        if not (isinstance(result, tuple) and len(result) == 2):
+            raise EnvFault(f"reset() returned {_what(result)}; Gymnasium's API (which "
+                           "hmp needs) returns (obs, info)")
         self._seed = None  # later resets continue the seeded stream
-        return self._flatten(obs)
+        return self._flatten(result[0])
 
     def step(self, action: np.ndarray) -> Step:
-        obs, reward, terminated, truncated, info = self._env.step(rescale(action, self._low, self._high).astype(self._dtype))
+        try:
+            result = self._env.step(rescale(action, self._low, self._high).astype(self._dtype))
+        except ValueError as error:  # Gymnasium's own wrappers (TimeLimit) unpack the five values first
+            if "(expected 5, got 4)" in str(error):
+                raise EnvFault(_STEP_API.format("4 values")) from error
+            raise
+        if not (isinstance(result, tuple) and len(result) == 5):
+            raise EnvFault(_STEP_API.format(_what(result)))
+        obs, reward, terminated, truncated, info = result
+        if np.ndim(reward) != 0:
+            raise EnvFault(f"step() returned a reward of shape {np.shape(reward)}; "
+                           "expected a number")
         return Step(self._flatten(obs), float(reward), bool(terminated), bool(truncated), scalar_info(info))
 
     def render(self, height: int, width: int) -> np.ndarray:
