@@ -179,12 +179,17 @@ class RunConfig:
     eval_every: int = 10_000  # environment steps between evaluations
     eval_episodes: int = 5  # per rule: deterministic (eval_return) and sampled (eval_return_sample)
     eval_action: str = "mode"  # EVAL_ACTIONS: the deterministic action of every evaluation
+    # Agent steps after which an evaluation episode ends, on an environment without a time limit
+    # of its own (its episodes end only when it says so); a note says when it applies.
+    eval_max_steps: int = 1000
     checkpoint_every: int = 20_000  # environment steps between checkpoints (each at the next episode end; ANYmal: at once)
     agent: AgentConfig = AgentConfig()
     out: Optional[str] = None
     log: tuple[str, ...] = ()  # sinks beside metrics.csv: "tensorboard", "wandb" (hmp/loggers.py)
-    RANGES: ClassVar[dict] = {"seed": Range(0, MAX_SEED), "steps": COUNT, "action_repeat": COUNT,
-                              "eval_every": COUNT, "eval_episodes": COUNT, "checkpoint_every": COUNT}
+    # Upper bounds: what a run on one machine can reach (10^10 env steps take a year at 300 a second).
+    RANGES: ClassVar[dict] = {"seed": Range(0, MAX_SEED), "steps": Range(1, 10**10), "action_repeat": Range(1, 1000),
+                              "eval_every": COUNT, "eval_episodes": Range(1, 10_000), "checkpoint_every": COUNT,
+                              "eval_max_steps": Range(1, 10**7)}
 
     def validate(self) -> None:
         """The whole config, one pass before anything is written: every number in its field's

@@ -68,9 +68,25 @@ class EvalResult:
         return float(np.mean(self.lengths))
 
 
-def run_episodes(env, policy, params, episodes: int, num_components: int, key=None) -> EvalResult:
+def episode_cap(config: RunConfig, spec) -> int | None:
+    """The agent steps after which an evaluation episode ends: ``eval_max_steps`` on an
+    environment without a time limit of its own, else None (its time limit ends them)."""
+    return config.eval_max_steps if spec.episode_steps is None else None
+
+
+def cap_note(config: RunConfig, spec) -> str | None:
+    """The line that says the evaluation episodes are cut (``episode_cap``), where they are."""
+    if episode_cap(config, spec) is None:
+        return None
+    return (f"hmp: note: {spec.name} has no time limit; evaluation episodes end after eval_max_steps="
+            f"{config.eval_max_steps} agent steps where it does not end them itself (--set eval_max_steps=N)")
+
+
+def run_episodes(env, policy, params, episodes: int, num_components: int, key=None,
+                 max_steps: int | None = None) -> EvalResult:
     """``episodes`` episodes acting with ``policy(params, obs, key, t) -> (action, component)``,
-    t counting the agent steps of this call (a sampling policy folds it into ``key``)."""
+    t counting the agent steps of this call (a sampling policy folds it into ``key``); each ends
+    where the environment ends it or after ``max_steps`` agent steps (``episode_cap``)."""
     key = jax.random.PRNGKey(0) if key is None else key
     returns, lengths, components, successes, info, t = [], [], [], [], {}, 0
     for _ in range(episodes):
@@ -86,7 +102,7 @@ def run_episodes(env, policy, params, episodes: int, num_components: int, key=No
                     succeeded = bool(succeeded) or value == 1
                 else:
                     info.setdefault(name, []).append(value)
-            obs, done = step.obs, step.terminated or step.truncated
+            obs, done = step.obs, step.terminated or step.truncated or t - start == max_steps
         returns.append(total)
         lengths.append(t - start)
         if succeeded is not None:

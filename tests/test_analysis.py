@@ -186,8 +186,50 @@ def test_final_returns_and_normalisation(sweep):
     scores, basis = normalize(frame, {"gym:Hopper-v5": None})
     np.testing.assert_allclose(scores["score"], [0.5, 1.5, 0.25, 0.35])
     assert basis["gym:Hopper-v5"] == "best variant a (200.0)"
-    with pytest.raises(ValueError, match="cannot normalise gym:Hopper-v5"):
-        normalize(frame.assign(final_return=-frame["final_return"]), {"gym:Hopper-v5": None})
+    # All returns <= 0 and no known maximum: no score (the task stays out of the aggregates) ...
+    scores, basis = normalize(frame.assign(final_return=-frame["final_return"]), {"gym:Hopper-v5": None})
+    assert scores["score"].isna().all() and basis["gym:Hopper-v5"].startswith("none (no known maximum")
+    # ... unless a normalisation is given: (return - low) / (high - low).
+    scores, basis = normalize(frame.assign(final_return=-frame["final_return"]), {"gym:Hopper-v5": None},
+                              {"gym:Hopper-v5": (-400.0, 0.0)})
+    np.testing.assert_allclose(scores["score"], (400 - frame["final_return"]) / 400)
+    assert basis["gym:Hopper-v5"] == "given: -400 to 0"
+
+
+def _negative_run(run, seed: int) -> None:
+    """A finished one-Gaussian run on Pendulum, whose returns are all negative (no parameters:
+    a single component draws no episode figure)."""
+    run.mkdir(parents=True)
+    config = RunConfig(env="gym:Pendulum-v1", preset="mpo", seed=seed, steps=2000, eval_every=1000)
+    run_dir.write_config(run, config, EnvSpec("gym:Pendulum-v1", obs_dim=3, action_dim=1, episode_steps=200))
+    writer = run_dir.MetricsWriter(run / run_dir.METRICS)
+    for steps in STEPS:
+        writer.write({"env_steps": steps, "eval_return": -1500.0 + steps / 10 + seed, "eval_return_std": 5.0,
+                      "eval_return_sample": -1400.0, "wall_time_s": steps / 100, "eval_usage_0": 1.0})
+
+
+def test_report_on_negative_returns_draws_curves_and_tables_and_aggregates_only_given_normalisations(tmp_path,
+                                                                                                    capsys):
+    folder = tmp_path / "pendulum"
+    for seed in (0, 1):
+        _negative_run(folder / f"seed_{seed}", seed)
+    args = argparse.ArgumentParser()
+    add_arguments(args)
+    assert main(args.parse_args([str(folder), "--no-tsne"])) == 0
+    results = json.loads((folder / "report" / "results.json").read_text())
+    task = results["tasks"]["gym:Pendulum-v1"]
+    assert task["variants"]["pendulum"]["final_mean"] == pytest.approx(-1299.5)  # the last rows: -1300, -1299
+    assert task["variants"]["pendulum"]["score_mean"] is None and task["normalization"].startswith("none")
+    assert results["aggregate"] == {} and (folder / "report" / results["figures"]["curves"]["gym:Pendulum-v1"]).is_file()
+    assert "give one with `--normalise TASK=LOW,HIGH`" in (folder / "report" / "results.md").read_text()
+    assert main(args.parse_args([str(folder), "--no-tsne", "--normalise", "gym:Pendulum-v1=-1500,0"])) == 0
+    results = json.loads((folder / "report" / "results.json").read_text())
+    assert results["tasks"]["gym:Pendulum-v1"]["variants"]["pendulum"]["score_mean"] == pytest.approx(200.5 / 1500)
+    assert results["aggregate"]["pendulum"]["runs"] == 2
+    for bad, message in (("gym:Pendulum-v2=0,1", "no task 'gym:Pendulum-v2' here"),
+                         ("gym:Pendulum-v1=0", "expected TASK=LOW,HIGH"), ("gym:Pendulum-v1=1,0", "LOW must be below")):
+        with pytest.raises(ValueError, match=message):
+            main(args.parse_args([str(folder), "--no-tsne", "--normalise", bad]))
 
 
 def test_aggregate_iqm_median_mean_against_numpy():

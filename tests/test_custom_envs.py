@@ -1,6 +1,7 @@
 """Your own environments: any Gymnasium id (a module:Id entry point too), a dm_env factory, and
 hmp.envs.register; actions rescaled, dict observations flattened, scalar info logged at
-evaluation; each kind of bad environment refused with one line and exit status 2."""
+evaluation; each kind of bad environment refused with one line and exit status 2; one without a
+time limit evaluated up to eval_max_steps."""
 from __future__ import annotations
 
 import csv
@@ -13,6 +14,7 @@ import hmp.envs
 from conftest import TINY
 from hmp.cli import main
 from hmp.envs import make_env
+from hmp.evaluate import run_episodes
 
 SHORT = ["--steps", "1200", "--no-progress", "--set", "eval_every=600", "--set", "eval_episodes=1"]
 for _item in TINY:
@@ -79,10 +81,26 @@ def test_register_from_python(tmp_path):
         hmp.envs._REGISTERED.clear()
     with pytest.raises(ValueError, match="hmp's own"):
         hmp.envs.register("gym:Mine-v0", factory)
-    hmp.envs.register("my:endless", lambda seed: toy_envs.ToyReach())  # no time limit: would never end
+
+
+def test_an_environment_without_a_time_limit_trains_and_evaluates_up_to_eval_max_steps(tmp_path, capsys):
+    import toy_envs
+    run = tmp_path / "self-ending"  # ends its own episodes after 30 steps: 15 agent steps at action repeat 2
+    args = ["train", "--env", "gym:toy_envs:ToyNoTimeLimit-v0", "--preset", "mpo", "--out", str(run), *SHORT,
+            "--set", "learner.min_replay=1000", "--set", "eval_max_steps=40"]
+    assert main(args) == 0
+    note = "has no time limit; evaluation episodes end after eval_max_steps=40 agent steps"
+    assert note in capsys.readouterr().out
+    assert [float(r["eval_length"]) for r in csv.DictReader(open(run / "metrics.csv"))] == [15.0] * 3
+    assert main(["eval", str(run), "--episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert note in out and "episode lengths 15 (agent steps)" in out, out
+    hmp.envs.register("my:endless", lambda seed: toy_envs.ToyReach())  # never ends its episodes
     try:
-        with pytest.raises(ValueError, match="has no time limit"):
-            make_env("my:endless")
+        env = make_env("my:endless")
+        assert env.spec.episode_steps is None
+        zero = lambda params, obs, key, t: (np.zeros(2), 0)  # noqa: E731
+        assert run_episodes(env, zero, None, 2, 1, max_steps=40).lengths == [40, 40]
     finally:
         hmp.envs._REGISTERED.clear()
 

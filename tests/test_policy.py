@@ -2,6 +2,7 @@
 that cannot import hmp."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -96,3 +97,31 @@ def test_exported_policy_runs_without_hmp(tiny_run, tmp_path, capsys):
     out.write_bytes(bytes(data))
     failed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
     assert failed.returncode != 0 and "does not match the checksum" in failed.stderr
+
+
+def run_example(tmp_path, *args) -> subprocess.CompletedProcess:
+    """examples/run_exported_policy.py with ``args``, in a process where importing hmp fails."""
+    code = (f"import sys; sys.modules['hmp'] = None; sys.argv = ['run', *{[str(a) for a in args]!r}]; "
+            f"exec(open({str(EXAMPLE)!r}).read())")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
+
+
+def test_the_example_takes_one_observation_and_refuses_what_it_cannot_run_in_one_line(tiny_run, tmp_path, capsys):
+    out = tmp_path / "policy.jaxexport"
+    assert main(["export", str(tiny_run), "--out", str(out)]) == 0
+    obs = observations(1, seed=3)[0]  # one observation [O], as load_policy takes it
+    np.save(tmp_path / "one.npy", obs)
+    done = run_example(tmp_path, out, tmp_path / "one.npy", tmp_path / "act.npy")
+    assert done.returncode == 0 and done.stdout == f"wrote {tmp_path / 'act.npy'} (actions of shape (1,))\n", done
+    np.testing.assert_allclose(np.load(tmp_path / "act.npy"), hmp.load_policy(tiny_run)(obs), atol=1e-6)
+    np.save(tmp_path / "wide.npy", np.zeros((2, obs.size + 1), np.float32))
+    meta = json.loads((tmp_path / "policy.jaxexport.json").read_text())
+    for args, message in (((out, tmp_path / "wide.npy"), f"holds observations of shape (2, {obs.size + 1}); the "
+                                                          f"policy takes ({obs.size},) or (B, {obs.size})"),
+                          ((tmp_path / "none.jaxexport",), "cannot read"),
+                          ((out,), "is not the description of an exported policy (KeyError: 'sha256')")):
+        if args == (out,):
+            (tmp_path / "policy.jaxexport.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "sha256"}))
+        failed = run_example(tmp_path, *args)
+        err = failed.stderr.strip()
+        assert failed.returncode == 2 and len(err.splitlines()) == 1 and message in err, err

@@ -177,6 +177,24 @@ def test_report_leaves_out_a_cut_off_last_row_and_says_so(copy, capsys):
     assert "Incomplete: the last row of" in (copy / "report" / "results.md").read_text()
 
 
+def _cut_first_row(lines: list[bytes]) -> list[bytes]:
+    return [lines[0], b",".join(lines[1].split(b",")[:5]) + b"\n", *lines[2:]]
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda lines: [lines[0], b"abc" + lines[1][lines[1].index(b","):], *lines[2:]],
+     "line 2: env_steps is 'abc', not a number; refusing to report it"),
+    (lambda lines: [b"\xff\xfe\x00\x17garbage\n"], "is not a metrics CSV (byte 0 is not text)"),
+    (_cut_first_row, "line 2: 5 cells where the header has"),
+])
+def test_a_damaged_metrics_file_is_one_line_naming_it(copy, damage, message, capsys):
+    metrics = copy / run_dir.METRICS
+    metrics.write_bytes(b"".join(damage(metrics.read_bytes().splitlines(keepends=True))))
+    assert main(["report", str(copy), "--no-tsne"]) == 2
+    err = one_error_line(capsys)
+    assert f"hmp: error: {metrics}" in err and message in err, err
+
+
 def test_a_failing_report_writes_nothing(copy, monkeypatch, capsys):
     import hmp.analysis.episode
 
@@ -185,6 +203,6 @@ def test_a_failing_report_writes_nothing(copy, monkeypatch, capsys):
 
     monkeypatch.setattr(hmp.analysis.episode, "plot_episode", fail)  # after the curves and usage PNGs
     before = sorted(p.name for p in copy.iterdir())
-    assert main(["report", str(copy), "--no-tsne"]) == 2
-    assert "no episode today" in one_error_line(capsys)
+    with pytest.raises(ValueError, match="no episode today"):  # not hmp's own check: a bug, with its traceback
+        main(["report", str(copy), "--no-tsne"])
     assert sorted(p.name for p in copy.iterdir()) == before  # no report/, no staging folder left

@@ -19,7 +19,7 @@ import numpy as np
 
 from hmp.analysis.plotting import component_colors, plt, save
 from hmp.analysis.runs import component_labels
-from hmp.evaluate import load_saved
+from hmp.evaluate import episode_cap, load_saved
 
 EVAL_SEED = 12345  # the environment seed of `hmp eval`
 
@@ -52,6 +52,8 @@ def record_episodes(run, episodes: int = 1, seed: int = EVAL_SEED, max_steps: in
         return jnp.exp(dist["selector"]), means
 
     labels = tuple(component_labels(config))
+    cap = episode_cap(config, env.spec)  # an environment without a time limit: cut as its evaluations were
+    max_steps = cap if max_steps is None else max_steps if cap is None else min(max_steps, cap)
     try:
         return [_episode(env, greedy, inspect, params, labels, max_steps) for _ in range(episodes)]
     finally:

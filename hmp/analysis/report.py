@@ -27,27 +27,31 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 REPORT, MARKDOWN, JSON = "report", "results.md", "results.json"
 
 
 def write_report(folder, out_folder=None, episode_variant: str | None = None, tsne: bool = True, *,
                  last_k: int = 1, tsne_episodes: int = 3, max_steps: int | None = None,
-                 reps: int = 10_000) -> Path:
+                 reps: int = 10_000, normalise: list[str] = ()) -> Path:
     """Write the report (module docstring) and return the path of results.md.
 
     ``last_k``: final return = mean of the last k evaluations (scores.py); ``max_steps`` cuts
-    the episodes after that many agent steps; ``reps``: bootstrap replications.
+    the episodes after that many agent steps; ``reps``: bootstrap replications; ``normalise``:
+    "TASK=LOW,HIGH" items (scores.parse_normalise) for tasks without a known maximum.
     """
     # Imported here, not at the top: they load JAX, pandas, matplotlib, scikit-learn and rliable,
     # and the command line builds its parser from add_arguments for every command.
     from hmp.analysis.aggregate import aggregate
     from hmp.analysis.curves import plot_curves
     from hmp.analysis.runs import by_variant, find_runs, read_metrics
-    from hmp.analysis.scores import final_returns, known_maxima, normalize
+    from hmp.analysis.scores import final_returns, known_maxima, normalize, parse_normalise
     from hmp.analysis.usage import plot_usage
     from hmp.run_dir import lock_holder
 
     runs = find_runs(folder)
+    given = parse_normalise(normalise, {run.task for run in runs})
     episode_runs = _episode_runs(by_variant(runs), episode_variant)  # bad names fail before anything is written
     in_training = {str(run.path): holder for run in runs if (holder := lock_holder(run.path)) is not None}
     for path, holder in in_training.items():
@@ -55,7 +59,8 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
     metrics = read_metrics(runs)
     for path in metrics.attrs["incomplete"]:
         print(f"hmp: warning: the last row of {path} is incomplete (cut off mid-write); left out", file=sys.stderr)
-    scores, basis = normalize(final_returns(metrics, last_k), known_maxima(runs))
+    scores, basis = normalize(final_returns(metrics, last_k), known_maxima(runs), given)
+    scored = scores.dropna(subset=["score"])  # the aggregates: tasks with a normalisation only
     final = Path(out_folder) if out_folder is not None else Path(folder) / REPORT
     with tempfile.TemporaryDirectory(prefix="hmp-report-") as staging:  # removed, whatever happens
         out = Path(staging)
@@ -63,7 +68,7 @@ def write_report(folder, out_folder=None, episode_variant: str | None = None, ts
             "folder": str(folder), "last_k": last_k, "bootstrap_reps": reps,
             "tasks": {task: {"normalization": basis[task], "variants": summary}
                       for task, summary in task_summaries(metrics, scores, last_k).items()},
-            "aggregate": aggregate(scores, reps).to_dict(orient="index"),
+            "aggregate": aggregate(scored, reps).to_dict(orient="index") if not scored.empty else {},
             "figures": {"curves": {task: p.name for task, p in plot_curves(metrics, out).items()},
                         "usage": [{"task": task, "variant": variant, "png": p.name}
                                   for (task, variant), p in plot_usage(metrics, runs, out).items()],
@@ -96,7 +101,7 @@ def task_summaries(metrics, scores, last_k: int = 1) -> dict[str, dict[str, dict
         summaries.setdefault(task, {})[variant] = {
             "final_mean": float(rows["final_return"].mean()), "final_std": float(rows["final_return"].std(ddof=0)),
             "best_mean": float(best["mean"]), "best_steps": int(best["env_steps"]),
-            "score_mean": float(rows["score"].mean()), "seeds": [int(s) for s in rows["seed"]],
+            "score_mean": _number(rows["score"].mean()), "seeds": [int(s) for s in rows["seed"]],
             "final_returns": [float(r) for r in rows["final_return"]],
             "env_steps": [int(s) for s in rows["env_steps"]]}
         for name, groups in logged.items():
@@ -105,6 +110,11 @@ def task_summaries(metrics, scores, last_k: int = 1) -> dict[str, dict[str, dict
                 summaries[task][variant] |= {f"{name}_final_mean": float(values.mean()),
                                              f"{name}_final_std": float(values.std(ddof=0))}
     return summaries
+
+
+def _number(x) -> float | None:
+    """A float for results.json, None for NaN (which JSON has not)."""
+    return None if np.isnan(x) else float(x)
 
 
 def _episode_runs(groups, variant: str | None) -> dict:
@@ -197,7 +207,7 @@ def _markdown(results: dict) -> str:
                   *table_head(f"| variant | {return_header(variants)} | seeds | steps | score |")]
         for variant, v in variants.items():
             lines.append(f"| {variant} | {return_cells(v, variants)} | {len(v['seeds'])} | {_steps(v['env_steps'])} | "
-                         f"{v['score_mean']:.3f} |")
+                         f"{'–' if v['score_mean'] is None else format(v['score_mean'], '.3f')} |")
         lines += ["", f"![learning curves]({figures['curves'][task]})", ""]
         for f in (f for f in figures["usage"] if f["task"] == task):
             lines += [f"![usage {f['variant']}]({f['png']})", ""]
@@ -210,9 +220,12 @@ def _markdown(results: dict) -> str:
             if "tsne_png" in f:
                 lines += [f"![t-SNE {f['variant']}]({f['tsne_png']})", ""]
     lines += ["## Aggregate over tasks", "",
-              f"Normalised scores; IQM over all runs, median and mean of the per-task means; 95% stratified-bootstrap "
-              f"confidence intervals (seeded, {results['bootstrap_reps']} replications).", "",
-              *table_head("| variant | tasks | runs | IQM [95% CI] | median [95% CI] | mean [95% CI] |")]
+              f"Normalised scores of the tasks that have a normalisation; IQM over all runs, median and mean of the "
+              f"per-task means; 95% stratified-bootstrap confidence intervals (seeded, {results['bootstrap_reps']} "
+              "replications).", ""]
+    if not results["aggregate"]:
+        return "\n".join(lines + ["No task has a normalisation: give one with `--normalise TASK=LOW,HIGH`."]) + "\n"
+    lines += table_head("| variant | tasks | runs | IQM [95% CI] | median [95% CI] | mean [95% CI] |")
     for variant, a in results["aggregate"].items():
         cells = [f"{a[s]:.3f} [{a[s + '_low']:.3f}, {a[s + '_high']:.3f}]" for s in ("iqm", "median", "mean")]
         lines.append(f"| {variant} | {a['tasks']} | {a['runs']} | " + " | ".join(cells) + " |")
@@ -233,6 +246,10 @@ def add_arguments(parser) -> None:
                                                          "its report's record.json, instead of the file's runs")
     parser.add_argument("--last-k", type=int, default=1,
                         help="final return = mean of the last K evaluations of a run (default 1)")
+    parser.add_argument("--normalise", action="append", default=[], metavar="TASK=LOW,HIGH",
+                        help="normalise TASK's returns for the aggregates as (return - LOW) / (HIGH - LOW), e.g. "
+                             "gym:Pendulum-v1=-1500,0 (default: the known maximum of dmc and anymal tasks, else the "
+                             "best variant's mean final return where it is > 0; a task with neither stays out)")
 
 
 def require_extras() -> None:
@@ -247,5 +264,6 @@ def main(args) -> int:
     require_extras()
     if args.runs is not None:
         raise ValueError("--runs applies to a study file; a sweep folder is read where it is")
-    print(write_report(args.folder, args.out, args.episode_variant, tsne=not args.no_tsne, last_k=args.last_k))
+    print(write_report(args.folder, args.out, args.episode_variant, tsne=not args.no_tsne, last_k=args.last_k,
+                       normalise=args.normalise))
     return 0

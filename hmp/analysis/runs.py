@@ -7,6 +7,7 @@ task and seed come from its config.json; its variant is the name of the folder a
 """
 from __future__ import annotations
 
+import csv
 import dataclasses
 import io
 import re
@@ -91,18 +92,45 @@ def read_metrics(runs: list[Run]) -> pd.DataFrame:
         path = run.path / run_dir.METRICS
         if not path.is_file():
             raise ValueError(f"{run.path} has no {run_dir.METRICS}")
-        text = path.read_text()
+        try:
+            text = path.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as error:
+            raise ValueError(f"{path} is not a metrics CSV (byte {error.start} is not text)") from None
         if text and not text.endswith("\n"):  # MetricsWriter ends every row with one
             incomplete.append(str(path))
             text = text[:text.rfind("\n") + 1]
+        _check_row_lengths(path, text)
         try:
             rows = pd.read_csv(io.StringIO(text))
         except (pd.errors.EmptyDataError, pd.errors.ParserError) as error:
             raise ValueError(f"{path} is not a readable CSV ({error})") from None
         if rows.empty or not {"env_steps", "eval_return"} <= set(rows.columns):
             raise ValueError(f"{path} has no evaluation rows (env_steps, eval_return)")
+        _check_numbers(path, rows)
         frames.append(rows.assign(task=run.task, variant=run.variant, seed=run.seed))
     frame = pd.concat(frames, ignore_index=True)
     frame = frame[KEYS + [c for c in frame.columns if c not in KEYS]]
     frame.attrs["incomplete"] = incomplete
     return frame
+
+
+def _check_row_lengths(path: Path, text: str) -> None:
+    """ValueError naming the line of a row with another number of cells than the header (a row
+    cut short in the middle of the file: MetricsWriter writes whole rows)."""
+    lines = csv.reader(io.StringIO(text))
+    header = next(lines, [])
+    for number, row in enumerate(lines, start=2):
+        if len(row) != len(header):
+            raise ValueError(f"{path}, line {number}: {len(row)} cells where the header has {len(header)} "
+                             "(a damaged row); refusing to report it")
+
+
+def _check_numbers(path: Path, rows: pd.DataFrame) -> None:
+    """ValueError naming the line and column of the first cell that is not a number (every metric is)."""
+    for column in rows.columns:
+        numeric = pd.to_numeric(rows[column], errors="coerce")
+        bad = rows[column].notna() & numeric.isna()
+        if bad.any():
+            index = bad.idxmax()
+            raise ValueError(f"{path}, line {index + 2}: {column} is {rows[column][index]!r}, not a number; "
+                             "refusing to report it")

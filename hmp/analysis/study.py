@@ -320,7 +320,7 @@ def _compare(scores, mixture: str, other: str, reps: int) -> dict:
     """The mixture against ``other`` on the tasks where both have finished runs: each one's IQM
     with its 95% CI (aggregate.py) and the probability of improvement P(mixture > other)."""
     from hmp.analysis.aggregate import aggregate, improvement
-    pair = scores[scores["variant"].isin([mixture, other])]
+    pair = scores[scores["variant"].isin([mixture, other])].dropna(subset=["score"])  # tasks with a normalisation
     tasks = sorted(set(pair.loc[pair["variant"] == mixture, "task"]) & set(pair.loc[pair["variant"] == other, "task"]))
     result = {"mixture": mixture, "other": other, "tasks": tasks}
     if not tasks:
@@ -435,5 +435,7 @@ def main(args) -> int:
     require_extras()
     if args.episode_variant is not None:
         raise ValueError("--episode-variant applies to a sweep folder; a study file lists its [[episodes]]")
+    if args.normalise:
+        raise ValueError("--normalise applies to a sweep or run folder")
     print(write_study(args.folder, args.out or args.folder.removesuffix(".toml"), runs=args.runs, last_k=args.last_k))
     return 0
