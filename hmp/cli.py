@@ -143,8 +143,11 @@ def _resolve_train_config(args):
     config.validate()
     from hmp.loggers import check_installed
     check_installed(config.log)
-    make_env(config.env, config.seed).close()  # unknown names fail here, before any file is written
     seeds = parse_seeds(args.seeds) if args.seeds is not None else None
+    env = make_env(config.env, config.seed)  # unknown names fail here, before any file is written
+    env.close()
+    from hmp import budget
+    budget.check(config, env.spec.obs_dim, env.spec.action_dim, len(seeds or [config.seed]))
     return config, seeds
 
 

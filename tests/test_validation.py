@@ -135,3 +135,35 @@ def test_random_overrides_either_train_or_are_refused_before_anything_is_written
     OUTCOMES.clear()
     _train_or_refuse(tmp_path, capsys)
     assert {status for _, status in OUTCOMES} == {0, 2}, OUTCOMES  # both branches ran
+
+
+@pytest.mark.parametrize("extra, named", [
+    (["--mixture", "gaussian:layers=1000000000"], "the policy's parameters and activations"),
+    (["--set", "learner.batch_size=100000"], "the learner's per-update arrays (agent.learner.batch_size"),
+    (["--set", "mpo.num_samples=100000000"], "agent.mpo.num_samples"),
+    (["--preset", "hmp-random:k=10000"], "agent.components: their layers and number"),
+])
+def test_a_config_too_large_for_this_machine_is_refused_naming_its_fields(extra, named, tmp_path, monkeypatch,
+                                                                          capsys):
+    from hmp import budget
+    monkeypatch.setattr(budget, "machine_memory", lambda: 4 * 2**30)  # the same on every machine
+    out = tmp_path / "run"
+    err = refused(capsys, ["train", "--preset", "mpo", "--out", str(out), *extra], out)  # default sizes otherwise
+    assert "this config needs at least" in err and "more than the 4.0 GiB here" in err and named in err, err
+
+
+def test_the_estimate_grows_with_the_seeds_and_passes_the_defaults():
+    from hmp import budget
+    config = RunConfig(agent=preset("hmp-nkcd"))
+    one = sum(budget.estimate(config, obs_dim=5, action_dim=1).values())
+    assert 2**20 < one < 2**30  # MBs: the default run fits any machine hmp runs on
+    budget.check(config, 5, 1, seeds=32, memory=40 * one)
+    with pytest.raises(ValueError, match="for 32 seeds"):
+        budget.check(config, 5, 1, seeds=32, memory=20 * one)
+
+
+def test_steps_have_an_upper_bound(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = train_args(out)
+    args[args.index("--steps") + 1] = str(10**23)
+    assert "steps must be an integer in [1, 10000000000], got " in refused(capsys, args, out)
