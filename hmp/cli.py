@@ -312,8 +312,9 @@ def _eval(args) -> int:
     recorder = None
     if args.video:
         from hmp.extras import require
-        from hmp.video import Recorder
+        from hmp.video import Recorder, check_target
         require("imageio_ffmpeg", "video", "--video")  # before any episode runs
+        check_target(args.video)
         if args.video_frames < 1:
             raise ValueError("--video-frames must be >= 1")
         recorder = Recorder(env, policy, mixture.num_components, max_frames=args.video_frames)

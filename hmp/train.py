@@ -242,10 +242,8 @@ class _Training:
                 self.act()
                 self.learn_if_due()
                 bar.update(first.action_repeat)
-                if loop.agent_steps % 250 == 0:
-                    returns = "/".join(f"{seed.loop.recent_return:.0f}" for seed in self.seeds)
-                    bar.set_postfix(ret=returns, sps=f"{loop.env_steps / (time.time() - self.start):.0f}",
-                                    refresh=False)
+                if loop.agent_steps % 250 == 0:  # the bar's own rate is the env steps/s
+                    bar.set_postfix(ret=self.recent_returns(), refresh=False)
             self.finish()
         for seed in self.seeds:
             seed.writer.close()
@@ -434,6 +432,10 @@ class _Training:
         for seed in self.seeds[1:]:
             seed.loop.env_steps, seed.loop.agent_steps = loop.env_steps, loop.agent_steps
             seed.loop.next_eval, seed.loop.next_checkpoint = loop.next_eval, loop.next_checkpoint
+
+    def recent_returns(self) -> str:
+        """The last training episode's return of each seed, "-" before its first episode ends."""
+        return "/".join(f"{r:.0f}" if math.isfinite(r := seed.loop.recent_return) else "-" for seed in self.seeds)
 
     def where(self, seed: _Seed) -> str:
         return f" in seed {seed.config.seed}" if len(self.seeds) > 1 else ""

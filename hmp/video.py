@@ -8,9 +8,18 @@ Rendering goes through MuJoCo's offscreen context, chosen the MuJoCo way by ``MU
 """
 from __future__ import annotations
 
+import os
+import sys
+import warnings
+from pathlib import Path
+
 import numpy as np
 
 from hmp.extras import require
+
+# How to set up offscreen rendering on a headless Debian / Ubuntu machine (README, Installing).
+SETUP = ("MUJOCO_GL=egl needs apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri, MUJOCO_GL=osmesa needs "
+         "apt-get install libosmesa6")
 
 # matplotlib's tab10, so that a component has the colour of hmp report's figures (without matplotlib).
 COLORS = np.array([(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -49,7 +58,21 @@ class Recorder:
 
     def _capture(self) -> None:
         if len(self.frames) < self.max_frames:
-            self.frames.append(label_frame(self.env.render(*self.size), self._component, self.num_components))
+            self.frames.append(label_frame(self._render(), self._component, self.num_components))
+
+    def _render(self) -> np.ndarray:
+        """A frame, or ValueError (one line) where offscreen rendering is not set up: its first
+        frame is rendered at the first reset, before any episode runs."""
+        try:
+            return self.env.render(*self.size)
+        except ValueError:  # hmp's own: an environment that cannot render
+            raise
+        except Exception as error:  # noqa: BLE001 (OpenGL, MuJoCo and dm_control raise many kinds)
+            _quiet_renderer_cleanup()
+            backend = os.environ.get("MUJOCO_GL", "egl")
+            cause = str(error).strip().splitlines()[0] if str(error).strip() else ""
+            raise ValueError(f"--video: offscreen rendering with MUJOCO_GL={backend} failed ({type(error).__name__}: "
+                             f"{cause[:200]}); {SETUP}") from None
 
     def reset(self):
         obs = self.env.reset()
@@ -65,7 +88,33 @@ class Recorder:
         """Encode the frames as H.264 (imageio's ffmpeg); returns the number of frames."""
         imageio = require("imageio", "video", "--video")
         require("imageio_ffmpeg", "video", "--video")
-        with imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=1) as writer:
-            for frame in self.frames:
-                writer.append_data(frame)
+        with warnings.catch_warnings():  # imageio starts ffmpeg by fork and exec: JAX's fork warning does not apply
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            with imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=1) as writer:
+                for frame in self.frames:
+                    writer.append_data(frame)
         return len(self.frames)
+
+
+def _quiet_renderer_cleanup() -> None:
+    """After a failed start, dm_control's half-made rendering context fails again when it is
+    collected (its __del__ calls the same missing library); Python would print that as ~25 more
+    lines after hmp's one. Those, and only those, are left out."""
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        if not getattr(unraisable.object, "__module__", "").startswith("dm_control"):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+
+
+def check_target(path) -> None:
+    """ValueError (one line) for a --video file that cannot be written, before any episode runs."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"--video {path} is a folder; give a file name, e.g. {path / 'episode.mp4'}")
+    if not path.parent.is_dir():
+        raise ValueError(f"--video {path}: there is no folder {path.parent}")
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ValueError(f"--video {path}: cannot write there (permission denied)")

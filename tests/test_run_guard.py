@@ -188,3 +188,12 @@ def test_export_asks_before_overwriting_and_refuses_a_folder(run_copy, tmp_path,
     capsys.readouterr()
     assert main(["export", str(run_copy), "--out", "."]) == 2
     assert "--out . is a folder; give a file name" in one_error_line(capsys)
+
+
+def test_the_progress_bar_shows_one_rate_and_no_nan(tmp_path, capfd):
+    settings = [item.replace("action_repeat=8", "action_repeat=2") for item in SETTINGS]
+    args = [a for a in train_args(tmp_path / "run", settings=settings) if a != "--no-progress"]
+    assert main(args) == 0  # 500 agent steps, one episode: the bar's return at agent step 250 is before its end
+    bar = capfd.readouterr().err
+    assert "ret=-" in bar and "nan" not in bar, bar
+    assert "env step/s" in bar and "sps=" not in bar, bar  # tqdm's rate alone

@@ -87,7 +87,21 @@ def _unknown(name: str) -> ValueError:
     return ValueError(f"unknown environment {name!r}{hint}")
 
 
+# The values of MUJOCO_GL that dm_control accepts (it refuses any other when imported).
+MUJOCO_GL_VALUES = ("", "0", "1", "disable", "disabled", "egl", "enable", "enabled", "false", "glfw", "off", "on",
+                    "osmesa", "true")
+
+
+def check_mujoco_gl() -> None:
+    """ValueError (one line) for a MUJOCO_GL that MuJoCo's renderers do not know."""
+    value = os.environ.get("MUJOCO_GL", "")
+    if value.lower() not in MUJOCO_GL_VALUES:
+        raise ValueError(f"MUJOCO_GL={value} is not a MuJoCo renderer; use egl (the default) or osmesa, or leave it "
+                         "unset")
+
+
 def make_env(name: str, seed: int = 0, action_repeat: int = 1) -> Env:
+    check_mujoco_gl()
     family, _, task = name.partition(":")
     if name in _REGISTERED:
         try:
