@@ -12,6 +12,13 @@ TINY = ["critic.layers=[32,32]", "selector.layers=[16]", "learner.batch_size=8",
         "learner.min_replay=200", "learner.updates_per_call=4"]
 
 
+def one_error_line(capsys) -> str:
+    """The one ``hmp: error:`` line a refused command printed on stderr (asserted: one line)."""
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("hmp: error: "), err
+    return err
+
+
 @pytest.fixture(scope="session", autouse=True)
 def compile_cache(tmp_path_factory):
     """One persistent JAX compilation cache for the whole suite and the subprocesses it starts

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import hmp.presets
-from conftest import TINY
+from conftest import TINY, one_error_line
 from hmp import checkpoint
 from hmp.cli import main
 
@@ -23,12 +23,6 @@ def train_args(env: str, out) -> list[str]:
     for item in SETTINGS:
         args += ["--set", item]
     return args
-
-
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("hmp: error: "), err
-    return err
 
 
 def test_an_environment_that_raises_names_the_step_and_the_checkpoint_kept(tmp_path, capsys):

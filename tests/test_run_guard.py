@@ -14,7 +14,7 @@ import signal
 import pytest
 
 import hmp.train
-from conftest import TINY
+from conftest import TINY, one_error_line
 from hmp import checkpoint, run_dir
 from hmp.analysis.runs import find_runs
 from hmp.cli import main
@@ -29,12 +29,6 @@ def train_args(out, steps=1000, seeds: str | None = None, settings=SETTINGS) -> 
     for item in settings:
         args += ["--set", item]
     return args
-
-
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("hmp: error: "), err
-    return err
 
 
 def stopped_at_start(monkeypatch, signals=1):

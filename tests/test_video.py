@@ -10,6 +10,7 @@ import pytest
 
 import hmp.envs.base
 import hmp.evaluate
+from conftest import one_error_line
 from hmp.cli import main
 from hmp.video import BORDER, COLORS, label_frame
 
@@ -37,12 +38,6 @@ def test_eval_writes_a_video_of_the_episodes(tiny_run, tmp_path, capsys):
     distance = np.abs(border[:, None, :] - COLORS[None, :4].astype(float)).max(-1)  # [frames, components]
     assert (distance.min(-1) < 40).all(), distance.min(-1)
     assert frames[:, BORDER + 10:-BORDER - 20, BORDER + 10:-BORDER - 10].std() > 5
-
-
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("hmp: error: "), err
-    return err
 
 
 @pytest.fixture
