@@ -242,6 +242,8 @@ def _resume(args) -> int:
     runs = [folder] if (folder / run_dir.CONFIG).exists() or not run_dir.holds_group(folder) else group
     if runs != [folder]:
         checkpoint.check_group_folders(folder)
+    if not runs:
+        raise ValueError(f"{folder} holds no run to resume (its seed folders are gone)")
     with run_dir.locked(runs):  # before reading: no other process may be writing the checkpoints
         return _resume_locked(folder, runs, args)
 

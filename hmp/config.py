@@ -186,8 +186,9 @@ class RunConfig:
     agent: AgentConfig = AgentConfig()
     out: Optional[str] = None
     log: tuple[str, ...] = ()  # sinks beside metrics.csv: "tensorboard", "wandb" (hmp/loggers.py)
-    # Upper bounds: what a run on one machine can reach (10^10 env steps take a year at 300 a second).
-    RANGES: ClassVar[dict] = {"seed": Range(0, MAX_SEED), "steps": Range(1, 10**10), "action_repeat": Range(1, 1000),
+    # Upper bounds: what a run on one machine can reach (10^10 env steps take a year at 300 a second);
+    # action_repeat is bounded by steps (validate).
+    RANGES: ClassVar[dict] = {"seed": Range(0, MAX_SEED), "steps": Range(1, 10**10), "action_repeat": COUNT,
                               "eval_every": COUNT, "eval_episodes": Range(1, 10_000), "checkpoint_every": COUNT,
                               "eval_max_steps": Range(1, 10**7)}
 

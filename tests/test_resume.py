@@ -294,7 +294,8 @@ def test_out_folder_holding_a_run_is_refused(reference, capsys):
     before = contents(reference)
     assert main(["train", "--out", str(reference)] + ARGS) == 2
     err = capsys.readouterr().err.strip()
-    assert "already holds a run" in err and "--resume" in err and "--overwrite" in err and len(err.splitlines()) == 1
+    # A finished run: nothing to resume, so the line offers --overwrite alone.
+    assert "already holds a run" in err and "--resume" not in err and "--overwrite" in err and len(err.splitlines()) == 1
     assert contents(reference) == before
 
 

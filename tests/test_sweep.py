@@ -239,11 +239,13 @@ def test_bad_start_before_is_one_line(extra, message, tmp_path, capsys):
 def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, capsys):
     """Sweep in a subprocess, one trial at a time, SIGINT once the first trial's seeds have a
     checkpoint: exit 130 with the command that continues; that command finishes both trials (one
-    resumed, one new) with every evaluation row written once; a third run starts nothing."""
+    resumed, one new) with every evaluation row written once; a third run starts nothing. 3000 steps:
+    the SIGINT comes before the last episode (one in the last episode lets the trial finish)."""
+    base = [("3000" if word == "2000" else word) for word in BASE]
     out = tmp_path / "s"
     first, second = (out / "dmc-cartpole-swingup" / name for name in ("mpo", "hmp-nc"))
     with open(tmp_path / "sweep.out", "w+") as log, contextlib.ExitStack() as stack:
-        process = stack.enter_context(sweep_process(SWEEP + BASE + ["--out", str(out), "--parallel", "1"], log, tmp_path))
+        process = stack.enter_context(sweep_process(SWEEP + base + ["--out", str(out), "--parallel", "1"], log, tmp_path))
         deadline = time.monotonic() + 300
         while not all(checkpoint.path(first / f"seed_{s}").is_file() for s in (0, 1)):
             assert process.poll() is None and time.monotonic() < deadline, (tmp_path / "sweep.out").read_text()
@@ -254,22 +256,22 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, cap
         printed = log.read()
     assert "finish dmc-cartpole-swingup/mpo: exit 130" in printed
     assert "  dmc-cartpole-swingup/mpo: resumes from its checkpoint\n" in printed
-    assert f"continue with: hmp sweep smoke --tasks {TASK} --seeds 0,1 --steps 2000 --out {out}" in printed
+    assert f"continue with: hmp sweep smoke --tasks {TASK} --seeds 0,1 --steps 3000 --out {out}" in printed
     assert printed.rstrip().endswith("--set checkpoint_every=1000 --parallel 1")
     assert sweep.trial_state(first, (0, 1)) == sweep.RESUME and not second.exists()
     assert not any(run_dir.finished(first / f"seed_{s}") for s in (0, 1))  # cut short: not marked
 
-    assert sweep.main(parse(BASE + ["--out", str(out), "--parallel", "2"])) == 0
+    assert sweep.main(parse(base + ["--out", str(out), "--parallel", "2"])) == 0
     printed = capsys.readouterr().out
     assert "1 to resume, 1 to start" in printed and "start  dmc-cartpole-swingup/mpo (resume" in printed
     for trial in (first, second):
         assert sweep.trial_state(trial, (0, 1)) == sweep.FINISHED
         for seed in (0, 1):
-            assert env_steps(trial / f"seed_{seed}") == [0, 1000, 2000]
+            assert env_steps(trial / f"seed_{seed}") == [0, 1000, 2000, 3000]
     headers = [line for line in (first / "train.log").read_text().splitlines() if line.startswith("===")]
     assert len(headers) == 2 and "--config" in headers[0] and "--resume" in headers[1]
 
-    assert sweep.main(parse(BASE + ["--out", str(out)])) == 0
+    assert sweep.main(parse(base + ["--out", str(out)])) == 0
     printed = capsys.readouterr().out
     assert "2 trials, 2 finished, 0 to resume, 0 to start" in printed and "start " not in printed
 
@@ -283,7 +285,7 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, cap
     elsewhere = tmp_path / "elsewhere"
     assert restore(tmp_path / "report" / "record.json", elsewhere) == (4, 0)
     assert not list(elsewhere.rglob(run_dir.CHECKPOINT)) and not list(elsewhere.rglob(run_dir.PARAMS))
-    assert sweep.main(parse(BASE + ["--out", str(elsewhere / "s")])) == 0
+    assert sweep.main(parse(base + ["--out", str(elsewhere / "s")])) == 0
     printed = capsys.readouterr().out
     assert "2 trials, 2 finished, 0 to resume, 0 to start" in printed and "start " not in printed
 
