@@ -5,19 +5,28 @@ Bad input (unknown environment, preset or config key, a value outside its field'
 head parameters, an --out folder holding another run or locked by another process, a missing or
 corrupt checkpoint or parameters file) prints one line on stderr and exits with status 2 before
 anything is written; so does a filesystem error (no space, read-only, ...), naming the file and
-how to go on. A NaN or Inf during training exits with status 3, a run stopped by SIGINT / SIGTERM
-with 128 + the signal number, after writing a checkpoint.
+how to go on. An environment whose own code fails (its reset or step raises, or returns an
+observation of another shape or a reward that is not a number) exits with status 1 and one line
+naming it, the step and the exception, what is kept and how to resume. A NaN or Inf during
+training exits with status 3, a run stopped by SIGINT / SIGTERM with 128 + the signal number,
+after writing a checkpoint. Anything else is a bug in hmp: a traceback, and Python's status 1.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import os
 import shlex
 import sys
 import time
+import traceback
 from pathlib import Path
 
-USAGE_ERROR, NON_FINITE = 2, 3
+from hmp.envs.base import EnvFault
+
+# Exit statuses besides 0 and 128 + a signal's number (README, "Exit status").
+FAULT, USAGE_ERROR, NON_FINITE = 1, 2, 3
 # The acting rules of `hmp eval --action` (Actor.make_policy), as the output names them.
 EVAL_RULES = {"mode": "the mode of the most probable component",
               "median": "the per-dimension median of the most probable component", "mean": "the mixture's expected action",
@@ -83,6 +92,7 @@ def _build_parser() -> argparse.ArgumentParser:
     ex.add_argument("run", help="run folder written by `hmp train` (finished: it has params.msgpack)")
     ex.add_argument("--out", required=True, help="file to write, e.g. policy.jaxexport (and a .json beside it)")
     ex.add_argument("--action", choices=("mode", "median", "mean"), help="deterministic rule (default: the run's eval_action)")
+    ex.add_argument("--overwrite", action="store_true", help="replace an existing --out file (never a run's own files)")
 
     from hmp import sweep
     from hmp.analysis import report
@@ -135,8 +145,11 @@ def _resolve_train_config(args):
     config.validate()
     from hmp.loggers import check_installed
     check_installed(config.log)
-    make_env(config.env, config.seed).close()  # unknown names fail here, before any file is written
     seeds = parse_seeds(args.seeds) if args.seeds is not None else None
+    env = make_env(config.env, config.seed)  # unknown names fail here, before any file is written
+    env.close()
+    from hmp import budget
+    budget.check(config, env.spec.obs_dim, env.spec.action_dim, len(seeds or [config.seed]))
     return config, seeds
 
 
@@ -167,30 +180,57 @@ def _train_new(args) -> int:
         group = Path(config.out or f"runs/{env_slug}-{preset_slug}-seeds{args.seeds}-{stamp}")
         configs = [dataclasses.replace(config, seed=s, out=str(group / f"seed_{s}")) for s in seeds]
         runs = [group / f"seed_{s}" for s in seeds]
-    for run in runs:
-        if run.exists() and not run.is_dir():
-            raise ValueError(f"--out {run} is a file, not a folder")
-        holder = run_dir.lock_holder(run)
-        if holder is not None:
-            raise run_dir.in_use(run, holder)
-        if run_dir.holds_run(run) and not args.overwrite:
-            where = run if seeds is None else run.parent
-            raise ValueError(f"{run} already holds a run; continue it with `{checkpoint.resume_command(where)}` "
-                             "or start it again with --overwrite")
+    stale = _check_out(runs, None if seeds is None else runs[0].parent, args.overwrite)
     with run_dir.locked(runs):
+        for folder in stale:  # --overwrite: the other runs in the folder go, so that none is taken for the new one's
+            run_dir.remove_run(folder)
+        if seeds is None:
+            (runs[0] / run_dir.GROUP_MANIFEST).unlink(missing_ok=True)
         return _run_training(configs, runs, args)
 
 
-def seed_folders(folder: Path) -> list[Path]:
-    """The seed_<s> run folders of a --seeds folder, by seed."""
-    found = [p for p in Path(folder).glob("seed_*") if p.is_dir() and p.name[5:].isdigit()]
-    return sorted(found, key=lambda p: int(p.name[5:]))
+def _check_out(runs: list[Path], group: Path | None, overwrite: bool) -> list[Path]:
+    """Refuse (ValueError) an --out that is a file, is in use, or holds another run or --seeds group
+    (unless ``overwrite``). ``group``: the --seeds folder of ``runs``, None for a single run.
+    Returns the stale runs --overwrite removes: a group's seed folders under a single run's folder,
+    a single run in a group's folder, the seeds of an earlier group that this one does not train."""
+    from hmp import run_dir
+    if group is None:
+        stale = run_dir.seed_folders(runs[0])
+    else:
+        stale = [group] * run_dir.holds_run(group) + [run for run in run_dir.seed_folders(group) if run not in runs]
+    for folder in runs + stale:
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"--out {folder} is a file, not a folder")
+        holder = run_dir.lock_holder(folder)
+        if holder is not None:
+            raise run_dir.in_use(folder, holder)
+    if overwrite:
+        return stale
+    where = runs[0] if group is None else group
+    if group is not None and run_dir.holds_run(group):
+        raise _holds(group, "already holds a run", [group])
+    if any(run_dir.holds_run(run) for run in runs):
+        raise _holds(where, "already holds a run", runs if group is not None else runs[:1])
+    if run_dir.holds_group(where):
+        names = ", ".join(run.name for run in run_dir.group_runs(where)) or "its checkpoint manifest"
+        raise _holds(where, f"holds a --seeds group ({names})", run_dir.group_runs(where))
+    return stale
+
+
+def _holds(folder: Path, what: str, runs: list[Path]) -> ValueError:
+    """--out ``folder`` holds ``runs``: the one line that says how to go on (a resume only where
+    there is a checkpoint to resume from and the runs have not finished)."""
+    from hmp import checkpoint, run_dir
+    resumable = any(checkpoint.path(run).is_file() for run in runs) and not all(map(run_dir.finished, runs))
+    how = f"continue it with `{checkpoint.resume_command(folder)}` or " if resumable else ""
+    return ValueError(f"{folder} {what}; {how}start it again with --overwrite (or give another --out)")
 
 
 def _resume(args) -> int:
-    """Checks, in order: no conflicting flags, the folder, its lock, its configs, their checkpoints
-    (exit 2 each)."""
-    from hmp import run_dir
+    """Checks, in order: no conflicting flags, the folder, a group's seed folders, its lock, its
+    configs, their checkpoints (exit 2 each)."""
+    from hmp import checkpoint, run_dir
     flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
              "--seeds": args.seeds, "--config": args.config, "--steps": args.steps, "--out": args.out,
              "--set": args.overrides or None, "--overwrite": args.overwrite or None, "--log": args.log}
@@ -200,7 +240,12 @@ def _resume(args) -> int:
     folder = Path(args.resume)
     if not folder.is_dir():
         raise ValueError(f"no run folder at {folder}")
-    runs = [folder] if (folder / run_dir.CONFIG).exists() or not seed_folders(folder) else seed_folders(folder)
+    group = run_dir.group_runs(folder)
+    runs = [folder] if (folder / run_dir.CONFIG).exists() or not run_dir.holds_group(folder) else group
+    if runs != [folder]:
+        checkpoint.check_group_folders(folder)
+    if not runs:
+        raise ValueError(f"{folder} holds no run to resume (its seed folders are gone)")
     with run_dir.locked(runs):  # before reading: no other process may be writing the checkpoints
         return _resume_locked(folder, runs, args)
 
@@ -225,14 +270,18 @@ def _resume_locked(folder: Path, runs: list[Path], args) -> int:
         print(f"{folder} already finished ({saved[0].env_steps} of {configs[0].steps} env steps); nothing to resume")
         return 0
     if any(s.finished for s in saved) or len({s.env_steps for s in saved}) != 1:
-        raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume them one by one "
-                         f"with `{checkpoint.resume_command(runs[0])}`")
+        behind = [run for run, s in zip(runs, saved) if not s.finished]
+        commands = "; ".join(f"`{checkpoint.resume_command(run)}`" for run in behind)
+        raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume the unfinished "
+                         f"ones one by one: {commands}")
     return _run_training(configs, runs, args, resume=saved)
 
 
 def _run_training(configs, runs: list[Path], args, resume=None) -> int:
     from hmp.checkpoint import Interrupted, NonFiniteError
-    from hmp.train import train_seeds
+    from hmp.train import never_learns, train_seeds
+    if never_learns(configs[0]):
+        print(f"hmp: note: {never_learns(configs[0])}")
     try:
         results = train_seeds(configs, runs, progress=not args.no_progress, resume=resume)
     except NonFiniteError as error:
@@ -245,16 +294,19 @@ def _run_training(configs, runs: list[Path], args, resume=None) -> int:
         best = max(rows, key=lambda r: r["eval_return"])
         print(f"run folder: {run}")
         print(f"  seed {config.seed}: final eval return {rows[-1]['eval_return']:.1f} at {rows[-1]['env_steps']} "
-              f"env steps; best {best['eval_return']:.1f} at {best['env_steps']}; wall {rows[-1]['wall_time_s']:.0f} s")
+              f"env steps; best {best['eval_return']:.1f} at {best['env_steps']}; {rows[-1]['updates']} learner "
+              f"updates; wall {rows[-1]['wall_time_s']:.0f} s")
     return 0
 
 
 def _eval(args) -> int:
     import jax
     import numpy as np
-    from hmp.evaluate import load_saved, run_episodes
+    from hmp.evaluate import cap_note, episode_cap, load_saved, run_episodes
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
+    if not 0 <= args.seed < 2**32:  # the environments' seeds are 32-bit
+        raise ValueError(f"--seed must be in [0, {2**32 - 1}], got {args.seed}")
     saved = load_saved(Path(args.run), args.seed)
     config, env, mixture, params = saved.config, saved.env, saved.mixture, saved.params
     rule = args.action or config.eval_action
@@ -264,14 +316,17 @@ def _eval(args) -> int:
     recorder = None
     if args.video:
         from hmp.extras import require
-        from hmp.video import Recorder
+        from hmp.video import Recorder, check_target
         require("imageio_ffmpeg", "video", "--video")  # before any episode runs
+        check_target(args.video)
         if args.video_frames < 1:
             raise ValueError("--video-frames must be >= 1")
         recorder = Recorder(env, policy, mixture.num_components, max_frames=args.video_frames)
         env, policy = recorder, recorder.policy
+    if cap_note(config, env.spec):
+        print(cap_note(config, env.spec))
     result = run_episodes(env, policy, params, args.episodes, mixture.num_components,
-                          jax.random.PRNGKey(args.seed))
+                          jax.random.PRNGKey(args.seed), episode_cap(config, env.spec))
     if recorder is not None:
         print(f"wrote {args.video} ({recorder.write(args.video)} frames of {recorder.size[0]}x{recorder.size[1]})")
     acting = "the zero action" if args.zero_action else f"action rule {rule}: {EVAL_RULES[rule]}"
@@ -292,7 +347,7 @@ def _eval(args) -> int:
 
 def _export(args) -> int:
     from hmp.policy import export
-    meta = export(args.run, args.out, args.action)
+    meta = export(args.run, args.out, args.action, overwrite=args.overwrite)
     print(f"wrote {args.out} ({meta['obs_dim']} observation dims -> {meta['action_dim']} action dims in [-1, 1], "
           f"rule {meta['rule']}; sha256 {meta['sha256'][:12]}...) and {args.out}.json")
     return 0
@@ -344,7 +399,29 @@ def _sweep(args) -> int:
     return sweep.main(args)
 
 
+def _raised_by_hmp(error: BaseException) -> bool:
+    """Whether a raise statement of hmp's own code raised ``error``: a check of the input, which
+    says what is wrong in its message. A ValueError from inside a library hmp calls is a bug."""
+    frames = traceback.extract_tb(error.__traceback__)
+    if not frames:
+        return True
+    package = Path(__file__).resolve().parent
+    return Path(frames[-1].filename).resolve().is_relative_to(package) and (
+        (frames[-1].line or "").lstrip().startswith("raise"))
+
+
+def _closed_stdout() -> int:
+    """The reader of stdout went away (``hmp envs | head``): not an error. Later writes, Python's
+    flush at exit included, go to /dev/null (as Python's documentation on SIGPIPE advises)."""
+    with contextlib.suppress(OSError, ValueError):  # stdout without a file descriptor (captured)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; returns its exit status: 0, FAULT (an environment's code failed: one line
+    naming it), USAGE_ERROR (bad input, one line), NON_FINITE, or 128 + a signal's number. Any
+    other exception is a bug in hmp and propagates with its traceback (Python's exit status 1)."""
     commands = {"train": _train, "eval": _eval, "export": _export, "sweep": _sweep, "report": _report,
                 "restore": _restore, "envs": _envs, "presets": _presets, "experiments": _experiments}
     try:
@@ -353,13 +430,24 @@ def main(argv: list[str] | None = None) -> int:
             from hmp import compile_cache
             compile_cache.enable()
         return commands[args.command](args)
-    except (_UsageError, ValueError, FileNotFoundError) as error:  # FileNotFoundError: e.g. no robot model
+    except EnvFault as error:
+        print(f"hmp: error: {error}", file=sys.stderr)
+        return FAULT
+    except ValueError as error:
+        if not _raised_by_hmp(error):
+            raise
         print(f"hmp: error: {error}", file=sys.stderr)
         return USAGE_ERROR
+    except (_UsageError, FileNotFoundError) as error:  # FileNotFoundError: e.g. no robot model
+        print(f"hmp: error: {error}", file=sys.stderr)
+        return USAGE_ERROR
+    except BrokenPipeError:
+        return _closed_stdout()
     except OSError as error:  # outside training (which says what its checkpoint keeps): folders, eval, report, sweep
         command = shlex.join(["hmp", *(sys.argv[1:] if argv is None else argv)])
-        print(f"hmp: error: {error.filename or 'a file'}: {error.strerror or error}; what was written before is kept; "
-              f"once that is fixed, run the command again: {command}", file=sys.stderr)
+        what = f"{error.filename}: {error.strerror or error}" if error.filename else str(error)
+        print(f"hmp: error: {what}; what was written before is kept; once that is fixed, run the command again: "
+              f"{command}", file=sys.stderr)
         return USAGE_ERROR
     except KeyboardInterrupt:  # outside training (which checkpoints first), e.g. while compiling
         print("hmp: interrupted", file=sys.stderr)

@@ -28,8 +28,8 @@ from hmp import checkpoint, run_dir
 from hmp.actor import Actor
 from hmp.checkpoint import NonFiniteError
 from hmp.config import RunConfig
-from hmp.envs import make_env
-from hmp.evaluate import run_episodes
+from hmp.envs import EnvFault, make_env
+from hmp.evaluate import cap_note, episode_cap, run_episodes
 from hmp.learner import Learner
 from hmp.loggers import open_loggers
 from hmp.networks import build_networks
@@ -92,6 +92,25 @@ class _Seed:
         """Whether a checkpoint can capture this seed now: between episodes, or at any step where
         its environment resumes mid-episode."""
         return self.obs is None or getattr(self.env, "resumes_mid_episode", False)
+
+
+def first_learner_call(config: RunConfig) -> int:
+    """The agent step of the run's first learner call: the first multiple of the call period
+    (steps_per_update x updates_per_call agent steps) once the replay holds ``min_replay``."""
+    lp = config.agent.learner
+    period = lp.steps_per_update * lp.updates_per_call
+    return math.ceil(lp.min_replay / period) * period
+
+
+def never_learns(config: RunConfig) -> str | None:
+    """Why a run with this config would end before its first learner call, None where it learns."""
+    agent_steps, first = math.ceil(config.steps / config.action_repeat), first_learner_call(config)
+    if agent_steps >= first:
+        return None
+    return (f"the learner never runs: {agent_steps} agent steps (steps / action_repeat) do not reach "
+            f"learner.min_replay {config.agent.learner.min_replay}" + (
+                "" if first == config.agent.learner.min_replay else f" and the learner call at agent step {first}")
+            + "; raise --steps or lower learner.min_replay to train")
 
 
 def check_group(configs: list[RunConfig]) -> None:
@@ -213,7 +232,7 @@ class _Training:
         first, loop = self.first, self.loop
         bar = tqdm(total=first.steps, initial=loop.env_steps, unit="env step", disable=not progress,
                    dynamic_ncols=True)
-        with checkpoint.StopOnSignal(self.group_run, loop) as stop, bar, self.storage_errors():
+        with checkpoint.StopOnSignal(self.group_run, loop) as stop, bar, self.storage_errors(), self.env_faults():
             self.open_folders()
             while True:
                 if all(seed.capturable for seed in self.seeds):
@@ -225,10 +244,8 @@ class _Training:
                 self.act()
                 self.learn_if_due()
                 bar.update(first.action_repeat)
-                if loop.agent_steps % 250 == 0:
-                    returns = "/".join(f"{seed.loop.recent_return:.0f}" for seed in self.seeds)
-                    bar.set_postfix(ret=returns, sps=f"{loop.env_steps / (time.time() - self.start):.0f}",
-                                    refresh=False)
+                if loop.agent_steps % 250 == 0:  # the bar's own rate is the env steps/s
+                    bar.set_postfix(ret=self.recent_returns(), refresh=False)
             self.finish()
         for seed in self.seeds:
             seed.writer.close()
@@ -253,6 +270,8 @@ class _Training:
             loggers = open_loggers(seed.config.log, seed.run, seed.config)  # after the clear: they write files
             rows = seed.loop.rows if self.resume is not None else None
             seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, rows, loggers)
+        if cap_note(self.first, self.spec):
+            print(cap_note(self.first, self.spec))
         if self.resume is not None and not getattr(self.seeds[0].env, "exact_resume", True):
             print(f"hmp: note: {self.spec.name} does not let its random state be captured; the run continues from "
                   "its checkpoint, but not bit-for-bit as the uninterrupted run would have", file=sys.stderr)
@@ -273,7 +292,9 @@ class _Training:
                 self.fetch_metrics()
             with self.timer("checkpoint"):
                 self.save_checkpoints()
-        if stop.signum:
+        if stop.signum and loop.env_steps >= self.first.steps:  # the steps are done: evaluate and finish instead
+            stop.finishing()
+        elif stop.signum:
             raise stop.interrupted()
 
     def reset_episodes(self):
@@ -285,13 +306,18 @@ class _Training:
                     raise self.non_finite(f"observation from the environment's reset{self.where(seed)}")
 
     def evaluate_if_due(self):
-        if self.loop.env_steps < self.loop.next_eval:
+        """Every ``eval_every`` env steps from 0, and at the end, so that the last row is the final policy's."""
+        loop = self.loop
+        due = loop.env_steps >= loop.next_eval
+        final = loop.env_steps >= self.first.steps and not (loop.rows and loop.rows[-1]["env_steps"] == loop.env_steps)
+        if not (due or final):
             return
         with self.timer("learner"):
             self.fetch_metrics()
         with self.timer("evaluation"):
             self.evaluate()
-        self.loop.next_eval += self.first.eval_every
+        if due:
+            loop.next_eval += self.first.eval_every
         self.sync_counters()
 
     def evaluate(self):
@@ -300,10 +326,12 @@ class _Training:
         first, loop, components = self.first, self.loop, self.mixture.num_components
         for i, seed in enumerate(self.seeds):
             params = seed_slice(self.state.target_policy, i)
-            result = run_episodes(seed.eval_env, self.deterministic, params, first.eval_episodes, components)
+            cap = episode_cap(first, self.spec)
+            result = run_episodes(seed.eval_env, self.deterministic, params, first.eval_episodes, components,
+                                  max_steps=cap)
             # The stochastic return: its own key stream per seed and evaluation, so resumes repeat it.
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed.config.seed), 2), loop.env_steps)
-            stochastic = run_episodes(seed.eval_env, self.sampled, params, first.eval_episodes, components, key)
+            stochastic = run_episodes(seed.eval_env, self.sampled, params, first.eval_episodes, components, key, cap)
             row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
                    "eval_return_sample": stochastic.mean, "eval_return_sample_std": stochastic.std,
                    "eval_length": result.mean_length, "eval_length_sample": stochastic.mean_length,
@@ -407,6 +435,10 @@ class _Training:
             seed.loop.env_steps, seed.loop.agent_steps = loop.env_steps, loop.agent_steps
             seed.loop.next_eval, seed.loop.next_checkpoint = loop.next_eval, loop.next_checkpoint
 
+    def recent_returns(self) -> str:
+        """The last training episode's return of each seed, "-" before its first episode ends."""
+        return "/".join(f"{r:.0f}" if math.isfinite(r := seed.loop.recent_return) else "-" for seed in self.seeds)
+
     def where(self, seed: _Seed) -> str:
         return f" in seed {seed.config.seed}" if len(self.seeds) > 1 else ""
 
@@ -416,14 +448,27 @@ class _Training:
                 if loop.saved_at is not None else f"no checkpoint was written yet; metrics so far are in {self.group_run}")
         return NonFiniteError(f"non-finite {what} (env step {loop.env_steps}); {kept}")
 
+    def kept(self, once: str = "") -> str:
+        """What is kept of the run and how to go on, ``once`` the cause is fixed."""
+        if self.loop.saved_at is None:
+            return f"no checkpoint was written yet; {once}start again with --overwrite"
+        return (f"the checkpoint at env step {self.loop.saved_at} is kept; {once}continue with: "
+                f"{checkpoint.resume_command(self.group_run)}")
+
     @contextlib.contextmanager
     def storage_errors(self):
         """A filesystem error (no space, read-only, ...) as one line: the file, what is kept, how to go on."""
         try:
             yield
         except OSError as error:
-            loop = self.loop
-            kept = (f"the checkpoint at env step {loop.saved_at} is kept; continue with: "
-                    f"{checkpoint.resume_command(self.group_run)}" if loop.saved_at is not None else
-                    "no checkpoint was written yet; start again with --overwrite")
-            raise ValueError(f"cannot write {error.filename}: {error.strerror}; {kept}") from None
+            raise ValueError(f"cannot write {error.filename}: {error.strerror}; {self.kept()}") from None
+
+    @contextlib.contextmanager
+    def env_faults(self):
+        """An environment's fault (envs.base.EnvFault: it raised, or returned an observation of another
+        shape, a reward that is not a number) as one line: which environment, call and env step, the
+        exception, what is kept and how to go on once it is fixed."""
+        try:
+            yield
+        except EnvFault as error:
+            raise EnvFault(f"{error} at env step {self.loop.env_steps}; {self.kept('once it is fixed, ')}") from None

@@ -16,7 +16,7 @@ from typing import Callable
 # Headless machines: no X display for GLFW; rendering (hmp eval --video) goes through EGL or OSMesa.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from hmp.envs.base import ActionRepeat, Env, EnvSpec, Step
+from hmp.envs.base import ActionRepeat, Checked, Env, EnvFault, EnvSpec, Step
 
 FAMILIES = ("dmc", "gym", "metaworld", "anymal")  # the families with a list of names (`hmp envs`)
 OPEN_FAMILIES = ("gym", "dmenv")  # families that take names beyond any list
@@ -87,7 +87,21 @@ def _unknown(name: str) -> ValueError:
     return ValueError(f"unknown environment {name!r}{hint}")
 
 
+# The values of MUJOCO_GL that dm_control accepts (it refuses any other when imported).
+MUJOCO_GL_VALUES = ("", "0", "1", "disable", "disabled", "egl", "enable", "enabled", "false", "glfw", "off", "on",
+                    "osmesa", "true")
+
+
+def check_mujoco_gl() -> None:
+    """ValueError (one line) for a MUJOCO_GL that MuJoCo's renderers do not know."""
+    value = os.environ.get("MUJOCO_GL", "")
+    if value.lower() not in MUJOCO_GL_VALUES:
+        raise ValueError(f"MUJOCO_GL={value} is not a MuJoCo renderer; use egl (the default) or osmesa, or leave it "
+                         "unset")
+
+
 def make_env(name: str, seed: int = 0, action_repeat: int = 1) -> Env:
+    check_mujoco_gl()
     family, _, task = name.partition(":")
     if name in _REGISTERED:
         try:
@@ -105,7 +119,8 @@ def make_env(name: str, seed: int = 0, action_repeat: int = 1) -> Env:
         env = getattr(_module(family), _ENV_CLASS[family])(task, seed)
     else:
         raise _unknown(name)
+    env = Checked(env)
     return ActionRepeat(env, action_repeat) if action_repeat > 1 else env
 
 
-__all__ = ["ActionRepeat", "Env", "EnvSpec", "FAMILIES", "OPEN_FAMILIES", "Step", "list_envs", "make_env", "register"]
+__all__ = ["ActionRepeat", "Env", "EnvFault", "EnvSpec", "FAMILIES", "OPEN_FAMILIES", "Step", "list_envs", "make_env", "register"]
