@@ -247,7 +247,7 @@ def test_discrete_density_options_and_gaussian_has_no_clipping_switch():
     for kind in ("categorical", "discrete_gaussian"):
         assert make_head(kind, 2).discrete_density == "paper"  # Eq. 9 as printed is the default
         for density in DISCRETE_DENSITIES:
-            assert make_head(kind, 2, discrete_density=density).density == density
+            assert make_head(kind, 2, discrete_density=density).discrete_density == density
     # Gaussian samples are always unbounded now: neither the head nor make_head take clip_samples.
     assert "clip_samples" not in {f.name for f in dataclasses.fields(GaussianHead)}
     with pytest.raises(TypeError):

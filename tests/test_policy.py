@@ -69,7 +69,7 @@ def test_bad_policy_inputs(tiny_run, tmp_path):
     run = tiny_run
     with pytest.raises(ValueError, match="shape"):
         hmp.load_policy(run)(np.zeros(3))
-    with pytest.raises(ValueError, match="mode or mean"):
+    with pytest.raises(ValueError, match="mode, median or mean"):
         hmp.load_policy(run, action="sample")
     (tmp_path / "unfinished").mkdir()
     run_dir.atomic_write(tmp_path / "unfinished" / run_dir.CONFIG, (run / run_dir.CONFIG).read_bytes())

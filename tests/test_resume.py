@@ -334,7 +334,7 @@ def test_non_finite_learner_state_is_never_captured(reference):
     env = make_env(config.env, 0, config.action_repeat)
     learner = Learner(config.agent, *build_networks(config.agent, env.spec.action_dim))
     state = learner.init(jax.random.PRNGKey(0), env.spec.obs_dim)
-    bad = state._replace(duals={**state.duals, "temperature": np.float32(np.inf)})
+    bad = state._replace(duals=state.duals._replace(temperature=np.float32(np.inf)))
     replay = SequenceReplay(10, env.spec.obs_dim, env.spec.action_dim, 3)
     args = (jax.random.PRNGKey(1), replay, np.random.default_rng(0), env, env, checkpoint.Loop())
     checkpoint.encode(checkpoint.capture(config, state, *args))  # a good state is captured

@@ -20,6 +20,10 @@ from hmp.heads.kumaraswamy import KumaraswamyHead
 HEADS: dict[str, type] = {"gaussian": GaussianHead, "kumaraswamy": KumaraswamyHead, "categorical": CategoricalHead,
                           "discrete_gaussian": DiscreteGaussianHead, "deterministic": DeterministicHead}
 
+# What a head's config offers every kind (HeadConfig's hyperparameters and the agent-wide scoring
+# options); a kind takes those it has fields for.
+SHARED_HYPERPARAMETERS = {"sigma_ini", "c_ini", "n_bins", "discrete_density", "bounded_support"}
+
 __all__ = ["BOUNDED_SUPPORTS", "DELTA", "DISCRETE_DENSITIES", "HEADS", "CategoricalHead", "Constraint",
            "DeterministicHead", "DiscreteGaussianHead", "GaussianHead", "Head", "KumaraswamyHead", "make_head",
            "register_head"]
@@ -40,4 +44,7 @@ def make_head(kind: str, action_dim: int, **hyperparameters) -> Head:
         raise ValueError(f"unknown head kind {kind!r}; choose from {', '.join(HEADS)}")
     head_class = HEADS[kind]
     names = {field.name for field in dataclasses.fields(head_class)} - {"action_dim"}
+    unknown = set(hyperparameters) - names - SHARED_HYPERPARAMETERS
+    if unknown:
+        raise TypeError(f"make_head: unknown hyperparameter {sorted(unknown)[0]!r}")
     return head_class(action_dim, **{k: v for k, v in hyperparameters.items() if k in names})
