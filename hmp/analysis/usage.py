@@ -53,7 +53,7 @@ def plot_usage(metrics: pd.DataFrame, runs: list[Run], out: Path) -> dict[tuple[
             else:
                 for values, label, color in zip(usage.to_numpy().T, labels, component_colors(len(labels))):
                     ax.plot(usage.index, values, label=label, color=color)
-            ax.set(ylabel="share", ylim=(0, 1), title=title)
+            ax.set(ylabel="share", ylim=(0, 1 if measure in STACKED else 1.05), title=title)
         axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
         axes[-1].set_xlabel("environment steps")
         fig.suptitle(f"{variant} on {task}: selector usage and responsibilities, mean over seeds")
