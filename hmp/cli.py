@@ -170,7 +170,7 @@ def _train_new(args) -> int:
     config, seeds = _resolve_train_config(args)
     if args.print_config:
         return _print_config(config)
-    from hmp import checkpoint, run_dir
+    from hmp import run_dir
     stamp = time.strftime("%Y%m%d-%H%M%S")
     env_slug, preset_slug = run_dir.slug(config.env), run_dir.slug(config.preset)
     if seeds is None:

@@ -6,7 +6,6 @@ import json
 import sys
 
 import numpy as np
-import pytest
 
 from conftest import TINY
 from hmp.cli import main
