@@ -61,10 +61,16 @@ def test_head_outputs_are_finite_and_bounded(name, data, seed):
     # The Gaussian's samples are unbounded (the environment clips); its mean E[clip(a)] and its mode
     # clip(mean) lie in the box like every other head's.
     for key in ("mode", "mean") if name == "gaussian" else ("samples", "mode", "mean"):
-        assert np.all(np.abs(out[key]) <= 1.0), (key, out[key])
+        assert np.all(np.abs(out[key]) <= 1.0 + 1e-6), (key, out[key])  # float32 rounding of the closed forms
     assert np.all(np.isfinite(out["samples"])), out["samples"]
     assert out["log_prob"].shape == (len(EDGE_ACTIONS) + 1, BATCH)
-    assert np.all(np.isfinite(out["log_prob"])), out["log_prob"]
+    # Finite wherever the head has support; the Kumaraswamy's density is 0 (-inf) outside the box
+    # (the two edge actions beyond it, rows 5 and 6; the last row is its own samples).
+    outside = np.zeros(len(EDGE_ACTIONS) + 1, bool)
+    if name == "kumaraswamy":
+        outside[:-1] = np.any(np.abs(EDGE_ACTIONS) > 1.0 + 1e-6, axis=-1)
+        assert np.all(out["log_prob"][outside] == -np.inf), out["log_prob"]
+    assert np.all(np.isfinite(out["log_prob"][~outside])), out["log_prob"]
     assert out["kl"].shape == out["kl_self"].shape == (BATCH, DIM)  # one KL per action dimension
     assert np.all(np.isfinite(out["kl"])), out["kl"]
     # Exact KLs are >= 0 up to float32 rounding; the Kumaraswamy quadrature estimate is allowed a
