@@ -1,23 +1,23 @@
 #!/usr/bin/env bash
-# Issue 12 measurements on the quiet machine: the learning run is paused meanwhile.
+# Speed measurements (BEFORE=WORKTREE [OUT=DIR] [BENCH_PYTHON=python with the bench extra]) on the quiet machine: the learning run is paused meanwhile.
 set -u
-cd /work/main
-out=/work/runs/bench
+cd "$(dirname "$0")/../.."
+out=${OUT:-runs/bench}
 pids=$(pgrep -f "hmp.cli train|hmp.cli sweep" | tr '\n' ' ')
 [ -n "$pids" ] && kill -STOP $pids
 trap '[ -n "$pids" ] && kill -CONT $pids' EXIT
 export MUJOCO_GL=egl
 echo "$(date -u +%T) start; paused: $pids" > $out/measure.log
-PYTHONPATH=/work/runs/base-414245c python benchmarks/learner_speed.py --presets hmp-nkcd mpo --seeds 1 8 --json $out/before.json > $out/before.txt 2>&1
+PYTHONPATH=${BEFORE:?a worktree of the code to compare against} python benchmarks/learner_speed.py --presets hmp-nkcd mpo --seeds 1 8 --json $out/before.json > $out/before.txt 2>&1
 echo "$(date -u +%T) before done" >> $out/measure.log
-PYTHONPATH=/work/main python benchmarks/learner_speed.py --presets hmp-nkcd mpo --seeds 1 8 --json $out/after.json > $out/after.txt 2>&1
+PYTHONPATH=. python benchmarks/learner_speed.py --presets hmp-nkcd mpo --seeds 1 8 --json $out/after.json > $out/after.txt 2>&1
 echo "$(date -u +%T) after done" >> $out/measure.log
 for r in 1 2; do
-  PYTHONPATH=/work/runs/base-414245c python benchmarks/learner_speed.py --presets hmp-nkcd --seeds --json $out/ab_before_$r.json > $out/ab_before_$r.txt 2>&1
-  PYTHONPATH=/work/main python benchmarks/learner_speed.py --presets hmp-nkcd --seeds --json $out/ab_after_$r.json > $out/ab_after_$r.txt 2>&1
+  PYTHONPATH=${BEFORE:?a worktree of the code to compare against} python benchmarks/learner_speed.py --presets hmp-nkcd --seeds --json $out/ab_before_$r.json > $out/ab_before_$r.txt 2>&1
+  PYTHONPATH=. python benchmarks/learner_speed.py --presets hmp-nkcd --seeds --json $out/ab_after_$r.json > $out/ab_after_$r.txt 2>&1
 done
 echo "$(date -u +%T) ab done" >> $out/measure.log
-/work/venvs/bench/bin/python benchmarks/side_by_side.py --steps 20000 --rounds 2 --json $out/side_by_side.json > $out/side_by_side.txt 2>&1
+${BENCH_PYTHON:-python} benchmarks/side_by_side.py --steps 20000 --rounds 2 --json $out/side_by_side.json > $out/side_by_side.txt 2>&1
 echo "$(date -u +%T) side by side done" >> $out/measure.log
-PYTHONPATH=/work/main python benchmarks/learner_speed.py --presets hmp-nkcd --set profile=paper --calls 2 --train-steps 0 --seeds --json $out/paper_profile_cpu.json > $out/paper_profile_cpu.txt 2>&1
+PYTHONPATH=. python benchmarks/learner_speed.py --presets hmp-nkcd --set profile=paper --calls 2 --train-steps 0 --seeds --json $out/paper_profile_cpu.json > $out/paper_profile_cpu.txt 2>&1
 echo "$(date -u +%T) all done" >> $out/measure.log
