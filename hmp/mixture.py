@@ -47,17 +47,19 @@ class Mixture:
 
         Returns action [..., D] and the component index [...].
         """
-        component = jnp.argmax(params["selector"], axis=-1)
-        modes = jnp.stack([head.mode(p) for head, p in zip(self.heads, params["components"])], axis=-2)
-        return jnp.take_along_axis(modes, component[..., None, None], axis=-2)[..., 0, :], component
+        return self._of_most_probable(params, lambda head, p: head.mode(p))
 
     def median(self, params: MixtureParams) -> tuple[jax.Array, jax.Array]:
         """The per-dimension median of the most probable component (``eval_action=median``): as
         ``mode``, except that a Kumaraswamy whose shape falls below 1 acts inside the range rather
         than at its end. Returns action [..., D] and the component index [...]."""
+        return self._of_most_probable(params, lambda head, p: head.median(p))
+
+    def _of_most_probable(self, params: MixtureParams, action_of) -> tuple[jax.Array, jax.Array]:
+        """``action_of(head, head params)`` [..., D] of the most probable component, and its index."""
         component = jnp.argmax(params["selector"], axis=-1)
-        medians = jnp.stack([head.median(p) for head, p in zip(self.heads, params["components"])], axis=-2)
-        return jnp.take_along_axis(medians, component[..., None, None], axis=-2)[..., 0, :], component
+        actions = jnp.stack([action_of(head, p) for head, p in zip(self.heads, params["components"])], axis=-2)
+        return jnp.take_along_axis(actions, component[..., None, None], axis=-2)[..., 0, :], component
 
     def mean(self, params: MixtureParams) -> jax.Array:
         """The mixture's expected action sum_i piH(i|s) E_i[a]: [..., D].
