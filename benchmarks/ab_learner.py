@@ -9,7 +9,7 @@ PYTHONPATH, timing the jitted learner call (learner_speed.py) for every preset, 
 ``--seeds`` seeds vectorised. ``--pause`` stops this machine's running ``hmp.cli train``
 processes (SIGSTOP) for the measurement and resumes them after, so that trials under way do not
 share the cores with it. Prints and writes per version and round the ms per update, and the
-after / before ratio of each figure's mean over rounds.
+after / before ratio of each figure's median over rounds.
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import signal
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -83,9 +84,11 @@ def main() -> None:
             except ProcessLookupError:  # it ended meanwhile
                 pass
     keys = [k for k in rounds[0]["before"] if k != "hmp"]
-    mean = lambda name, k: sum(r[name][k] for r in rounds) / len(rounds)
-    ratios = {k: mean("after", k) / mean("before", k) for k in keys}
-    print(f"{args.env} on {platform.node() or 'this machine'} ({os.cpu_count()} cpus); ms per update, rounds in order")
+    # The median over rounds: on a shared virtual machine one process in several runs far slower.
+    median = lambda name, k: statistics.median(r[name][k] for r in rounds)
+    ratios = {k: median("after", k) / median("before", k) for k in keys}
+    print(f"{args.env} on {platform.node() or 'this machine'} ({os.cpu_count()} cpus); ms per update, rounds in order;"
+          " the ratio of medians")
     for k in keys:
         cells = "  ".join(f"{r['before'][k]:7.1f} -> {r['after'][k]:7.1f}" for r in rounds)
         print(f"{k:16s} {cells}   after/before {ratios[k]:.2f}")

@@ -10,6 +10,7 @@ calls with XLA's per-operation trace events on and prints, per update:
 - operation time by part of the update (critic, each component, selector, the rest; forward and
   backward);
 - the ``--top`` operations by time, each with the jax line it comes from (HLO op_name);
+- with ``--sources``, the ``--top`` jax lines by the time of all the operations lowered from them;
 - the time in operations shorter than 5 us (launch-bound), and how much of the wall time the
   runtime's two executor threads are both busy, one, or none.
 
@@ -42,11 +43,16 @@ SHORT_US = 5.0
 
 
 def op_names(hlo_text: str) -> dict[str, str]:
-    """HLO instruction name -> the jax op_name it was lowered from (metadata), e.g. the critic's
-    'jvp(Critic)/MLP_0/Dense_1/dot_general'."""
+    """HLO instruction name -> the jax op_name it was lowered from and the line that traced it
+    (metadata), e.g. the critic's 'jvp(Critic)/MLP_0/Dense_1/dot_general @ hmp/networks.py:41'."""
     names = {}
-    for match in re.finditer(r"^\s*%?([\w.\-]+) = .*?op_name=\"([^\"]+)\"", hlo_text, re.M):
-        names[match.group(1)] = match.group(2).replace("jit(run)/while/body/closed_call/", "")
+    for match in re.finditer(r"^\s*%?([\w.\-]+) = .*?op_name=\"([^\"]+)\"(.*)$", hlo_text, re.M):
+        name = match.group(2).replace("jit(run)/while/body/closed_call/", "")
+        where = re.search(r'source_file="([^"]+)" source_line=(\d+)', match.group(3))
+        if where:  # the file (from hmp/ on) and line the operation was traced from
+            file = re.sub(r"^.*?(hmp/|benchmarks/)", r"\1", where.group(1))
+            name += f" @ {file}:{where.group(2)}"
+        names[match.group(1)] = name
     return names
 
 
@@ -97,6 +103,7 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=5, help="learner calls to time, then to trace")
     parser.add_argument("--top", type=int, default=15)
     parser.add_argument("--seeds", type=int, help="profile the vectorised call of this many seeds (hmp train --seeds)")
+    parser.add_argument("--sources", action="store_true", help="also rank jax source lines by operation time")
     parser.add_argument("--json", default="benchmarks/results/learner_profile.json")
     args = parser.parse_args()
     # Per-operation trace events: read when JAX starts XLA's CPU backend, which nothing has used yet.
@@ -122,6 +129,12 @@ def main() -> None:
     short = sum(e["dur"] for e in events if e["dur"] < SHORT_US) / updates / 1e3
     top = [{"operation": name, "ms": us / 1e3, "per_update": launches[name], "source": names.get(name, "?")}
            for name, us in per_op.most_common(args.top)]
+    by_source, source_launches = collections.Counter(), collections.Counter()
+    for name, us in per_op.items():
+        by_source[names.get(name, "?")] += us / 1e3
+        source_launches[names.get(name, "?")] += launches[name]
+    sources = [{"source": source, "ms": ms, "operations": source_launches[source]}
+               for source, ms in by_source.most_common(args.top)]
     by_part, part_launches = collections.Counter(), collections.Counter()
     for name, us in per_op.items():
         by_part[part(names.get(name, ""))] += us / 1e3
@@ -134,7 +147,7 @@ def main() -> None:
               "operation_ms_per_update": sum(per_op.values()) / 1e3, "short_operation_ms_per_update": short,
               "threads_ms_per_update": {"both": occupancy["both_us"], "one": occupancy["one_us"],
                                         "none": occupancy["none_us"]},
-              "top": top, "parts": {p: {"ms": ms, "operations": part_launches[p]} for p, ms in by_part.most_common()}}
+              "top": top, "sources": sources, "parts": {p: {"ms": ms, "operations": part_launches[p]} for p, ms in by_part.most_common()}}
 
     print(f"{args.preset}{f' x {args.seeds} seeds' if args.seeds else ''} on {args.env} ({platform.node()}, {jax.device_count()} x {jax.devices()[0].device_kind}): "
           f"{ms_per_update:.1f} ms per update untraced, {occupancy['wall_us']:.1f} traced; "
@@ -149,6 +162,10 @@ def main() -> None:
     for row in top:
         print(f"{row['ms']:9.3f} {100 * row['ms'] / occupancy['wall_us']:5.1f}% {row['per_update']:8.1f}  "
               f"{row['operation']}  <- {row['source'][:90]}")
+    if args.sources:
+        print(f"\n{'ms/update':>9} {'operations':>10}  jax source line (all its operations)")
+        for row in sources:
+            print(f"{row['ms']:9.3f} {row['operations']:10.1f}  {row['source'][:110]}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

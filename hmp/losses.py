@@ -125,7 +125,7 @@ def decoupled_terms(mixture: Mixture, online: MixtureParams, target: MixturePara
             mixed = dict(target["components"][i], **{group: online["components"][i][group]})
             log_probs = target_log_probs.at[..., i].set(head.log_prob(mixed, actions))  # [N, B, M]
             terms[mixture.group_key(i, group)] = (jax.nn.logsumexp(target_logw + log_probs, axis=-1),
-                                      head.kl(target["components"][i], mixed))
+                                      head.kl(target["components"][i], mixed, group))
     return terms
 
 
@@ -143,7 +143,8 @@ def component_terms(mixture: Mixture, online: MixtureParams, target: MixturePara
     for i, head in enumerate(mixture.heads):
         for group in head.groups:
             mixed = dict(target["components"][i], **{group: online["components"][i][group]})
-            terms[mixture.group_key(i, group)] = (head.log_prob(mixed, actions[i]), head.kl(target["components"][i], mixed))
+            terms[mixture.group_key(i, group)] = (head.log_prob(mixed, actions[i]),
+                                                  head.kl(target["components"][i], mixed, group))
     return terms
 
 

@@ -45,7 +45,7 @@ class LaplaceHead:
     def mean(self, params):
         return jnp.clip(params["mean"], -1.0, 1.0)
 
-    def kl(self, p, q):
+    def kl(self, p, q, group=None):
         gap = jnp.abs(p["mean"] - q["mean"])
         ratio = p["scale"] / q["scale"]
         return -jnp.log(ratio) + gap / q["scale"] + ratio * jnp.exp(-gap / p["scale"]) - 1.0

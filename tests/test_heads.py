@@ -749,6 +749,26 @@ def test_kl_zero_for_equal_and_positive_for_different_params(kind, kw, dim):
         assert np.mean(out["kl"] > 1e-5) >= 0.75, out["kl"]
 
 
+@ALL
+def test_kl_of_one_group_equals_the_full_kl(kind, kw, dim):
+    """kl(p, q, group): q is p with one group changed (the decoupled M-step's terms); a head may
+    skip what cancels (the Kumaraswamy's b alone is closed form), but not change the value. Its
+    gradient in q's changed group is the full KL's too."""
+    head = make_head(kind, dim, **kw)
+    for seed in SEEDS:
+        rng = np.random.default_rng(900 + seed)
+        p = head.params(jnp.asarray(draw_raw(kind, head, rng)))
+        other = head.params(jnp.asarray(draw_raw(kind, head, rng)))
+        for group in head.groups:
+            def kl(value, group_hint):
+                return head.kl(p, dict(p, **{group: value}), group_hint)
+            got, want = kl(other[group], group), kl(other[group], None)
+            assert got.shape == want.shape == (N_STATE, dim)
+            np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-6)
+            grad = lambda hint: jax.grad(lambda v: jnp.sum(kl(v, hint)))(other[group])
+            np.testing.assert_allclose(grad(group), grad(None), rtol=2e-4, atol=1e-5)
+
+
 @cases("gaussian")
 def test_gaussian_kl_matches_closed_form_and_monte_carlo(kind, kw, dim):
     head = make_head(kind, dim, **kw)

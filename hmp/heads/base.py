@@ -67,8 +67,12 @@ class Head(Protocol):
     def mean(self, params: Params) -> jax.Array:
         """Expected sampled action [..., D] (what the environment executes, on average)."""
 
-    def kl(self, p: Params, q: Params) -> jax.Array:
-        """KL(p || q) per action dimension -> [..., D] (every head factorises over dimensions)."""
+    def kl(self, p: Params, q: Params, group: str | None = None) -> jax.Array:
+        """KL(p || q) per action dimension -> [..., D] (every head factorises over dimensions).
+
+        ``group``: the one parameter group in which q differs from p, as in the decoupled M-step's
+        terms (q is p with that group online); a head may skip what then cancels, and must return
+        the same values as for ``group=None``, where q may differ from p in every group."""
 
 
 def scaled_softplus(raw: jax.Array, initial: float, minimum: float = 1e-4) -> jax.Array:

@@ -46,7 +46,7 @@ class CategoricalHead:
     def mean(self, params: Params) -> jax.Array:
         return mean_bins(jax.nn.log_softmax(params["logits"], axis=-1))
 
-    def kl(self, p: Params, q: Params) -> jax.Array:
+    def kl(self, p: Params, q: Params, group: str | None = None) -> jax.Array:
         log_p = jax.nn.log_softmax(p["logits"], axis=-1)
         log_q = jax.nn.log_softmax(q["logits"], axis=-1)
         return categorical_kl(log_p, log_q)

@@ -53,6 +53,6 @@ class DeterministicHead:
     def mean(self, params: Params) -> jax.Array:
         return params["mean"]
 
-    def kl(self, p: Params, q: Params) -> jax.Array:
+    def kl(self, p: Params, q: Params, group: str | None = None) -> jax.Array:
         """KL between the two noisy behaviours: equal scales, so only the means count."""
         return 0.5 * ((p["mean"] - q["mean"]) / self.sigma_ini) ** 2

@@ -60,5 +60,5 @@ class DiscreteGaussianHead:
     def mean(self, params: Params) -> jax.Array:
         return mean_bins(self.bin_log_probs(params))
 
-    def kl(self, p: Params, q: Params) -> jax.Array:
+    def kl(self, p: Params, q: Params, group: str | None = None) -> jax.Array:
         return categorical_kl(self.bin_log_probs(p), self.bin_log_probs(q))

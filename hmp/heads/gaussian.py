@@ -60,7 +60,11 @@ class GaussianHead:
         inside = mean * (cdf_hi - cdf_lo) + scale * (jax.scipy.stats.norm.pdf(lo) - jax.scipy.stats.norm.pdf(hi))
         return inside - cdf_lo + (1.0 - cdf_hi)
 
-    def kl(self, p: Params, q: Params) -> jax.Array:
+    def kl(self, p: Params, q: Params, group: str | None = None) -> jax.Array:
+        if group == "mean":  # equal scales: only the means' gap counts
+            return 0.5 * ((p["mean"] - q["mean"]) / p["scale"]) ** 2
         var_ratio = (p["scale"] / q["scale"]) ** 2
+        if group == "scale":  # equal means
+            return 0.5 * (var_ratio - 1.0 - jnp.log(var_ratio))
         mean_term = ((p["mean"] - q["mean"]) / q["scale"]) ** 2
         return 0.5 * (var_ratio + mean_term - 1.0 - jnp.log(var_ratio))  # [..., D]

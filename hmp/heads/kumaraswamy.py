@@ -25,6 +25,10 @@ _EPS = 1e-6
 _NODES, _WEIGHTS = np.polynomial.legendre.leggauss(64)
 _U_NODES = jnp.asarray((_NODES + 1.0) / 2.0, jnp.float32)  # [Q] quadrature points in (0, 1)
 _U_WEIGHTS = jnp.asarray(_WEIGHTS / 2.0, jnp.float32)  # [Q], sum to 1
+# The rule's value of E[log(1 - u)] = int_0^1 log(1 - u) du (exactly -1; the rule gives -0.99985, the
+# singularity at u = 1 being what it integrates least well): the KL of a change in b alone is this
+# rule's value in closed form (``KumaraswamyHead.kl``).
+_LOG_ONE_MINUS_U = float(np.log1p(-(_NODES + 1.0) / 2.0) @ (_WEIGHTS / 2.0))
 
 
 def _log_density_unit(a: jax.Array, b: jax.Array, x: jax.Array) -> jax.Array:
@@ -104,9 +108,15 @@ class KumaraswamyHead:
             - jax.scipy.special.gammaln(1.0 + 1.0 / a + b)
         return 2.0 * b * jnp.exp(log_beta) - 1.0
 
-    def kl(self, p: Params, q: Params) -> jax.Array:
+    def kl(self, p: Params, q: Params, group: str | None = None) -> jax.Array:
+        # With u the quadrature nodes, x_u = F_p^{-1}(u) and y = log(1 - x_u^a_p) = log(1 - u) / b_p:
+        # log p(x_u) - log q(x_u) = log(a_p b_p / (a_q b_q)) + (a_p - a_q) log x_u + (b_p - 1) y
+        #                           - (b_q - 1) log(1 - x_u^a_q).
+        if group == "b":  # a_q = a_p, so log(1 - x^a_q) = y, and the rule's sum of y is closed form
+            b_p, b_q = p["b"], q["b"]
+            return jnp.log(b_p / b_q) + (b_p - b_q) * _LOG_ONE_MINUS_U / b_p  # [..., D]
         # In log space from u, without clipping, so that small shapes (mass piled at an end) stay
-        # exact: y = log(1 - x^a_p) = log(1 - u) / b_p and log x = log(1 - e^y) / a_p.
+        # exact: log x = log(1 - e^y) / a_p.
         a_p, b_p = p["a"][..., None], p["b"][..., None]  # [..., D, 1]
         a_q, b_q = q["a"][..., None], q["b"][..., None]
         y = jnp.log1p(-_U_NODES) / b_p  # [..., D, Q]
@@ -115,6 +125,9 @@ class KumaraswamyHead:
         deep = y < -20.0
         log_one_minus_xq = jnp.where(deep, jnp.log(a_q / a_p) + y,
                                      _log1mexp(jnp.where(deep, -1.0, a_q * log_x)))
+        if group == "a":  # b_q = b_p: the log b terms cancel
+            gap = jnp.log(a_p / a_q) + (a_p - a_q) * log_x + (b_p - 1.0) * (y - log_one_minus_xq)
+            return gap @ _U_WEIGHTS  # [..., D]
         log_p = jnp.log(a_p) + jnp.log(b_p) + (a_p - 1.0) * log_x + (b_p - 1.0) * y
         log_q = jnp.log(a_q) + jnp.log(b_q) + (a_q - 1.0) * log_x + (b_q - 1.0) * log_one_minus_xq
         return (log_p - log_q) @ _U_WEIGHTS  # [..., D]

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The credit-assignment runs (docs/results/credit/): the guard against a component that cannot
-# learn and hmp-nkcd under each credit assignment, 3 seeds x 100k env steps per trial, two lanes
-# side by side (one trial each at a time). Resumable: run it again and finished trials are skipped,
-# a trial cut short resumes from its last checkpoint.
+# learn, hmp-nkcd and hmp-nc on cartpole-swingup, and hmp-nkcd under each credit assignment; 3 seeds
+# x 100k env steps per trial, two lanes side by side (one trial each at a time). Resumable: run it
+# again and finished trials are skipped, a trial cut short resumes from its last checkpoint.
 #
 #   RUNS=DIR CODE=WORKTREE docs/results/scripts/credit.sh
 #
@@ -24,6 +24,8 @@ sweep() {  # sweep OUT EXPERIMENT TASK VARIANT...
 log "start at $(git -C "$CODE" rev-parse --short HEAD)"
 { sweep guard-cheetah guard dmc:cheetah-run guard-kumaraswamy guard-categorical
   sweep guard-finger guard dmc:finger-spin guard-kumaraswamy guard-categorical mpo; } &
-{ sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd hmp-nkcd-mixture; } &
+{ sweep cartpole credit dmc:cartpole-swingup hmp-nkcd
+  sweep cartpole-nc nc dmc:cartpole-swingup hmp-nc
+  sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd hmp-nkcd-mixture; } &
 wait
 log "all done"
