@@ -2,7 +2,7 @@
 
 The named presets and the ``--mixture`` parser are in hmp/presets.py.
 
-Where the paper is silent the values are the reference MPO defaults (../shared/REFERENCE.md §2);
+Where the paper is silent the values are the reference MPO defaults (docs/DESIGN.md lists them);
 each deviation says why next to the field. ``docs/CONFIG.md`` lists the choices in one place.
 """
 from __future__ import annotations
@@ -258,7 +258,7 @@ def _check_activation(what: str, activation: str) -> None:
 
 
 # Seeds in one process (--seeds): each holds its own environments and replay buffer in this process's
-# memory, and the vectorised learner's time grows linearly with them (README, Speed). More: more processes.
+# memory, and the vectorised learner's time grows linearly with them (docs/BENCHMARKS.md). More: more processes.
 MAX_SEEDS = 32
 
 
