@@ -555,7 +555,7 @@ def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
 
 
 def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
-    """docs/results/paper-figures.toml against docs/results/queue-issue13.sh and hmp's experiments:
+    """docs/results/paper-figures.toml against docs/results/scripts/paper-figures.sh and hmp's experiments:
     a typo in a sweep or variant name would otherwise show as 'not started' for ever."""
     import re
     import tomllib
@@ -565,7 +565,7 @@ def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
     results = Path(__file__).resolve().parents[1] / "docs" / "results"
     study = tomllib.loads((results / "paper-figures.toml").read_text())
     queued = {}  # sweep folder -> (experiment, variants)
-    for line in (results / "queue-issue13.sh").read_text().splitlines():
+    for line in (results / "scripts" / "paper-figures.sh").read_text().splitlines():
         if match := re.match(r"sweep (\S+)\s+(\S+)\s+.*? -- (.+)$", line):
             queued[match.group(1)] = (match.group(2), match.group(3).split())
     assert queued, "no sweep lines found in the queue script"

@@ -4,9 +4,9 @@ A study file (TOML) says which sweep folders make each figure, which variant is 
 which variants it is compared with, and the code version the sweeps ran on:
 
     title = "The paper's Figures 2, 3, 4 and 7 (row 1)"
-    runs = "/work/runs/i13"        # the folder holding the sweep folders (relative: to this file)
+    runs = "../../runs/paper-figures"   # the folder holding the sweep folders (relative: to this file)
     commit = "dccfde8"             # the code the sweeps ran on
-    queue = "docs/results/queue-issue13.sh"   # optional: the script that ran them
+    queue = "docs/results/scripts/paper-figures.sh"   # optional: the script that ran them
 
     [commits]                      # optional: sweep -> commit, where one differs from `commit`
     fig2-cheetah = "0123abc"       # (a run's config.json records its own, run_dir.code_version:

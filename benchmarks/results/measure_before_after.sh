@@ -1,8 +1,17 @@
 #!/usr/bin/env bash
-# Speed measurements (BEFORE=WORKTREE [OUT=DIR] [BENCH_PYTHON=python with the bench extra]) on the quiet machine: the learning run is paused meanwhile.
+# The learner's speed before and after a change (docs/BENCHMARKS.md, "Learner and end to end"):
+# learner_speed.py on both checkouts (hmp-nkcd and mpo, 1 and 8 seeds), two more end-to-end repeats
+# of each, side_by_side.py against sbx SAC and the paper profile on this checkout.
+#
+#   BEFORE=WORKTREE [OUT=DIR] [BENCH_PYTHON=PYTHON] benchmarks/results/measure_before_after.sh
+#
+# BEFORE: a worktree of the code to compare against. OUT: where the JSON and logs go (default
+# runs/bench). BENCH_PYTHON: a python with the bench extra (default python). Training and sweep
+# processes on the machine are paused (SIGSTOP) while it runs and continued at its end.
 set -u
 cd "$(dirname "$0")/../.."
 out=${OUT:-runs/bench}
+mkdir -p "$out"
 pids=$(pgrep -f "hmp.cli train|hmp.cli sweep" | tr '\n' ' ')
 [ -n "$pids" ] && kill -STOP $pids
 trap '[ -n "$pids" ] && kill -CONT $pids' EXIT

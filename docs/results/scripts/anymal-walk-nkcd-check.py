@@ -1,19 +1,20 @@
-"""Session 8's check of ANYmal walk hmp-nkcd's finished runs: how long their evaluation episodes
+"""A check of ANYmal walk hmp-nkcd's finished runs (Figure 4): how long their evaluation episodes
 last under each rule, and how often the Kumaraswamy's shapes put its mode at an end of [-1, 1].
 
-    MENAGERIE_ROOT=../shared/menagerie python docs/results/anymal-walk-nkcd-check.py [SWEEP_TASK_FOLDER]
+    python docs/results/scripts/anymal-walk-nkcd-check.py SWEEP_TASK_FOLDER
 
-SWEEP_TASK_FOLDER defaults to /work/runs/i13/fig4-anymal/anymal-walk (the study's run folders;
-the committed record keeps metrics, not parameters). Per seed: 3 episodes by the deterministic
+SWEEP_TASK_FOLDER: a sweep's anymal-walk folder holding hmp-nkcd/seed_0..2 with their parameters,
+such as RUNS/fig4-anymal/anymal-walk of docs/results/scripts/paper-figures.sh (the committed
+record keeps metrics, not parameters). Per seed: 3 episodes by the deterministic
 rule (the mode of the most probable component) and 3 sampled, their lengths in decisions (500 at
 the action repeat of 2) and returns; then, at the 201 states of a zero-action rollout (the robot
 standing), the Kumaraswamy's median shapes per joint and the share of (state, joint) pairs with a
-shape below 1, where its mode is an end of the range. Output: anymal-walk-nkcd-check.txt.
+shape below 1, where its mode is an end of the range. Output: docs/results/anymal-walk-nkcd-check.txt.
 
 The output was written with the ANYmal environment of the runs' code (9a5f56c, as at 7c393d7).
 Since 27f04d7 the environment observes the base's orientation one physics substep later (from
-its quaternion), so on main the episodes, which the policy was trained on the old observation
-for, come out differently; the shapes at the standing states do not.
+its quaternion), so on later code the episodes, which the policy was trained on the old
+observation for, come out differently; the shapes at the standing states do not.
 """
 from __future__ import annotations
 
@@ -26,7 +27,9 @@ import numpy as np
 
 from hmp.evaluate import load_saved, run_episodes
 
-folder = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs/i13/fig4-anymal/anymal-walk") / "hmp-nkcd"
+if len(sys.argv) != 2:
+    sys.exit(__doc__)
+folder = Path(sys.argv[1]) / "hmp-nkcd"
 for seed in range(3):
     run = folder / f"seed_{seed}"
     saved = load_saved(run, 0)

@@ -1,8 +1,9 @@
-"""Session 10's check of Figure 7's finished runs on ANYmal run: where each policy's return goes.
+"""A check of Figure 7's finished runs on ANYmal run: where each policy's return goes.
 
-    MENAGERIE_ROOT=../shared/menagerie python docs/results/anymal-run-fig7-check.py [SWEEP_TASK_FOLDER]
+    python docs/results/scripts/anymal-run-fig7-check.py SWEEP_TASK_FOLDER
 
-SWEEP_TASK_FOLDER defaults to /work/runs/i13/fig7-anymal/anymal-run (the study's run folders; the
+SWEEP_TASK_FOLDER: a sweep's anymal-run folder holding its variants' seed_<s> runs with their
+parameters, such as RUNS/fig7-anymal/anymal-run of docs/results/scripts/paper-figures.sh (the
 committed record keeps metrics, not parameters); any sweep's anymal-run folder will do. Per
 variant (its sub-folders) and seed, 5 episodes by the
 deterministic rule (the mode of the most probable component) and 5 sampled: their lengths in
@@ -10,10 +11,10 @@ decisions (500 at the action repeat of 2, fewer where the robot falls) and retur
 deterministic episodes, the mean over steps of each reward factor (the environment's
 ``reward_*`` info) and the share of action dimensions at an end of [-1, 1] (|a| >= 0.99); at
 their states, each Gaussian's median scale and the share of its mean's dimensions beyond ±1.
-Output: anymal-run-fig7-check.txt.
+Output: docs/results/anymal-run-fig7-check.txt.
 
 The runs trained on 9a5f56c, whose ANYmal observation took the base's orientation one physics
-substep early; this script needs main's environment (it reports the reward factors), which
+substep early; this script needs the later environment (it reports the reward factors), which
 observes the state after the step, so its episodes differ a little from those the runs'
 evaluation saw.
 """
@@ -30,7 +31,9 @@ from hmp.evaluate import load_saved, run_episodes
 
 FACTORS = ("move", "upright", "steady", "effort", "limits")
 
-folder = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs/i13/fig7-anymal/anymal-run")
+if len(sys.argv) != 2:
+    sys.exit(__doc__)
+folder = Path(sys.argv[1])
 print("deterministic: factor means over steps " + ", ".join(FACTORS) + "; share of action dims at +-1")
 for variant in sorted(p.name for p in folder.iterdir() if p.is_dir()):
     for run in sorted((folder / variant).glob("seed_*")):
