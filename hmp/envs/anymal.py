@@ -77,7 +77,8 @@ def scene_path() -> Path:
         source = os.environ.get("MENAGERIE_ROOT")
         source = f"MENAGERIE_ROOT={source!r}" if source else "the mujoco-menagerie download"
         raise FileNotFoundError(f"anymal environments need MuJoCo Menagerie's {ROBOT}; {source}: {problem} "
-                                "(offline, set MENAGERIE_ROOT to a folder holding it, e.g. ../shared/menagerie)")
+                                "(the anymal extra's mujoco-menagerie downloads it on first use, which needs the "
+                                "network; offline, set MENAGERIE_ROOT to a local copy of MuJoCo Menagerie)")
     return path
 
 
