@@ -25,7 +25,7 @@ from pathlib import Path
 
 from hmp.envs.base import EnvFault
 
-# Exit statuses besides 0 and 128 + a signal's number (README, "Exit status").
+# Exit statuses besides 0 and 128 + a signal's number (docs/USAGE.md, "Exit status").
 FAULT, USAGE_ERROR, NON_FINITE = 1, 2, 3
 # The acting rules of `hmp eval --action` (Actor.make_policy), as the output names them.
 EVAL_RULES = {"mode": "the mode of the most probable component",

@@ -1,5 +1,6 @@
-"""Every example in README.md runs: the fenced ```bash and ```python blocks are read from the
-README itself, so an example cannot break unseen.
+"""Every example in README.md, docs/USAGE.md and the results page docs/results/README.md runs: the
+fenced ```bash and ```python blocks are read from the documents themselves, so an example cannot
+break unseen.
 
 Each `hmp` command line runs through ``hmp.cli.main`` in a scratch folder where ``runs/x`` is a
 finished tiny run (tests/conftest.py) and ``observations.npy`` a batch of its observations, with
@@ -34,11 +35,13 @@ from hmp import sweep
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
+DOCUMENTS = (README, REPO / "docs" / "USAGE.md", REPO / "docs" / "results" / "README.md")
 EXAMPLE = REPO / "examples" / "run_exported_policy.py"
 
 
 def blocks(language: str) -> list[str]:
-    return re.findall(rf"^```{language}\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+    return [block for document in DOCUMENTS
+            for block in re.findall(rf"^```{language}\n(.*?)^```", document.read_text(), flags=re.S | re.M)]
 
 
 def command_lines() -> list[list[str]]:
@@ -64,7 +67,9 @@ def is_template(words: list[str]) -> bool:
     return any("<" in w or w == "..." for w in words)
 
 
-HMP = [words for words in command_lines() if split_environment(list(words))[1][:1] == ["hmp"]]
+# Each distinct command line once: the README's quick start repeats some of docs/USAGE.md's.
+HMP = list({shlex.join(words): words for words in command_lines()
+            if split_environment(list(words))[1][:1] == ["hmp"]}.values())
 RUNNABLE = [words for words in HMP if not is_template(words)]
 
 
@@ -113,10 +118,14 @@ def test_readme_command(words, scratch, monkeypatch, capsys):
 
 
 def test_templates_are_few_and_every_subcommand_is_run():
-    """Lines with placeholders are not run: they stay the exception, and every command is run somewhere."""
+    """Lines with placeholders are not run: they stay the exception, and every command is run somewhere
+    (the README's quick start alone runs the commands a user starts with)."""
     assert len(HMP) - len(RUNNABLE) <= 4, [shlex.join(w) for w in HMP if is_template(w)]
     run = {split_environment(list(w))[1][1] for w in RUNNABLE}
     assert {"train", "eval", "export", "sweep", "report", "envs", "presets", "experiments"} <= run
+    quick_start = README.read_text().split("## Quick start")[1].split("\n## ")[0]
+    for command in ("train", "eval", "export", "sweep", "report"):
+        assert f"hmp {command} " in quick_start, command
 
 
 def test_readme_runs_the_exported_policy_example(scratch, monkeypatch):
@@ -142,7 +151,7 @@ def test_readme_python_block(block, scratch, monkeypatch):
 
     monkeypatch.setattr(hmp.cli, "main", tiny_main)
     try:
-        exec(compile(block, str(README), "exec"), {"__name__": "__main__"})
+        exec(compile(block, "a documented example", "exec"), {"__name__": "__main__"})
     except SystemExit as exit_:
         assert exit_.code in (0, None), f"the example exited with status {exit_.code}"
     finally:
