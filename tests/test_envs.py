@@ -10,14 +10,13 @@ import mujoco
 import numpy as np
 import pytest
 
-# The offline Menagerie copy sits next to the repository (also in CI).
-os.environ.setdefault("MENAGERIE_ROOT", str(Path(__file__).resolve().parents[2] / "shared" / "menagerie"))
+from hmp.cli import main
+from hmp.envs import FAMILIES, list_envs, make_env
+from hmp.envs.anymal import NOMINAL_HEIGHT, STAND, AnymalEnv
+from hmp.envs.base import Step
+from hmp.envs.gym import GymEnv
 
-from hmp.cli import main  # noqa: E402
-from hmp.envs import FAMILIES, list_envs, make_env  # noqa: E402
-from hmp.envs.anymal import NOMINAL_HEIGHT, STAND, AnymalEnv  # noqa: E402
-from hmp.envs.base import Step  # noqa: E402
-from hmp.envs.gym import GymEnv  # noqa: E402
+# MENAGERIE_ROOT: tests/conftest.py points it at the offline Menagerie copy CI provides.
 
 EXAMPLES = {  # name -> (obs_dim, action_dim, episode_steps)
     "dmc:cartpole-swingup": (5, 1, 1000),
