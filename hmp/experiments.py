@@ -159,8 +159,11 @@ _EXPERIMENTS = (
                _variation("layers", ((20,), (200,), (200, 200)), lambda v: "layers-" + "x".join(map(str, v)))),
     Experiment("activations", "Section 5.3, Figure 7 row 3: policy activations ELU, Leaky ReLU, tanh",
                _variation("activation", ("elu", "leaky_relu", "tanh"), str)),
-    Experiment("learning_rates", "Section 5.3, Figure 7 row 4: policy learning rates 2 x {1e-5, 1e-4, 1e-3}",
-               _variation("learning_rate", (2e-5, 2e-4, 2e-3), lambda v: f"lr-{v:g}")),
+    Experiment("learning_rates", "Section 5.3, Figure 7 row 4: policy learning rates 2 x {1e-5, 1e-4, 1e-3}, "
+                                 "and the pair of the slowest with the fastest (lr-pair: the fast component "
+                                 "should lift the slow one)",
+               _variation("learning_rate", (2e-5, 2e-4, 2e-3), lambda v: f"lr-{v:g}")
+               | {"lr-pair": _agent(HeadConfig(learning_rate=2e-5), HeadConfig(learning_rate=2e-3))}),
     Experiment("unconditional", "beyond the paper: hmp-nkcd with a state-independent selector (free logits) "
                                 "against the state-conditional one, and RHPO",
                {"hmp-nkcd": _NKCD,

@@ -158,18 +158,17 @@ class Learner:
         # serves both the states s_t and s'_t: [2, T, B] observations, half as many kernels.
         both = self.policy_net.apply(state.target_policy, jnp.stack([batch["obs"], batch["next_obs"]]))
         target_here, target_next = (jax.tree.map(lambda x: x[k], both) for k in (0, 1))  # [T, B] params
-        if cfg.credit == "component":  # n samples of every component's own head, in component order
-            M, n = self.mixture.num_components, self.samples_per_component()
-            each = self.mixture.sample_each(key, target_next, n)  # [M, n, T, B, D]
-            actions, drawn = each.reshape((M * n,) + each.shape[2:]), None  # [N, T, B, D], N = M n
-        else:  # N samples of the mixture, and which component drew each
+        # The samples' leading dims S: [M, n] under component credit (n samples of every component's
+        # own head), [N] under mixture credit (N samples of the mixture, and which component drew each).
+        if cfg.credit == "component":
+            actions, drawn = self.mixture.sample_each(key, target_next, self.samples_per_component()), None
+        else:
             actions, drawn = jax.vmap(lambda k: self.mixture.sample(k, target_next))(
                 jax.random.split(key, mpo.num_samples))  # [N, T, B, D], [N, T, B]
         score_samples = looped_under_vmap(self.critic_net.apply)  # seeds one after another on a CPU
-        sampled_q = score_samples(state.target_critic, batch["next_obs"], actions)  # [N, T, B]
+        sampled_q = score_samples(state.target_critic, batch["next_obs"], actions)  # [S, T, B]
         if cfg.credit == "component":  # V(s') = sum_i piH(i|s') mean_j Q(s', a_ij)
-            next_value = jnp.einsum("mtb,tbm->tb", sampled_q.reshape((M, n, T, B)).mean(axis=1),
-                                    jnp.exp(target_next["selector"]))
+            next_value = jnp.einsum("mtb,tbm->tb", sampled_q.mean(axis=1), jnp.exp(target_next["selector"]))
         else:
             next_value = sampled_q.mean(axis=0)  # [T, B]
 
@@ -185,7 +184,9 @@ class Learner:
 
         # 3b. Policy improvement on the T*B states s'_t.
         flat_mask = mask.reshape(T * B)
-        flatten = lambda tree: jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), tree)
+        flatten = lambda tree: jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), tree)  # [T, B, ...]
+        lead = sampled_q.ndim - 2  # the samples' leading dims, before [T, B]
+        to_states = lambda x: x.reshape(x.shape[:lead] + (T * B,) + x.shape[lead + 2:])  # [S, T, B, ...]
         online = flatten(self.policy_net.apply(policy, batch["next_obs"]))
         if cfg.policy_loss == "ddpg":  # deterministic policy gradient; the critic is held fixed here
             q_actor = self.critic_net.apply(jax.lax.stop_gradient(critic), batch["next_obs"].reshape(T * B, -1),
@@ -193,9 +194,8 @@ class Learner:
             improvement = losses.Improvement(-losses.masked_mean(q_actor, flat_mask), 0.0, {}, jnp.ones(1), jnp.ones(1))
         else:  # E-step weights on the target's samples, then the decoupled M-step
             improve = losses.component_credit if cfg.credit == "component" else losses.mixture_credit
-            improvement = improve(self.mixture, online, flatten(target_next), sampled_q.reshape(-1, T * B),
-                                  actions.reshape((-1, T * B) + actions.shape[3:]),
-                                  None if drawn is None else drawn.reshape(-1, T * B), duals, mpo,
+            improvement = improve(self.mixture, online, flatten(target_next), to_states(sampled_q),
+                                  to_states(actions), None if drawn is None else to_states(drawn), duals, mpo,
                                   self.kl_bounds(), flat_mask)
 
         total = improvement.policy_loss + critic_loss + improvement.dual_loss

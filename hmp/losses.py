@@ -234,11 +234,10 @@ def component_credit(mixture: Mixture, online: MixtureParams, target: MixturePar
                      mask: jax.Array) -> Improvement:
     """Each component fits its own samples; the selector fits q(i|s) (``component_e_step``).
 
-    The arguments of ``mixture_credit``, with q [M n, B] and actions [M n, B, D] holding component
-    i's n samples in rows i n to (i + 1) n (``Mixture.sample_each``); drawn is not used.
+    The arguments of ``mixture_credit``, with q [M, n, B] and actions [M, n, B, D] holding component
+    i's n samples in row i (``Mixture.sample_each``); drawn is not used.
     """
     M = mixture.num_components
-    q, actions = q.reshape((M, -1) + q.shape[1:]), actions.reshape((M, -1) + actions.shape[1:])
     selector_target, weights, dual_loss = component_e_step(q, target["selector"], duals.temperature, mpo.epsilon,
                                                            mask)
     if mpo.action_penalization:  # the out-of-bounds cost's E-step, on the same joint

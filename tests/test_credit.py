@@ -18,6 +18,7 @@ from scipy import special, stats
 from conftest import TINY
 from hmp import losses
 from hmp.cli import main
+from hmp.config import MPOConfig
 from hmp.heads import make_head
 from hmp.mixture import Mixture
 
@@ -107,7 +108,7 @@ def test_component_terms_score_each_component_on_its_own_samples():
             mixed = dict(target["components"][i], **{g: online["components"][i][g]})
             log_prob, kl = terms[MIXTURE.group_key(i, g)]
             np.testing.assert_allclose(log_prob, head.log_prob(mixed, actions[i]), rtol=1e-6, atol=1e-6)
-            np.testing.assert_allclose(kl, head.kl(target["components"][i], mixed), rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(kl, head.kl(target["components"][i], mixed, g), rtol=1e-6, atol=1e-7)
     # Gradient isolation: the term of group p moves group p only.
     for name in MIXTURE.group_names():
         grad = jax.grad(lambda o: jnp.sum(losses.component_terms(MIXTURE, o, target, actions)[name][0]))(online)
@@ -168,20 +169,16 @@ def test_gradients_stay_finite_with_samples_outside_the_box(credit):
     mask = jnp.ones(B)
     bounds = {name: 1e-3 for name in mixture.group_names()}
     multipliers = {name: jnp.zeros(()) if name == "selector" else jnp.zeros(6) for name in mixture.group_names()}
+    duals = losses.Duals(multipliers, penalty_temperature=jnp.float32(0.0), temperature=jnp.float32(0.0))
     if credit == "mixture":
-        actions, _ = jax.vmap(lambda k: mixture.sample(k, target))(jax.random.split(jax.random.key(1), 20))
-        assert np.mean(np.any(np.abs(np.asarray(actions)) > 1.0, -1)) > 0.5
-        weights, _ = losses.e_step(jnp.asarray(rng.normal(size=(20, B)), jnp.float32), jnp.float32(0.0), 0.1, mask)
-        loss = lambda o: losses.m_step(losses.decoupled_terms(mixture, o, target, actions), weights, multipliers,
-                                       bounds, mask)[0]
+        actions, drawn = jax.vmap(lambda k: mixture.sample(k, target))(jax.random.split(jax.random.key(1), 20))
+        q = jnp.asarray(rng.normal(size=(20, B)), jnp.float32)
     else:
-        actions = mixture.sample_each(jax.random.key(1), target, 10)
+        actions, drawn = mixture.sample_each(jax.random.key(1), target, 10), None  # [M, n, B, D]
         q = jnp.asarray(rng.normal(size=(2, 10, B)), jnp.float32)
-        selector_target, weights, _ = losses.component_e_step(q, target["selector"], jnp.float32(0.0), 0.1, mask)
-        term_weights = {name: selector_target if name == "selector" else weights[int(name[1])]
-                        for name in mixture.group_names()}
-        loss = lambda o: losses.m_step(losses.component_terms(mixture, o, target, actions), term_weights,
-                                       multipliers, bounds, mask)[0]
+    assert np.mean(np.any(np.abs(np.asarray(actions)) > 1.0, -1)) > 0.25
+    improve = losses.mixture_credit if credit == "mixture" else losses.component_credit
+    loss = lambda o: improve(mixture, o, target, q, actions, drawn, duals, MPOConfig(), bounds, mask).policy_loss
     value, grad = jax.value_and_grad(loss)(online)
     assert np.isfinite(float(value))
     for leaf in jax.tree.leaves(grad):

@@ -1,4 +1,5 @@
 """Random mixtures (hmp-random) and the named experiments: their variants and trials."""
+import dataclasses
 import json
 import re
 
@@ -143,12 +144,18 @@ def test_hyperparameter_variations_differ_in_one_field(name, field, values):
     experiment = experiments.get(name)
     mixture = experiment.agent("hmp").components
     assert tuple(getattr(h, field) for h in mixture) == values
-    singles = [experiment.agent(v).components for v in experiment.variants if v not in ("hmp", "rhpo")]
+    singles = [experiment.agent(v).components for v in experiment.variants if v not in ("hmp", "rhpo", "lr-pair")]
     assert [c for (c,) in singles] == list(mixture)
     standard = HeadConfig()
     for head in mixture:  # everything else at the MPO standard
         assert {k: v for k, v in vars(head).items() if k != field} == \
                {k: v for k, v in vars(standard).items() if k != field}
+
+
+def test_learning_rate_pair_is_the_slowest_with_the_fastest_standard_gaussian():
+    pair = experiments.get("learning_rates").agent("lr-pair").components
+    assert [h.learning_rate for h in pair] == [2e-5, 2e-3]
+    assert [dataclasses.replace(h, learning_rate=HeadConfig().learning_rate) for h in pair] == [HeadConfig()] * 2
 
 
 def test_mixture_experiments_hold_the_papers_components():

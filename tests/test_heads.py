@@ -769,6 +769,22 @@ def test_kl_of_one_group_equals_the_full_kl(kind, kw, dim):
             np.testing.assert_allclose(grad(group), grad(None), rtol=2e-4, atol=1e-5)
 
 
+def test_kumaraswamy_kl_of_b_alone_keeps_its_precision_for_small_changes():
+    """The KL of a change in b alone, against the same quadrature rule in float64: a change of 1%
+    (a KL of ~5e-5) keeps 3 significant digits where the difference of two logs keeps none."""
+    from hmp.heads.kumaraswamy import _NODES, _WEIGHTS
+    rng = np.random.default_rng(5)
+    head = make_head("kumaraswamy", 1)
+    a, b_p = rng.uniform(0.5, 3.0, (2, 500, 1))
+    b_q = b_p * np.exp(rng.normal(0.0, 0.01, b_p.shape))
+    p = {"a": jnp.asarray(a, jnp.float32), "b": jnp.asarray(b_p, jnp.float32)}
+    got = np.asarray(head.kl(p, dict(p, b=jnp.asarray(b_q, jnp.float32)), "b"), np.float64)
+    b_p, b_q = np.asarray(b_p, np.float32).astype(np.float64), np.asarray(b_q, np.float32).astype(np.float64)
+    mean_y = np.log1p(-(_NODES + 1.0) / 2.0) @ (_WEIGHTS / 2.0) / b_p  # the rule's E[log(1 - x^a)]
+    want = np.log(b_p / b_q) + (b_p - b_q) * mean_y
+    np.testing.assert_allclose(got, want, rtol=2e-3, atol=1e-12)
+
+
 @cases("gaussian")
 def test_gaussian_kl_matches_closed_form_and_monte_carlo(kind, kw, dim):
     head = make_head(kind, dim, **kw)

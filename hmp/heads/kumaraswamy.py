@@ -112,9 +112,11 @@ class KumaraswamyHead:
         # With u the quadrature nodes, x_u = F_p^{-1}(u) and y = log(1 - x_u^a_p) = log(1 - u) / b_p:
         # log p(x_u) - log q(x_u) = log(a_p b_p / (a_q b_q)) + (a_p - a_q) log x_u + (b_p - 1) y
         #                           - (b_q - 1) log(1 - x_u^a_q).
-        if group == "b":  # a_q = a_p, so log(1 - x^a_q) = y, and the rule's sum of y is closed form
-            b_p, b_q = p["b"], q["b"]
-            return jnp.log(b_p / b_q) + (b_p - b_q) * _LOG_ONE_MINUS_U / b_p  # [..., D]
+        if group == "b":  # a_q = a_p, so log(1 - x^a_q) = y, and the rule's sum of y is closed form:
+            # log(b_p / b_q) + (b_p - b_q) E[y] = (t - log1p(t)) - t (1 + E[log(1 - u)]), t = b_q / b_p - 1,
+            # written so that a small change in b keeps its precision (no difference of two logs).
+            t = (q["b"] - p["b"]) / p["b"]
+            return (t - jnp.log1p(t)) - t * (1.0 + _LOG_ONE_MINUS_U)  # [..., D]
         # In log space from u, without clipping, so that small shapes (mass piled at an end) stay
         # exact: log x = log(1 - e^y) / a_p.
         a_p, b_p = p["a"][..., None], p["b"][..., None]  # [..., D, 1]
