@@ -28,9 +28,8 @@ HERE = Path(__file__).resolve().parent
 
 def measure(presets: list[str], env: str, seeds: int, calls: int) -> dict:
     """In this process: {"preset/seeds": ms per update} for 1 and ``seeds`` seeds."""
-    import hmp
-    from learner_speed import learner_speed
-    out = {"hmp": hmp.__file__}
+    from learner_speed import learner_speed  # imports hmp from the folder first on PYTHONPATH
+    out = {}
     for preset in presets:
         for count in (None, seeds):
             out[f"{preset}/{count or 1}"] = learner_speed(preset, env, calls, seeds=count)["ms_per_update"]
@@ -43,6 +42,12 @@ def run_version(folder: str, args) -> dict:
                "--calls", str(args.calls), "--presets", *args.presets]
     result = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
     return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def commit_of(folder: str) -> str:
+    """The commit checked out in ``folder`` (what the figures measured), or "unknown"."""
+    found = subprocess.run(["git", "-C", folder, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return found.stdout.strip() or "unknown"
 
 
 def pause_trials() -> list[int]:
@@ -83,7 +88,7 @@ def main() -> None:
                 os.kill(pid, signal.SIGCONT)
             except ProcessLookupError:  # it ended meanwhile
                 pass
-    keys = [k for k in rounds[0]["before"] if k != "hmp"]
+    keys = list(rounds[0]["before"])
     # The median over rounds: on a shared virtual machine one process in several runs far slower.
     median = lambda name, k: statistics.median(r[name][k] for r in rounds)
     ratios = {k: median("after", k) / median("before", k) for k in keys}
@@ -92,7 +97,7 @@ def main() -> None:
     for k in keys:
         cells = "  ".join(f"{r['before'][k]:7.1f} -> {r['after'][k]:7.1f}" for r in rounds)
         print(f"{k:16s} {cells}   after/before {ratios[k]:.2f}")
-    result = {"env": args.env, "before": args.before, "after": args.after, "paused": pids,
+    result = {"env": args.env, "before": commit_of(args.before), "after": commit_of(args.after), "paused": pids,
               "machine": platform.machine(), "cpus": os.cpu_count(), "rounds": rounds, "after_over_before": ratios}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(result, indent=1))
