@@ -35,8 +35,9 @@ def looped_under_vmap(fn):
     """``fn``, except that on a CPU, under ``jax.vmap``, its batched calls run one after another
     (lax.map) rather than as one batched computation. For the target critic's pass over the E-step
     samples when seeds train together: XLA:CPU runs the batched matmul [S, N*T*B, 256] x
-    [S, 256, 256] 2-3x slower than S separate ones (docs/BENCHMARKS.md, "Seeds trained together"). Accelerators keep the batched
-    computation. Not differentiable: only for values the loss takes as constants."""
+    [S, 256, 256] 2-3x slower than S separate ones (docs/BENCHMARKS.md, "Seeds trained together").
+    Accelerators keep the batched computation. Not differentiable: only for values the loss takes
+    as constants."""
     if jax.default_backend() != "cpu":
         return fn
 
