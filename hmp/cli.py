@@ -69,7 +69,8 @@ def _build_parser() -> argparse.ArgumentParser:
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="override any config field, e.g. --set critic.learning_rate=1e-4 "
                             "--set components.0.sigma_ini=0.5 (see docs/CONFIG.md)")
-    train.add_argument("--log", nargs="+", choices=("tensorboard", "wandb"), metavar="SINK",
+    from hmp.loggers import LOGGERS
+    train.add_argument("--log", nargs="+", choices=LOGGERS, metavar="SINK",
                        help="also log to tensorboard (event files in RUN/tensorboard) and/or wandb (offline unless "
                             "WANDB_MODE says otherwise); metrics.csv is always written")
     train.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
@@ -127,8 +128,9 @@ def _read_config_file(file: str):
 
 
 def _resolve_train_config(args):
-    from hmp.config import RunConfig, apply_overrides, parse_seeds
+    from hmp.config import RunConfig
     from hmp.envs import make_env
+    from hmp.overrides import apply_overrides
     from hmp.presets import parse_mixture, preset
     if args.seed is not None and args.seeds is not None:
         raise ValueError("give --seed or --seeds, not both")
@@ -151,6 +153,26 @@ def _resolve_train_config(args):
     from hmp import budget
     budget.check(config, env.spec.obs_dim, env.spec.action_dim, len(seeds or [config.seed]))
     return config, seeds
+
+
+def parse_seeds(spec: str) -> list[int]:
+    """``--seeds``: ``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine:
+    ``"0-2,9"``. At most loop.MAX_SEEDS seeds, counted before any list is built (``0-10**12`` is
+    refused at once)."""
+    from hmp.config import MAX_SEED
+    from hmp.train import check_seed_count
+    ranges = []
+    for part in spec.split(","):
+        low, dash, high = part.strip().partition("-")
+        try:
+            ranges.append((int(low), int(high) if dash else int(low)))
+        except ValueError:
+            raise ValueError(f"--seeds {spec!r}: expected ranges and numbers like 0-4 or 0,3,7") from None
+    check_seed_count(sum(max(0, high - low + 1) for low, high in ranges), f"--seeds {spec!r}")
+    seeds = [seed for low, high in ranges for seed in range(low, high + 1)]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
+        raise ValueError(f"--seeds {spec!r}: expected distinct seeds in [0, {MAX_SEED}], at least one")
+    return seeds
 
 
 def _print_config(config) -> int:
@@ -178,8 +200,8 @@ def _train_new(args) -> int:
         runs = [Path(config.out or f"runs/{env_slug}-{preset_slug}-seed{config.seed}-{stamp}")]
     else:
         group = Path(config.out or f"runs/{env_slug}-{preset_slug}-seeds{args.seeds}-{stamp}")
-        configs = [dataclasses.replace(config, seed=s, out=str(group / f"seed_{s}")) for s in seeds]
-        runs = [group / f"seed_{s}" for s in seeds]
+        runs = [run_dir.seed_run(group, s) for s in seeds]
+        configs = [dataclasses.replace(config, seed=s, out=str(run)) for s, run in zip(seeds, runs)]
     stale = _check_out(runs, None if seeds is None else runs[0].parent, args.overwrite)
     with run_dir.locked(runs):
         for folder in stale:  # --overwrite: the other runs in the folder go, so that none is taken for the new one's

@@ -15,8 +15,8 @@ import dataclasses
 import difflib
 from typing import Callable, Mapping, Optional, Sequence, Union
 
-from hmp.config import (AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, RunConfig, SelectorConfig,
-                        apply_overrides)
+from hmp.config import AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, RunConfig, SelectorConfig
+from hmp.overrides import apply_overrides
 from hmp.presets import PRESETS, preset
 from hmp.run_dir import slug
 
@@ -57,7 +57,7 @@ class Experiment:
                overrides: Sequence[str] = (), variants: Optional[Sequence[str]] = None) -> list[Trial]:
         """One validated Trial per (task, variant), tasks outer; ``variants`` picks a subset.
 
-        ``overrides`` are ``key=value`` strings (config.apply_overrides) applied to every trial;
+        ``overrides`` are ``key=value`` strings (overrides.apply_overrides) applied to every trial;
         the fields trials() sets itself (env, preset, seed, steps, out) are refused.
         """
         tasks = (tasks,) if isinstance(tasks, str) else tuple(tasks)

@@ -23,14 +23,9 @@ def _scalars(row: dict) -> dict[str, float]:
             if k != "env_steps" and isinstance(v, (int, float, np.number)) and math.isfinite(float(v))}
 
 
-# Each sink's package, and the flag named when its extra is missing.
-_MODULES = {"tensorboard": ("tensorboardX", "--log tensorboard"), "wandb": ("wandb", "--log wandb")}
-
-
 def _import(name: str):
-    """The package of sink ``name``, or one line naming the pip install of its extra."""
-    module, feature = _MODULES[name]
-    return require(module, name, feature)
+    """The package of sink ``name``, or one line naming the pip install of its extra (named as the sink)."""
+    return require(SINKS[name].PACKAGE, name, f"--log {name}")
 
 
 def check_installed(names) -> None:
@@ -41,6 +36,8 @@ def check_installed(names) -> None:
 
 class TensorBoard:
     """Event files in ``<run>/tensorboard``."""
+
+    PACKAGE = "tensorboardX"
 
     def __init__(self, run: Path, config):
         self._writer = _import("tensorboard").SummaryWriter(str(Path(run) / "tensorboard"))
@@ -67,6 +64,8 @@ class TensorBoard:
 class WandB:
     """A W&B run in ``<run>/wandb``, offline by default, with the config as the run's config."""
 
+    PACKAGE = "wandb"
+
     def __init__(self, run: Path, config):
         from hmp.config import to_dict
         wandb = _import("wandb")
@@ -81,7 +80,11 @@ class WandB:
         self._run.finish()
 
 
+# The sinks by the name RunConfig.log and ``hmp train --log`` give them.
+SINKS = {"tensorboard": TensorBoard, "wandb": WandB}
+LOGGERS = tuple(SINKS)
+
+
 def open_loggers(names, run: Path, config) -> list:
-    """The sinks named in ``names`` (each of config.LOGGERS), opened for the run folder ``run``."""
-    kinds = {"tensorboard": TensorBoard, "wandb": WandB}
-    return [kinds[name](Path(run), config) for name in names]
+    """The sinks named in ``names`` (each of LOGGERS), opened for the run folder ``run``."""
+    return [SINKS[name](Path(run), config) for name in names]

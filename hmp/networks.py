@@ -7,23 +7,17 @@ uniform bins) whatever the state.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hmp.activations import ACTIVATIONS
 from hmp.config import AgentConfig
 from hmp.heads import Head, make_head
 from hmp.mixture import Mixture
 
-def elu(x: jax.Array) -> jax.Array:
-    """ELU written with exp(x) - 1 where nn.elu uses expm1: equal to it within 1e-7, and about half
-    the cost on XLA:CPU, where the critic's [N*T*B, width] activations are a large part of an update."""
-    return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
-
-
-_ACTIVATIONS = {"elu": elu, "leaky_relu": nn.leaky_relu, "tanh": jnp.tanh, "relu": nn.relu}
 _SMALL_INIT = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")
 
 
@@ -52,7 +46,7 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, *inputs: jax.Array) -> jax.Array:
-        act = _ACTIVATIONS[self.activation]
+        act = ACTIVATIONS[self.activation]
         # Named as nn.Dense's would be, so parameter trees (and checkpoints) keep their layout.
         x = act(nn.LayerNorm()(JoinedDense(self.layers[0], name="Dense_0")(*inputs)))
         for i, width in enumerate(self.layers[1:], start=1):

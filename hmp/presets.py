@@ -7,7 +7,8 @@ from __future__ import annotations
 import dataclasses
 import typing
 
-from hmp.config import AgentConfig, HeadConfig, from_dict, parse_value
+from hmp.config import AgentConfig, HeadConfig, from_dict
+from hmp.overrides import parse_value
 from hmp.random_mixture import sample_components
 
 

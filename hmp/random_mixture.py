@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hmp.config import ACTIVATIONS, HeadConfig
+from hmp.activations import ACTIVATIONS
+from hmp.config import HeadConfig
 
 KINDS = ("gaussian", "kumaraswamy", "categorical", "discrete_gaussian")
 SIGMA_RANGE = (0.1, 3.0)  # sigma_ini, log-uniform: around the paper's {0.3, 1.0, 3.0}
@@ -41,7 +42,7 @@ def _sample_head(rng: np.random.Generator) -> HeadConfig:
     if kind in ("categorical", "discrete_gaussian"):
         fields["n_bins"] = N_BINS[rng.integers(len(N_BINS))]
     return HeadConfig(kind, **fields, layers=LAYERS[rng.integers(len(LAYERS))],
-                      activation=ACTIVATIONS[rng.integers(len(ACTIVATIONS))])
+                      activation=tuple(ACTIVATIONS)[rng.integers(len(ACTIVATIONS))])
 
 
 def _log_uniform(rng: np.random.Generator, low: float, high: float) -> float:

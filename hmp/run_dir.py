@@ -40,6 +40,8 @@ CHECKPOINT, LOCK, FINISHED = "checkpoint.msgpack", "lock", "finished.json"
 # A --seeds group's checkpoint write (checkpoint.save_all): each seed's pending file, then the
 # manifest in the group folder that commits them by naming the write.
 PENDING, GROUP_MANIFEST = "checkpoint.next-{}.msgpack", "checkpoints.json"
+# The run folder of seed s in a --seeds group folder: <group>/seed_<s>.
+SEED_FOLDER = re.compile(r"seed_(\d+)")
 
 
 def slug(name: str) -> str:
@@ -178,10 +180,20 @@ def holds_run(run: Path) -> bool:
     return any((Path(run) / name).exists() for name in RUN_FILES)
 
 
+def seed_run(group: Path, seed: int) -> Path:
+    """The run folder of ``seed`` in the --seeds group folder ``group``."""
+    return Path(group) / f"seed_{seed}"
+
+
+def is_seed_run(folder: Path) -> bool:
+    """Whether ``folder`` is named as a seed's run folder in a --seeds group (``seed_run``)."""
+    return SEED_FOLDER.fullmatch(Path(folder).name) is not None
+
+
 def seed_folders(folder: Path) -> list[Path]:
     """The seed_<s> folders of a --seeds group folder, by seed (with a run in them or not)."""
-    found = [p for p in Path(folder).glob("seed_*") if p.is_dir() and p.name[5:].isdigit()]
-    return sorted(found, key=lambda p: int(p.name[5:]))
+    found = [p for p in Path(folder).glob("seed_*") if p.is_dir() and is_seed_run(p)]
+    return sorted(found, key=lambda p: int(SEED_FOLDER.fullmatch(p.name).group(1)))
 
 
 def group_runs(folder: Path) -> list[Path]:
@@ -210,7 +222,7 @@ def clear(run: Path) -> None:
         (Path(run) / name).unlink(missing_ok=True)
     for file in pending_files(run):
         file.unlink()
-    if re.fullmatch(r"seed_\d+", Path(run).name):
+    if is_seed_run(run):
         (Path(run).parent / GROUP_MANIFEST).unlink(missing_ok=True)
 
 

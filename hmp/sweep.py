@@ -112,7 +112,7 @@ def trial_state(folder: Path, seeds: tuple[int, ...]) -> str:
     of the seed folders and their group manifest (a group write cut short is resumable: `hmp train
     --resume` finishes it)."""
     from hmp import checkpoint, run_dir
-    runs = [folder / f"seed_{s}" for s in seeds]
+    runs = [run_dir.seed_run(folder, s) for s in seeds]
     if all(run_dir.finished(run) for run in runs):
         return FINISHED
     committed = len(runs) > 1 and (folder / run_dir.GROUP_MANIFEST).is_file()
@@ -347,7 +347,7 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError("--cpus-per-trial needs --ray-address and a value > 0")
     if args.start_before is not None and args.ray_address is not None:
         raise ValueError("--start-before applies to local runs; Ray Tune schedules its own trials")
-    from hmp.config import parse_seeds
+    from hmp.cli import parse_seeds
     spec = Spec(args.experiment, tuple(args.tasks), tuple(parse_seeds(args.seeds)), args.steps, tuple(args.overrides),
                 tuple(args.variants))
     out = Path(args.out or f"sweeps/{spec.experiment}")

@@ -113,10 +113,25 @@ def never_learns(config: RunConfig) -> str | None:
             + "; raise --steps or lower learner.min_replay to train")
 
 
+# Seeds in one process: each holds its own environments and replay buffer in this process's memory,
+# and the vectorised learner's time grows linearly with them (docs/BENCHMARKS.md). More: more processes.
+MAX_SEEDS = 32
+
+
+def check_seed_count(count: int, given: str = "seeds") -> None:
+    """Refuse (ValueError) more than MAX_SEEDS seeds in one process; ``given`` names them in the message."""
+    if count > MAX_SEEDS:
+        raise ValueError(f"{given}: {count} seeds, at most {MAX_SEEDS} train in one process (each keeps its "
+                         "environments and replay buffer in memory, and the learner's time grows with them); "
+                         "split them over several runs")
+
+
 def check_group(configs: list[RunConfig]) -> None:
-    """Seeds trained together must differ in their seed alone (one network shape, one schedule)."""
+    """Seeds trained together: at least one, at most MAX_SEEDS, distinct, and differing in their
+    seed alone (one network shape, one schedule)."""
     if not configs:
         raise ValueError("no seeds to train")
+    check_seed_count(len(configs))
     base = dataclasses.replace(configs[0], seed=0, out=None)
     for config in configs[1:]:
         if dataclasses.replace(config, seed=0, out=None) != base:

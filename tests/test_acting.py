@@ -13,10 +13,11 @@ import hmp.train
 from conftest import TINY
 from hmp import checkpoint
 from hmp.actor import Actor
-from hmp.config import RunConfig, apply_overrides
+from hmp.config import RunConfig
 from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import Critic, build_networks
+from hmp.overrides import apply_overrides
 from hmp.presets import preset
 from hmp.train import train
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from hmp import config as hmp_config
+from hmp import overrides as hmp_overrides
 from hmp import presets as hmp_presets
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "CONFIG.md"
@@ -147,4 +148,4 @@ def test_documented_paths_are_settable():
                                              else repr(value) if not isinstance(value, str) else value)
         full = path.replace(COMPONENT, "0")
         for key in (full, full.removeprefix("agent.")):
-            assert hmp_config.apply_overrides(base, [f"{key}={text}"]) == base, key
+            assert hmp_overrides.apply_overrides(base, [f"{key}={text}"]) == base, key

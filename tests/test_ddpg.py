@@ -11,11 +11,12 @@ import pytest
 from scipy import stats
 
 from conftest import TINY, uniform_replay
-from hmp.config import RunConfig, apply_overrides
+from hmp.config import RunConfig
 from hmp.envs import make_env
 from hmp.heads import make_head
 from hmp.learner import Learner
 from hmp.networks import build_networks
+from hmp.overrides import apply_overrides
 from hmp.presets import preset
 
 

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from hmp import experiments, random_mixture
-from hmp.config import ACTIVATIONS, AgentConfig, HeadConfig, RunConfig, apply_overrides, from_dict, to_dict
+from hmp.activations import ACTIVATIONS
+from hmp.config import AgentConfig, HeadConfig, RunConfig, from_dict, to_dict
 from hmp.learner import Learner
 from hmp.networks import build_networks
+from hmp.overrides import apply_overrides
 from hmp.presets import preset
 
 

@@ -4,7 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmp.networks import Critic, elu
+from hmp.activations import elu
+from hmp.networks import Critic
 
 
 def numpy_critic(params: dict, obs: np.ndarray, action: np.ndarray) -> np.ndarray:

@@ -28,8 +28,9 @@ import hmp.train
 from conftest import TINY
 from hmp import checkpoint, run_dir
 from hmp.cli import main
-from hmp.config import RunConfig, apply_overrides, from_dict, to_dict
+from hmp.config import RunConfig, from_dict, to_dict
 from hmp.envs import make_env
+from hmp.overrides import apply_overrides
 from hmp.presets import preset
 from hmp.replay import FIELDS, SequenceReplay
 

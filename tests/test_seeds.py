@@ -18,10 +18,11 @@ import pytest
 import hmp.train
 from conftest import TINY
 from hmp import checkpoint, run_dir
-from hmp.cli import main
-from hmp.config import RunConfig, apply_overrides, parse_seeds
+from hmp.cli import main, parse_seeds
+from hmp.config import RunConfig
 from hmp.envs.anymal import AnymalEnv
 from hmp.envs.base import ActionRepeat
+from hmp.overrides import apply_overrides
 from hmp.presets import preset
 
 SETTINGS = TINY + ["eval_every=1000", "eval_episodes=1", "action_repeat=8", "learner.min_replay=50",

@@ -9,10 +9,11 @@ import pytest
 
 from conftest import TINY, uniform_replay
 from hmp.cli import main
-from hmp.config import RunConfig, apply_overrides
+from hmp.config import RunConfig
 from hmp.envs import make_env
 from hmp.learner import Learner
 from hmp.networks import build_networks
+from hmp.overrides import apply_overrides
 from hmp.presets import preset
 
 

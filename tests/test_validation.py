@@ -5,9 +5,11 @@ refused that way (hypothesis)."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import shutil
+import typing
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -15,7 +17,9 @@ from hypothesis import strategies as st
 
 from conftest import TINY
 from hmp.cli import main
-from hmp.config import MAX_SEEDS, RunConfig, check_ranges
+from hmp.config import (COUNT, AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, Range, RunConfig,
+                        SelectorConfig, check_ranges, config_class, is_numeric, ranged)
+from hmp.train import MAX_SEEDS
 from hmp.presets import preset
 
 # 400 env steps at action repeat 4: 100 agent steps, learning from agent step 20 (20 learner calls).
@@ -90,11 +94,29 @@ def test_seeds_per_process_and_seed_values_are_bounded(spec, message, tmp_path, 
     assert message in err
 
 
+CONFIG_CLASSES = (RunConfig, AgentConfig, HeadConfig, SelectorConfig, MPOConfig, CriticConfig, LearnerConfig)
+
+
 def test_every_numeric_field_declares_a_range():
-    """check_ranges looks up each number's Range by field name: a field without one is a KeyError,
-    so walking the default config of every preset, mixture kinds included, proves coverage."""
+    """Every int, float and tuple-of-int field of every config class has its Range in its metadata
+    (``ranged``), and the default config of every preset, mixture kinds included, lies in them."""
+    for cls in CONFIG_CLASSES:
+        hints = typing.get_type_hints(cls)
+        numeric = [field for field in dataclasses.fields(cls) if is_numeric(hints[field.name])]
+        assert numeric or cls is AgentConfig, cls
+        for field in numeric:
+            assert isinstance(field.metadata.get("range"), Range), f"{cls.__name__}.{field.name}"
+    assert {f.name for f in dataclasses.fields(RunConfig) if "range" in f.metadata} >= {"seed", "steps"}
     for name in ("hmp-nkcd", "ddpg", "hmp-random:seed=1,k=4"):
         check_ranges(RunConfig(agent=preset(name)))
+
+
+def test_a_config_class_with_a_numeric_field_without_a_range_is_refused_when_defined():
+    with pytest.raises(TypeError, match=r"Probe.new_rate: a numeric config field declares its range"):
+        @config_class
+        class Probe:
+            counted: int = ranged(1, COUNT)
+            new_rate: float = 1e-3
 
 
 # Each field with a value inside its range first (trains; hypothesis starts from first choices),

@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import re
 from pathlib import Path
 
 import pandas as pd
@@ -58,7 +57,7 @@ def find_runs(folder) -> list[Run]:
     for path in configs:
         recorded = run_dir.read_config(path.parent)
         config = recorded.config
-        seeded = re.fullmatch(r"seed_\d+", path.parent.name)
+        seeded = run_dir.is_seed_run(path.parent)
         variant = path.parent.parent.name if seeded else config.preset
         runs.append(Run(path.parent, config.env, variant, config.seed, config, recorded.env_spec, recorded.code,
                         recorded.resumed))
