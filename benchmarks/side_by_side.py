@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-import hmp.train
+import hmp.loop
 from hmp.config import RunConfig
 from hmp.envs import make_env
 from hmp.extras import require
@@ -64,13 +64,13 @@ def run_hmp(name: str, env_name: str, steps: int, warmup: int) -> tuple[float, C
             return clocks[0]
         return made
 
-    original, hmp.train.make_env = hmp.train.make_env, make
+    original, hmp.loop.make_env = hmp.loop.make_env, make
     try:
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
-            hmp.train.train(config, Path(tmp) / "run", progress=False)
+            hmp.loop.train_seed(config, Path(tmp) / "run", progress=False)
     finally:
-        hmp.train.make_env = original
+        hmp.loop.make_env = original
     return start, clocks[0]
 
 

@@ -1,7 +1,7 @@
 """hmp: Hyperparameter Mixture Policies (Seyde et al., CoRL 2021) in JAX.
 
 A mixture of diverse heads with a learned selector, trained by MPO with decoupled KL
-constraints and a Retrace critic. Entry points: the ``hmp`` command, ``hmp.train.train``,
+constraints and a Retrace critic. Entry points: the ``hmp`` command, ``hmp.loop.train_seeds``,
 ``hmp.envs.register`` for your own environments and ``hmp.load_policy`` for a trained policy.
 """
 import os as _os

@@ -5,9 +5,10 @@
               temperature and every KL multiplier, all three optimiser states, the update
               counter, the learner's JAX key
     replay    SequenceReplay.state(): the filled part of the buffer, its size and cursor
-    meta      (JSON text) the config, the loop's counters and bookkeeping (env and agent steps,
-              next evaluation and checkpoint, last training return, latest learner metrics, the
-              metrics rows so far, elapsed time), the numpy Generator's state (replay sampling),
+    meta      (JSON text) the config, the loop's counters (env and agent steps, next evaluation
+              and checkpoint, elapsed time) and the seed's own bookkeeping (its last training
+              return, latest learner metrics, metrics rows so far) as one "loop" map, the numpy
+              Generator's state (replay sampling),
               the actor key, the training and evaluation environments' states, and the
               observation the run acts on next (None between episodes).
 
@@ -17,10 +18,11 @@ run bit-for-bit: same parameters, same metrics rows (``wall_time_s`` apart). An 
 captures an episode under way too (``resumes_mid_episode``, ANYmal) is checkpointed at any step,
 with the observation each seed acts on next. A checkpoint is due every ``checkpoint_every`` env
 steps (at the next moment when every seed can be captured: at once where all resume mid-episode,
-else when all are between episodes), and SIGINT or SIGTERM asks for one: the run goes on to that
-moment, writes it and exits with 128 + the signal number; a second signal stops at once and
-keeps the previous checkpoint. The last one, written after the final evaluation, is marked
-finished.
+else when all are between episodes), and SIGINT or SIGTERM asks for one (hmp/signals.py): the
+run goes on to that moment, writes it and exits with 128 + the signal number; a second signal
+stops at once and keeps the previous checkpoint. The loop never captures a learner state with a
+NaN or Inf (hmp/loop.py), so the checkpoint on disk is always a good one. The last one, written
+after the final evaluation, is marked finished.
 
 File layout (run_dir.Framing, shared with params.msgpack): 8 bytes magic, uint32 format version,
 uint64 payload length, the payload's SHA-256 (32 bytes), then the payload, a flax.serialization
@@ -49,7 +51,6 @@ import dataclasses
 import json
 import os
 import shlex
-import signal
 import uuid
 from pathlib import Path
 
@@ -60,7 +61,6 @@ import numpy as np
 
 from hmp import run_dir
 from hmp.config import RunConfig, from_saved, to_dict
-from hmp.signals import Signals, SignalStop
 
 FILENAME = run_dir.CHECKPOINT
 # 2: per-dimension KL multipliers ([D] per component group); 3: the actor's parameters (actor_policy);
@@ -76,32 +76,44 @@ class CheckpointError(run_dir.FileFormatError):
 FRAMING = run_dir.Framing(b"HMPCKPT\x00", FORMAT_VERSION, "checkpoint", CheckpointError, older=(3,))
 
 
-class NonFiniteError(RuntimeError):
-    """A NaN or Inf in a loss, a parameter or the environment's output stopped the run."""
-
-
-class Interrupted(SignalStop):
-    """A signal stopped the run; ``status`` is the exit status, 128 + the signal number."""
-
-    def __init__(self, message: str, signum: int):
-        super().__init__(message)
-        self.status = 128 + signum
-
-
 @dataclasses.dataclass
-class Loop:
-    """The training loop's counters and bookkeeping, all of it saved in a checkpoint."""
+class Counters:
+    """The training loop's counters, one set for all the seeds it trains in lockstep; each seed's
+    checkpoint saves them in its "loop" map, beside the seed's Progress."""
 
     env_steps: int = 0
     agent_steps: int = 0
     next_eval: int = 0  # env steps of the next evaluation
     next_checkpoint: int = 0  # env steps after which the next moment all seeds can be captured writes one
+    elapsed_s: float = 0.0  # wall time of the run before this process
+    saved_at: int | None = None  # env steps of the last checkpoint written (restore: this one's)
+
+
+@dataclasses.dataclass
+class Progress:
+    """One seed's own bookkeeping in the training loop, saved in its checkpoint's "loop" map."""
+
     episode_return: float = 0.0  # of the episode under way
     recent_return: float = float("nan")  # of the last finished training episode
     train_metrics: dict = dataclasses.field(default_factory=dict)  # the latest learner call's
     rows: list = dataclasses.field(default_factory=list)  # metrics rows so far
-    elapsed_s: float = 0.0  # wall time of the run before this process
-    saved_at: int | None = None  # env steps of the last checkpoint written (restore: this one's)
+
+
+def _loop_map(counters: Counters, progress: Progress) -> dict:
+    """The checkpoint's "loop" map: the counters and the seed's progress, as one map."""
+    return {**dataclasses.asdict(counters), **dataclasses.asdict(progress)}
+
+
+def _split_loop(data: dict) -> tuple[Counters, Progress]:
+    """The "loop" map back into Counters and Progress (a field it lacks keeps its default);
+    TypeError for a field that neither has."""
+    counters = {field.name for field in dataclasses.fields(Counters)}
+    progress = {field.name for field in dataclasses.fields(Progress)}
+    unknown = set(data) - counters - progress
+    if unknown:
+        raise TypeError(f"unknown loop field {sorted(unknown)[0]!r}")
+    return (Counters(**{k: v for k, v in data.items() if k in counters}),
+            Progress(**{k: v for k, v in data.items() if k in progress}))
 
 
 # ----- the file ----------------------------------------------------------------------------------
@@ -203,9 +215,10 @@ class Checkpoint:
         return self.meta["finished"]
 
     def restore(self, template, replay, rng: np.random.Generator, env, eval_env):
-        """``(learner state, actor key, Loop, observation)``; ``template`` is a fresh LearnerState
-        of the same config (its structure, shapes and dtypes are checked); replay, rng and envs
-        in place. The observation [O] is that of the episode under way, None between episodes."""
+        """``(learner state, actor key, Counters, Progress, observation)``; ``template`` is a fresh
+        LearnerState of the same config (its structure, shapes and dtypes are checked); replay, rng
+        and envs in place. The observation [O] is that of the episode under way, None between
+        episodes."""
         try:
             state = flax.serialization.from_state_dict(template, self.learner)
         except (KeyError, TypeError, ValueError) as error:
@@ -223,7 +236,8 @@ class Checkpoint:
                 np.shape(self.replay.get(f)) != (size,) + v.shape[1:] for f, v in replay.data.items()):
             raise CheckpointError(f"{self.where}: the replay buffer does not fit this config")
         try:
-            loop = dataclasses.replace(Loop(**self.meta["loop"]), saved_at=self.env_steps)
+            counters, progress = _split_loop(self.meta["loop"])
+            counters.saved_at = self.env_steps
             rng.bit_generator.state = self.meta["numpy_rng"]
             env.set_state(self.meta["env"])
             eval_env.set_state(self.meta["eval_env"])
@@ -236,7 +250,7 @@ class Checkpoint:
             raise CheckpointError(f"{self.where}: its observation has shape {list(obs.shape)}, expected "
                                   f"[{replay.data['obs'].shape[1]}]")
         replay.restore(self.replay)
-        return state, act_key, loop, obs
+        return state, act_key, counters, progress, obs
 
 
 def load(run: Path) -> Checkpoint:
@@ -255,82 +269,23 @@ def load(run: Path) -> Checkpoint:
     return checkpoint
 
 
-def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator, env, eval_env, loop: Loop,
-            obs: np.ndarray | None = None, finished: bool = False) -> dict:
-    """The tree ``save`` writes; ``obs`` [O] is the observation acted on next where the episode is
-    under way (an environment that ``resumes_mid_episode``), None between episodes. Refuses
-    (NonFiniteError naming the first bad leaf) to capture a learner state with a NaN or Inf, so
-    that the checkpoint on disk is always a good one."""
+def non_finite_leaf(state) -> str | None:
+    """Where a learner state holds a NaN or Inf: the path of its first such leaf as the checkpoint
+    saves it (``['duals']['temperature']``), None where every leaf is finite."""
     learner = flax.serialization.to_state_dict(jax.device_get(state))
     bad = [jax.tree_util.keystr(where) for where, leaf in jax.tree_util.tree_leaves_with_path(learner)
            if np.issubdtype(np.asarray(leaf).dtype, np.floating) and not np.isfinite(leaf).all()]
-    if bad:
-        raise NonFiniteError(f"learner state {bad[0]} at learner update {int(state.updates)}")
+    return bad[0] if bad else None
+
+
+def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator, env, eval_env,
+            counters: Counters, progress: Progress, obs: np.ndarray | None = None, finished: bool = False) -> dict:
+    """The tree ``save`` writes; ``obs`` [O] is the observation acted on next where the episode is
+    under way (an environment that ``resumes_mid_episode``), None between episodes."""
+    learner = flax.serialization.to_state_dict(jax.device_get(state))
     meta = {"format": FORMAT_VERSION, "finished": finished, "config": to_dict(config),
-            "loop": dataclasses.asdict(loop), "numpy_rng": rng.bit_generator.state,
+            "loop": _loop_map(counters, progress), "numpy_rng": rng.bit_generator.state,
             "act_key": np.asarray(act_key).tolist(), "env": env.get_state(), "eval_env": eval_env.get_state(),
             "obs": None if obs is None else np.asarray(obs).tolist(),
             "versions": {"jax": jax.__version__, "flax": flax.__version__, "numpy": np.__version__}}
     return {"meta": json.dumps(meta), "learner": learner, "replay": replay.state()}
-
-
-# ----- stopping on a signal -----------------------------------------------------------------------
-
-def signals_while_starting() -> Signals:
-    """The handling of SIGINT and SIGTERM while ``hmp train`` starts up (configs, environments, the
-    first compilations), before the loop's StopOnSignal: the first is kept, and StopOnSignal,
-    entered over it, takes it as its own (the run checkpoints as its loop starts and exits with
-    128 + the signal number); a second raises KeyboardInterrupt."""
-    def then(signum):
-        if len(starting.received) > 1:
-            raise KeyboardInterrupt
-        os.write(2, f"\nhmp: {signal.Signals(signum).name} while starting up: the run checkpoints as its loop "
-                    f"starts (send it again to stop at once)\n".encode())
-
-    starting = Signals(then)
-    return starting
-
-
-class StopOnSignal(Signals):
-    """While active, SIGINT and SIGTERM set ``signum`` (the loop then checkpoints at the next
-    moment it can, see the module's docstring, and raises ``interrupted()``); a second signal
-    raises Interrupted at once. A signal kept by signals_while_starting, active when this is
-    entered, counts as the first."""
-
-    def __init__(self, run: Path, loop: Loop):
-        super().__init__(self._then_stop)
-        self.run, self.loop = run, loop
-
-    def __enter__(self):
-        starting = Signals.active()
-        super().__enter__()
-        if starting is not None:
-            self.received = starting.received[:1]
-        return self
-
-    @property
-    def signum(self) -> int | None:
-        return self.received[0] if self.received else None
-
-    def _then_stop(self, signum):
-        name = signal.Signals(signum).name
-        if len(self.received) > 1:
-            kept = (f"the checkpoint at env step {self.loop.saved_at} is kept: {resume_command(self.run)}"
-                    if self.loop.saved_at is not None else
-                    "no checkpoint was written yet; start again with --overwrite")
-            raise Interrupted(f"stopped by a second {name} before the next checkpoint; {kept}", signum)
-        # os.write, not print: a handler may run while the main thread is printing (tqdm).
-        os.write(2, f"\nhmp: {name}: writing a checkpoint at the next step that allows one (send it again to "
-                    f"stop at once)\n".encode())
-
-    def finishing(self) -> None:
-        """A signal that came in the last episode: the run has done its steps, so it evaluates and
-        finishes (a second signal still stops at once, keeping the checkpoint just written)."""
-        name = signal.Signals(self.signum).name
-        os.write(2, f"hmp: {name} came during the last episode: the run finished its steps, so it evaluates "
-                    f"the final policy and finishes instead of stopping\n".encode())
-
-    def interrupted(self) -> Interrupted:
-        name = signal.Signals(self.signum).name
-        return Interrupted(f"stopped by {name} at env step {self.loop.env_steps}, checkpoint written; "
-                           f"continue with: {resume_command(self.run)}", self.signum)

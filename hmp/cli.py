@@ -160,7 +160,7 @@ def parse_seeds(spec: str) -> list[int]:
     ``"0-2,9"``. At most loop.MAX_SEEDS seeds, counted before any list is built (``0-10**12`` is
     refused at once)."""
     from hmp.config import MAX_SEED
-    from hmp.train import check_seed_count
+    from hmp.loop import check_seed_count
     ranges = []
     for part in spec.split(","):
         low, dash, high = part.strip().partition("-")
@@ -183,8 +183,8 @@ def _print_config(config) -> int:
 
 
 def _train(args) -> int:
-    from hmp import checkpoint
-    with checkpoint.signals_while_starting():  # until the loop's own handler (checkpoint.StopOnSignal)
+    from hmp.signals import signals_while_starting
+    with signals_while_starting():  # until the loop's own handler (signals.StopOnSignal)
         return _resume(args) if args.resume is not None else _train_new(args)
 
 
@@ -300,8 +300,8 @@ def _resume_locked(folder: Path, runs: list[Path], args) -> int:
 
 
 def _run_training(configs, runs: list[Path], args, resume=None) -> int:
-    from hmp.checkpoint import Interrupted, NonFiniteError
-    from hmp.train import never_learns, train_seeds
+    from hmp.loop import NonFiniteError, never_learns, train_seeds
+    from hmp.signals import Interrupted
     if never_learns(configs[0]):
         print(f"hmp: note: {never_learns(configs[0])}")
     try:

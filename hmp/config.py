@@ -37,7 +37,7 @@ CREDITS = ("component", "mixture")
 # sum_i piH(i|s) E_i[a].
 EVAL_ACTIONS = ("mode", "median", "mean")
 # The largest run seed: JAX's PRNGKey and the environments take 32-bit seeds, and the evaluation
-# environments' seeds (train.evaluation_seed) are drawn from [2^31, 2^32), above every run seed.
+# environments' seeds (loop.evaluation_seed) are drawn from [2^31, 2^32), above every run seed.
 MAX_SEED = 2**31 - 1
 
 

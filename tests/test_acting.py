@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-import hmp.train
+import hmp.loop
 from conftest import TINY
 from hmp import checkpoint
 from hmp.actor import Actor
@@ -19,7 +19,7 @@ from hmp.learner import Learner
 from hmp.networks import Critic, build_networks
 from hmp.overrides import apply_overrides
 from hmp.presets import preset
-from hmp.train import train
+from hmp.loop import train_seed
 
 
 class RecordingEnv:
@@ -49,8 +49,8 @@ def test_wide_gaussian_samples_enter_replay_unclipped_and_are_scored_unclipped(t
         made.append(RecordingEnv(env) if not made else env)
         return made[-1]
 
-    monkeypatch.setattr(hmp.train, "make_env", make)
-    train(config, tmp_path / "run", progress=False)
+    monkeypatch.setattr(hmp.loop, "make_env", make)
+    train_seed(config, tmp_path / "run", progress=False)
     given = np.stack(made[0].actions)  # [T, D] what the environment wrapper was handed
     replay = checkpoint.load(tmp_path / "run").replay
     stored = replay["action"][: int(replay["size"])]

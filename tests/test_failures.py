@@ -16,7 +16,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import pytest
 
-import hmp.train
+import hmp.loop
 from conftest import TINY
 from hmp import checkpoint, run_dir, sweep
 from hmp.cli import main
@@ -82,13 +82,13 @@ def test_a_full_disk_while_training_names_the_file_what_is_kept_and_how_to_resum
 
 
 def test_a_non_finite_action_stops_the_run_with_exit_3(tmp_path, monkeypatch, capsys):
-    make_act = hmp.train.Actor.make_act
+    make_act = hmp.loop.Actor.make_act
 
     def nan_actions(actor):
         act = make_act(actor)
         return lambda params, obs, key: (act(params, obs, key)[0] * jnp.nan, *act(params, obs, key)[1:])
 
-    monkeypatch.setattr(hmp.train.Actor, "make_act", nan_actions)
+    monkeypatch.setattr(hmp.loop.Actor, "make_act", nan_actions)
     run = tmp_path / "run"
     assert main(train_args(run)) == 3
     assert one_error_line(capsys) == (f"hmp: error: non-finite action from the policy at agent step 0 (env step 0); "

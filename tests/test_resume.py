@@ -24,7 +24,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-import hmp.train
+import hmp.loop
 from conftest import TINY
 from hmp import checkpoint, run_dir
 from hmp.cli import main
@@ -131,7 +131,7 @@ def wrap_training_env(monkeypatch, wrap):
         made.append(env)
         return wrap(env) if len(made) == 1 else env
 
-    monkeypatch.setattr(hmp.train, "make_env", make)
+    monkeypatch.setattr(hmp.loop, "make_env", make)
 
 
 # ----- bit-exact resume ---------------------------------------------------------------------------
@@ -328,7 +328,9 @@ def test_nan_reward_stops_with_exit_3_keeping_the_last_checkpoint(reference, tmp
     assert [r["env_steps"] for r in csv.DictReader(open(run / "metrics.csv"))] == ["0"]
 
 
-def test_non_finite_learner_state_is_never_captured(reference):
+def test_non_finite_learner_state_is_never_captured(reference, tmp_path, monkeypatch, capsys):
+    """The loop refuses to checkpoint a learner state with an Inf, naming the leaf as the file
+    would (checkpoint.non_finite_leaf), and keeps the last good checkpoint."""
     config = checkpoint.load(reference).config
     from hmp.learner import Learner
     from hmp.networks import build_networks
@@ -336,11 +338,26 @@ def test_non_finite_learner_state_is_never_captured(reference):
     learner = Learner(config.agent, *build_networks(config.agent, env.spec.action_dim))
     state = learner.init(jax.random.PRNGKey(0), env.spec.obs_dim)
     bad = state._replace(duals=state.duals._replace(temperature=np.float32(np.inf)))
+    assert checkpoint.non_finite_leaf(state) is None
+    assert checkpoint.non_finite_leaf(bad) == "['duals']['temperature']"
     replay = SequenceReplay(10, env.spec.obs_dim, env.spec.action_dim, 3)
-    args = (jax.random.PRNGKey(1), replay, np.random.default_rng(0), env, env, checkpoint.Loop())
+    args = (jax.random.PRNGKey(1), replay, np.random.default_rng(0), env, env, checkpoint.Counters(),
+            checkpoint.Progress())
     checkpoint.encode(checkpoint.capture(config, state, *args))  # a good state is captured
-    with pytest.raises(checkpoint.NonFiniteError, match=r"learner state \['duals'\]\['temperature'\]"):
-        checkpoint.capture(config, bad, *args)
+
+    real, checked = checkpoint.non_finite_leaf, []
+
+    def inf_after_the_first(state):  # the state of the first checkpoint is good, later ones hold an Inf
+        checked.append(state)
+        return real(state if len(checked) == 1 else state._replace(duals=state.duals._replace(temperature=np.inf)))
+
+    monkeypatch.setattr(checkpoint, "non_finite_leaf", inf_after_the_first)
+    run = tmp_path / "run"
+    assert main(["train", "--out", str(run)] + ARGS) == 3
+    err = capsys.readouterr().err.strip()
+    assert "non-finite learner state ['duals']['temperature'] at learner update" in err, err
+    assert "(env step 2000); the last good checkpoint (env step 1000) is kept" in err, err
+    assert checkpoint.load(run).env_steps == 1000
 
 
 # ----- atomic writes ------------------------------------------------------------------------------

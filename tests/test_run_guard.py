@@ -13,7 +13,7 @@ import signal
 
 import pytest
 
-import hmp.train
+import hmp.loop
 from conftest import TINY, one_error_line
 from hmp import checkpoint, run_dir
 from hmp.analysis.runs import find_runs
@@ -140,14 +140,14 @@ def test_a_run_too_short_to_learn_says_so(tmp_path, capsys):
 
 
 def test_sigterm_in_the_last_episode_finishes_the_run(tmp_path, monkeypatch, capfd):
-    act = hmp.train._Training.act
+    act = hmp.loop._Training.act
 
     def act_then_signal(self):
         act(self)
-        if self.loop.agent_steps == 200:  # in the second and last episode (125 agent steps each)
+        if self.counters.agent_steps == 200:  # in the second and last episode (125 agent steps each)
             os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(hmp.train._Training, "act", act_then_signal)
+    monkeypatch.setattr(hmp.loop._Training, "act", act_then_signal)
     run = tmp_path / "run"
     assert main(train_args(run, steps=2000)) == 0
     assert "came during the last episode: the run finished" in capfd.readouterr().err  # os.write, as in a handler

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-import hmp.train
+import hmp.loop
 from conftest import TINY
 from hmp import checkpoint, run_dir
 from hmp.cli import main, parse_seeds
@@ -50,12 +50,12 @@ def separate(tmp_path_factory):
     """Seeds 3 and 5, each trained alone."""
     folder = tmp_path_factory.mktemp("separate")
     for seed in (3, 5):
-        hmp.train.train(config(seed), folder / f"seed_{seed}", progress=False)
+        hmp.loop.train_seed(config(seed), folder / f"seed_{seed}", progress=False)
     return folder
 
 
 def test_vectorised_seeds_match_separate_runs(separate, tmp_path):
-    hmp.train.train_seeds([config(3), config(5)], [tmp_path / "seed_3", tmp_path / "seed_5"], progress=False)
+    hmp.loop.train_seeds([config(3), config(5)], [tmp_path / "seed_3", tmp_path / "seed_5"], progress=False)
     for seed in (3, 5):
         alone, together = separate / f"seed_{seed}", tmp_path / f"seed_{seed}"
         for a, b in zip(final_params(alone), final_params(together), strict=True):
@@ -74,7 +74,7 @@ def test_vectorised_seeds_match_separate_runs(separate, tmp_path):
 def test_cli_seeds_writes_one_folder_per_seed_and_resumes_after_sigterm(separate, tmp_path, monkeypatch, capsys):
     group = tmp_path / "group"
     calls = {"n": 0}
-    make_env = hmp.train.make_env
+    make_env = hmp.loop.make_env
 
     def make(name, seed=0, action_repeat=1):  # SIGTERM from inside the first seed's 100th env.step
         env = make_env(name, seed, action_repeat)
@@ -89,7 +89,7 @@ def test_cli_seeds_writes_one_folder_per_seed_and_resumes_after_sigterm(separate
             env.step = step_and_signal
         return env
 
-    monkeypatch.setattr(hmp.train, "make_env", make)
+    monkeypatch.setattr(hmp.loop, "make_env", make)
     assert main(["train", "--seeds", "3,5", "--out", str(group)] + ARGS) == 128 + signal.SIGTERM
     assert capsys.readouterr().err.strip().splitlines()[-1].endswith(f"hmp train --resume {group}")
     for seed in (3, 5):
@@ -138,7 +138,7 @@ def test_bad_seed_and_config_flags(args, message, capsys):
 
 def test_seeds_must_share_their_config():
     with pytest.raises(ValueError, match="share one config"):
-        hmp.train.check_group([config(0), apply_overrides(config(1), ["critic.learning_rate=1e-3"])])
+        hmp.loop.check_group([config(0), apply_overrides(config(1), ["critic.learning_rate=1e-3"])])
 
 
 ANYMAL_SETTINGS = TINY + ["eval_every=800", "eval_episodes=1", "checkpoint_every=400", "learner.min_replay=50",
@@ -149,7 +149,7 @@ for _item in ANYMAL_SETTINGS:
 
 
 def short_anymal(signal_seed=None, signal_at=None):
-    """hmp.train's make_env with ANYmal episodes of 150 agent steps (evaluations stay short), and,
+    """hmp.loop's make_env with ANYmal episodes of 150 agent steps (evaluations stay short), and,
     for ``signal_seed``, a SIGTERM from inside its training env's ``signal_at``-th step."""
     calls = []
 
@@ -174,14 +174,14 @@ def test_anymal_seeds_checkpoint_mid_episode_and_resume_exactly(tmp_path, monkey
     at the step after a SIGTERM, with an episode under way, not at the next moment both seeds are
     between episodes; the resumed group is bit-identical to the uninterrupted one."""
     reference, group = tmp_path / "reference", tmp_path / "group"
-    monkeypatch.setattr(hmp.train, "make_env", short_anymal())
+    monkeypatch.setattr(hmp.loop, "make_env", short_anymal())
     assert main(["train", "--seeds", "3,5", "--out", str(reference)] + ANYMAL) == 0
     # The agent step to stop after: one where an episode is under way, between the checkpoint
     # due at env step 400 and the evaluation at 800 (replay index k holds agent step k + 1).
     ends = [checkpoint.load(reference / f"seed_{seed}").replay["end"] for seed in (3, 5)]
     assert ends[0].tobytes() != ends[1].tobytes()  # the seeds' episodes end at different steps
     signal_at = int(np.random.default_rng().choice([k for k in range(210, 390) if min(e[k - 1] for e in ends) == 0]))
-    monkeypatch.setattr(hmp.train, "make_env", short_anymal(3, signal_at))
+    monkeypatch.setattr(hmp.loop, "make_env", short_anymal(3, signal_at))
     assert main(["train", "--seeds", "3,5", "--out", str(group)] + ANYMAL) == 128 + signal.SIGTERM
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"hmp: stopped by SIGTERM at env step "
                                                                        f"{2 * signal_at},")
@@ -190,7 +190,7 @@ def test_anymal_seeds_checkpoint_mid_episode_and_resume_exactly(tmp_path, monkey
     # The episode under way is saved with its observation; a seed whose episode ended there has none.
     assert [c.meta["obs"] is None for c in saved] == [bool(e[signal_at - 1]) for e in ends]
 
-    monkeypatch.setattr(hmp.train, "make_env", short_anymal())
+    monkeypatch.setattr(hmp.loop, "make_env", short_anymal())
     assert main(["train", "--resume", str(group), "--no-progress"]) == 0
     for seed in (3, 5):
         a, b = reference / f"seed_{seed}", group / f"seed_{seed}"

@@ -144,7 +144,7 @@ def test_evaluation_seeds_come_from_their_own_stream():
     """An evaluation environment's seed is drawn above every run seed, so it is never any run's
     training seed; it is fixed per run seed and differs between run seeds."""
     from hmp.config import MAX_SEED
-    from hmp.train import evaluation_seed
+    from hmp.loop import evaluation_seed
     seeds = [0, 1, 2, 3, 10_000, 12345, MAX_SEED]
     drawn = [evaluation_seed(s) for s in seeds]
     assert all(MAX_SEED < d < 2**32 for d in drawn)
@@ -155,12 +155,12 @@ def test_phase_timer_accounts_for_the_training_loop(tmp_path):
     """Every phase of the loop is timed, and the phases add up to no more than the whole run."""
     import time
 
-    from hmp.train import PhaseTimer, train
+    from hmp.loop import PhaseTimer, train_seed
     config = apply_overrides(RunConfig(env="dmc:cartpole-swingup", preset="mpo", steps=1200, agent=preset("mpo")),
                              TINY + ["eval_every=600", "eval_episodes=1"])
     timer = PhaseTimer()
     begin = time.perf_counter()
-    train(config, tmp_path / "run", progress=False, timer=timer)
+    train_seed(config, tmp_path / "run", progress=False, timer=timer)
     total = time.perf_counter() - begin
     phases = {"environment", "acting", "replay sampling", "learner", "evaluation", "checkpoint"}
     assert set(timer.seconds) == phases and all(timer.seconds[p] > 0 for p in phases)

@@ -19,7 +19,7 @@ from conftest import TINY
 from hmp.cli import main
 from hmp.config import (COUNT, AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, Range, RunConfig,
                         SelectorConfig, check_ranges, config_class, is_numeric, ranged)
-from hmp.train import MAX_SEEDS
+from hmp.loop import MAX_SEEDS
 from hmp.presets import preset
 
 # 400 env steps at action repeat 4: 100 agent steps, learning from agent step 20 (20 learner calls).

@@ -7,7 +7,12 @@ environments, replay, numpy generator, keys and run folder, and the learner stat
 are stacked along a leading seed axis S and updated by one vmapped, jitted call; the actors'
 forward passes are vmapped the same way. A seed therefore sees exactly the sequence of events its
 own run would (same resets, same learner-call steps, same evaluations), so its results match a
-separate run with that seed up to float rounding. One seed is the case S = 1 (``train``).
+separate run with that seed up to float rounding. One seed is the case S = 1 (``train_seed``).
+
+The step counters are the loop's, held once (checkpoint.Counters); each seed keeps its own
+bookkeeping (checkpoint.Progress: returns, learner metrics, metrics rows). Everything a run opens
+(environments, metric writers) is closed when it ends, however it ends. A NaN or Inf stops it with
+NonFiniteError, a signal with signals.Interrupted, each after writing what it can.
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ from tqdm import tqdm
 
 from hmp import checkpoint, run_dir
 from hmp.actor import Actor
-from hmp.checkpoint import NonFiniteError
+from hmp.checkpoint import Counters, Progress
 from hmp.config import RunConfig
 from hmp.envs import EnvFault, make_env
 from hmp.evaluate import cap_note, episode_cap, run_episodes
@@ -34,8 +39,13 @@ from hmp.learner import Learner
 from hmp.loggers import open_loggers
 from hmp.networks import build_networks
 from hmp.replay import SequenceReplay
+from hmp.signals import StopOnSignal
 
-__all__ = ["NonFiniteError", "train", "train_seeds"]
+__all__ = ["NonFiniteError", "train_seed", "train_seeds"]
+
+
+class NonFiniteError(RuntimeError):
+    """A NaN or Inf in a loss, a parameter or the environment's output stopped the run."""
 
 
 # Learner metrics with one value per component [M], and the metrics.csv columns they become.
@@ -83,7 +93,7 @@ class _Seed:
     replay: SequenceReplay
     rng: np.random.Generator  # samples its replay
     act_key: jax.Array
-    loop: checkpoint.Loop
+    progress: Progress
     writer: run_dir.MetricsWriter | None = None
     obs: np.ndarray | None = None  # None between episodes: the next iteration resets the environment
 
@@ -170,8 +180,8 @@ class PhaseTimer:
             self.seconds[phase] += time.perf_counter() - begin
 
 
-def train(config: RunConfig, run: Path, progress: bool = True,
-          resume: checkpoint.Checkpoint | None = None, timer: PhaseTimer | None = None) -> list[dict]:
+def train_seed(config: RunConfig, run: Path, progress: bool = True,
+               resume: checkpoint.Checkpoint | None = None, timer: PhaseTimer | None = None) -> list[dict]:
     """Train one seed into the folder ``run``; returns its evaluation rows (see ``train_seeds``)."""
     return train_seeds([config], [run], progress, None if resume is None else [resume], timer)[0]
 
@@ -184,10 +194,12 @@ def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = Tru
 
     ``resume``: each seed's checkpoint (``hmp train --resume``); the run continues from them exactly.
     ``timer``: a PhaseTimer that collects the time per phase (benchmarks/learner_speed.py).
-    Raises NonFiniteError for a NaN or Inf, checkpoint.Interrupted after SIGINT or SIGTERM.
+    Raises NonFiniteError for a NaN or Inf, signals.Interrupted after SIGINT or SIGTERM.
     """
     check_group(configs)
-    return _Training(configs, runs, resume, PhaseTimer() if timer is None else timer).run(progress)
+    with contextlib.ExitStack() as opened:  # closes what the run opened, however it ends
+        training = _Training(configs, runs, resume, PhaseTimer() if timer is None else timer, opened)
+        return training.run(progress)
 
 
 class _Training:
@@ -198,11 +210,13 @@ class _Training:
     ``learn_if_due`` (a learner call every ``call_period`` agent steps), and ``finish``.
     """
 
-    def __init__(self, configs: list[RunConfig], runs: list[Path], resume, timer: PhaseTimer):
-        self.first, self.resume, self.timer = configs[0], resume, timer
+    def __init__(self, configs: list[RunConfig], runs: list[Path], resume, timer: PhaseTimer,
+                 opened: contextlib.ExitStack):
+        self.first, self.resume, self.timer, self.opened = configs[0], resume, timer, opened
         agent, repeat, self.lp = self.first.agent, self.first.action_repeat, self.first.agent.learner
         # Per seed: the training environment, then the evaluation one (its seed from its own stream).
-        envs = [(make_env(c.env, c.seed, repeat), make_env(c.env, evaluation_seed(c.seed), repeat)) for c in configs]
+        envs = [(self.open(make_env(c.env, c.seed, repeat)),
+                 self.open(make_env(c.env, evaluation_seed(c.seed), repeat))) for c in configs]
         self.spec = spec = envs[0][0].spec
         self.mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
         learner = Learner(agent, self.mixture, policy_net, critic_net)
@@ -213,25 +227,26 @@ class _Training:
         self.act_call = jax.jit(jax.vmap(
             lambda params, obs, key, step: act_one(params, obs, jax.random.fold_in(key, step)), in_axes=(0, 0, 0, None)))
 
-        self.seeds, states = [], []
+        self.seeds, states, saved = [], [], []
         for i, (config, run, (env, eval_env)) in enumerate(zip(configs, runs, envs)):
             key = jax.random.PRNGKey(config.seed)
             seed = _Seed(config, Path(run), env, eval_env,
                          SequenceReplay(min(self.lp.replay_capacity, math.ceil(config.steps / repeat)),
                                         spec.obs_dim, spec.action_dim, agent.critic.retrace_steps),
-                         np.random.default_rng(config.seed), jax.random.fold_in(key, 1),
-                         checkpoint.Loop(next_checkpoint=config.checkpoint_every))
+                         np.random.default_rng(config.seed), jax.random.fold_in(key, 1), Progress())
             state = learner.init(key, spec.obs_dim)
             if resume is not None:  # everything as it was at the checkpoint (the environments too)
-                state, seed.act_key, seed.loop, seed.obs = resume[i].restore(state, seed.replay, seed.rng,
-                                                                             seed.env, seed.eval_env)
+                state, seed.act_key, counters, seed.progress, seed.obs = resume[i].restore(
+                    state, seed.replay, seed.rng, seed.env, seed.eval_env)
+                saved.append(counters)
             self.seeds.append(seed)
             states.append(state)
-        if len({s.loop.env_steps for s in self.seeds}) != 1:
+        if len({counters.env_steps for counters in saved}) > 1:
             raise checkpoint.CheckpointError("the seeds' checkpoints were written at different env steps; "
                                              "refusing to resume them together")
         self.state = stack_seeds(states, jax.numpy)  # every leaf [S, ...]
-        self.loop = self.seeds[0].loop  # the step counters, equal for all seeds
+        # The step counters, one set for all seeds: the first seed's checkpoint's when resuming.
+        self.counters = saved[0] if saved else Counters(next_checkpoint=self.first.checkpoint_every)
         # The actor's parameters [S, ...]: a copy of the state's actor_policy (every learner call
         # donates the state) on the actor's device. With learner.actor_lag 1 the actor steps the
         # environments with them while the next call runs, and that call's metrics are fetched (and
@@ -241,32 +256,34 @@ class _Training:
         self.act_keys = self.to_actor(stack_seeds([seed.act_key for seed in self.seeds], jax.numpy))  # [S, 2]
         self.group_run = self.seeds[0].run if len(self.seeds) == 1 else self.seeds[0].run.parent
         self.call_period = self.lp.steps_per_update * self.lp.updates_per_call  # agent steps between learner calls
-        self.start = time.time() - self.loop.elapsed_s
+        self.start = time.time() - self.counters.elapsed_s
+
+    def open(self, resource):
+        """``resource`` (an environment, a metrics writer), closed when the run ends."""
+        self.opened.callback(resource.close)
+        return resource
 
     def run(self, progress: bool) -> list[list[dict]]:
-        first, loop = self.first, self.loop
-        bar = tqdm(total=first.steps, initial=loop.env_steps, unit="env step", disable=not progress,
+        first, counters = self.first, self.counters
+        bar = tqdm(total=first.steps, initial=counters.env_steps, unit="env step", disable=not progress,
                    dynamic_ncols=True)
-        with checkpoint.StopOnSignal(self.group_run, loop) as stop, bar, self.storage_errors(), self.env_faults():
+        stop = StopOnSignal(counters, checkpoint.resume_command(self.group_run))
+        with stop, bar, self.storage_errors(), self.env_faults():
             self.open_folders()
             while True:
                 if all(seed.capturable for seed in self.seeds):
                     self.checkpoint_if_due(stop)
                 self.reset_episodes()
                 self.evaluate_if_due()
-                if loop.env_steps >= first.steps:
+                if counters.env_steps >= first.steps:
                     break
                 self.act()
                 self.learn_if_due()
                 bar.update(first.action_repeat)
-                if loop.agent_steps % 250 == 0:  # the bar's own rate is the env steps/s
+                if counters.agent_steps % 250 == 0:  # the bar's own rate is the env steps/s
                     bar.set_postfix(ret=self.recent_returns(), refresh=False)
             self.finish()
-        for seed in self.seeds:
-            seed.writer.close()
-            seed.env.close()
-            seed.eval_env.close()
-        return [seed.loop.rows for seed in self.seeds]
+        return [seed.progress.rows for seed in self.seeds]
 
     # The loop's phases, in the order they run.
 
@@ -281,10 +298,10 @@ class _Training:
                 run_dir.clear(seed.run)
                 run_dir.write_config(seed.run, seed.config, self.spec)
             else:
-                run_dir.record_resume(seed.run, seed.loop.env_steps, code)
+                run_dir.record_resume(seed.run, self.counters.env_steps, code)
             loggers = open_loggers(seed.config.log, seed.run, seed.config)  # after the clear: they write files
-            rows = seed.loop.rows if self.resume is not None else None
-            seed.writer = run_dir.MetricsWriter(seed.run / run_dir.METRICS, rows, loggers)
+            rows = seed.progress.rows if self.resume is not None else None
+            seed.writer = self.open(run_dir.MetricsWriter(seed.run / run_dir.METRICS, rows, loggers))
         if cap_note(self.first, self.spec):
             print(cap_note(self.first, self.spec))
         if self.resume is not None and not getattr(self.seeds[0].env, "exact_resume", True):
@@ -297,17 +314,16 @@ class _Training:
         environment that captures its episode under way (ANYmal). With several seeds on a task
         whose episodes end early at different steps, the first alone would be rare. A SIGINT or
         SIGTERM that came since the last such moment checkpoints and stops here."""
-        loop, every = self.loop, self.first.checkpoint_every
-        due = loop.env_steps >= loop.next_checkpoint
+        counters, every = self.counters, self.first.checkpoint_every
+        due = counters.env_steps >= counters.next_checkpoint
         if due:
-            loop.next_checkpoint = (loop.env_steps // every + 1) * every
-            self.sync_counters()
+            counters.next_checkpoint = (counters.env_steps // every + 1) * every
         if due or stop.signum:
             with self.timer("learner"):
                 self.fetch_metrics()
             with self.timer("checkpoint"):
                 self.save_checkpoints()
-        if stop.signum and loop.env_steps >= self.first.steps:  # the steps are done: evaluate and finish instead
+        if stop.signum and counters.env_steps >= self.first.steps:  # the steps are done: evaluate and finish instead
             stop.finishing()
         elif stop.signum:
             raise stop.interrupted()
@@ -322,9 +338,9 @@ class _Training:
 
     def evaluate_if_due(self):
         """Every ``eval_every`` env steps from 0, and at the end, so that the last row is the final policy's."""
-        loop = self.loop
-        due = loop.env_steps >= loop.next_eval
-        final = loop.env_steps >= self.first.steps and not (loop.rows and loop.rows[-1]["env_steps"] == loop.env_steps)
+        counters, rows = self.counters, self.seeds[0].progress.rows
+        due = counters.env_steps >= counters.next_eval
+        final = counters.env_steps >= self.first.steps and not (rows and rows[-1]["env_steps"] == counters.env_steps)
         if not (due or final):
             return
         with self.timer("learner"):
@@ -332,44 +348,43 @@ class _Training:
         with self.timer("evaluation"):
             self.evaluate()
         if due:
-            loop.next_eval += self.first.eval_every
-        self.sync_counters()
+            counters.next_eval += self.first.eval_every
 
     def evaluate(self):
         """One row per seed: the target policy's deterministic and stochastic returns, usage, and
         the latest learner metrics."""
-        first, loop, components = self.first, self.loop, self.mixture.num_components
+        first, env_steps, components = self.first, self.counters.env_steps, self.mixture.num_components
         for i, seed in enumerate(self.seeds):
             params = seed_slice(self.state.target_policy, i)
             cap = episode_cap(first, self.spec)
             result = run_episodes(seed.eval_env, self.deterministic, params, first.eval_episodes, components,
                                   max_steps=cap)
             # The stochastic return: its own key stream per seed and evaluation, so resumes repeat it.
-            key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed.config.seed), 2), loop.env_steps)
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed.config.seed), 2), env_steps)
             stochastic = run_episodes(seed.eval_env, self.sampled, params, first.eval_episodes, components, key, cap)
-            row = {"env_steps": loop.env_steps, "eval_return": result.mean, "eval_return_std": result.std,
+            row = {"env_steps": env_steps, "eval_return": result.mean, "eval_return_std": result.std,
                    "eval_return_sample": stochastic.mean, "eval_return_sample_std": stochastic.std,
                    "eval_length": result.mean_length, "eval_length_sample": stochastic.mean_length,
                    **({"eval_success": result.success} if result.success is not None else {}),
                    **{f"eval_info/{name}": value for name, value in result.info.items()},
                    **{f"eval_usage_{c}": u for c, u in enumerate(result.usage)},
-                   "train_return": seed.loop.recent_return, "updates": int(self.state.updates[i]),
-                   "wall_time_s": time.time() - self.start, **seed.loop.train_metrics}
-            seed.loop.rows.append(row)
+                   "train_return": seed.progress.recent_return, "updates": int(self.state.updates[i]),
+                   "wall_time_s": time.time() - self.start, **seed.progress.train_metrics}
+            seed.progress.rows.append(row)
             seed.writer.write(row)
-            run_dir.plot_curve(seed.run, seed.loop.rows,
+            run_dir.plot_curve(seed.run, seed.progress.rows,
                                f"{seed.config.preset} on {seed.config.env} (seed {seed.config.seed})")
 
     def act(self):
         """One agent step of every seed: the actor's call, the environments' steps, the replay."""
-        loop = self.loop
+        counters = self.counters
         observations = np.stack([seed.obs for seed in self.seeds])  # [S, O]
         with self.timer("acting"):
             actions, log_probs, _ = jax.device_get(self.act_call(self.acting, observations, self.act_keys,
-                                                                 loop.agent_steps))
+                                                                 counters.agent_steps))
         for seed, action, log_prob in zip(self.seeds, actions, log_probs):
             if not np.isfinite(action).all():  # e.g. a head's parameters overflowed: stop before acting
-                raise self.non_finite(f"action from the policy at agent step {loop.agent_steps}{self.where(seed)}")
+                raise self.non_finite(f"action from the policy at agent step {counters.agent_steps}{self.where(seed)}")
             with self.timer("environment"):
                 step = seed.env.step(action)
             if not math.isfinite(step.reward):  # stop before it enters the replay
@@ -379,19 +394,20 @@ class _Training:
             seed.replay.add(obs=seed.obs, action=action, reward=step.reward,
                             discount=0.0 if step.terminated else 1.0, end=float(step.terminated or step.truncated),
                             next_obs=step.obs, behaviour_log_prob=float(log_prob))
-            seed.loop.episode_return += step.reward
+            progress = seed.progress
+            progress.episode_return += step.reward
             if step.terminated or step.truncated:
-                seed.loop.recent_return, seed.loop.episode_return, seed.obs = seed.loop.episode_return, 0.0, None
+                progress.recent_return, progress.episode_return, seed.obs = progress.episode_return, 0.0, None
             else:
                 seed.obs = step.obs
-        loop.agent_steps, loop.env_steps = loop.agent_steps + 1, loop.env_steps + self.first.action_repeat
-        self.sync_counters()
+        counters.agent_steps += 1
+        counters.env_steps += self.first.action_repeat
 
     def learn_if_due(self):
         """Every ``call_period`` agent steps once the replay holds ``min_replay``: one learner call
         of ``updates_per_call`` scanned updates for all seeds."""
         lp = self.lp
-        if self.loop.agent_steps < lp.min_replay or self.loop.agent_steps % self.call_period:
+        if self.counters.agent_steps < lp.min_replay or self.counters.agent_steps % self.call_period:
             return
         with self.timer("replay sampling"):
             batches = stack_seeds([seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call)
@@ -413,7 +429,7 @@ class _Training:
         with self.timer("checkpoint"):
             self.save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
         for seed in self.seeds:  # last: the mark says that everything above is written
-            run_dir.mark_finished(seed.run, self.loop.env_steps)
+            run_dir.mark_finished(seed.run, self.counters.env_steps)
 
     # What the phases share.
 
@@ -423,51 +439,45 @@ class _Training:
             return
         metrics, self.pending = jax.device_get(self.pending), None
         for i, seed in enumerate(self.seeds):
-            seed.loop.train_metrics = _scalar_metrics(seed_slice(metrics, i))
-            bad = [k for k, v in seed.loop.train_metrics.items() if not np.isfinite(v)]
+            seed.progress.train_metrics = _scalar_metrics(seed_slice(metrics, i))
+            bad = [k for k, v in seed.progress.train_metrics.items() if not np.isfinite(v)]
             if bad:
                 raise self.non_finite(f"{', '.join(bad)} at learner update {int(self.state.updates[i])}"
                                       f"{self.where(seed)}")
 
     def save_checkpoints(self, finished: bool = False):
-        trees = []
+        counters, trees = self.counters, []
+        counters.elapsed_s = time.time() - self.start
         for i, seed in enumerate(self.seeds):
-            seed.loop.elapsed_s = time.time() - self.start
-            try:
-                trees.append(checkpoint.capture(seed.config, seed_slice(self.state, i), seed.act_key, seed.replay,
-                                                seed.rng, seed.env, seed.eval_env, seed.loop, seed.obs, finished))
-            except NonFiniteError as error:  # never a checkpoint of a broken state: the last ones stay
-                raise self.non_finite(f"{error}{self.where(seed)}") from None
+            state = jax.device_get(seed_slice(self.state, i))
+            bad = checkpoint.non_finite_leaf(state)
+            if bad is not None:  # never a checkpoint of a broken state: the last ones stay
+                raise self.non_finite(f"learner state {bad} at learner update {int(state.updates)}{self.where(seed)}")
+            trees.append(checkpoint.capture(seed.config, state, seed.act_key, seed.replay, seed.rng, seed.env,
+                                            seed.eval_env, counters, seed.progress, seed.obs, finished))
         # All captured first: a NaN in one seed writes none. Several seeds are written as one group.
         checkpoint.save_all([seed.run for seed in self.seeds], trees)
-        for seed in self.seeds:
-            seed.loop.saved_at = self.loop.env_steps
-
-    def sync_counters(self):
-        """The other seeds' loops mirror seed 0's step counters."""
-        loop = self.loop
-        for seed in self.seeds[1:]:
-            seed.loop.env_steps, seed.loop.agent_steps = loop.env_steps, loop.agent_steps
-            seed.loop.next_eval, seed.loop.next_checkpoint = loop.next_eval, loop.next_checkpoint
+        counters.saved_at = counters.env_steps
 
     def recent_returns(self) -> str:
         """The last training episode's return of each seed, "-" before its first episode ends."""
-        return "/".join(f"{r:.0f}" if math.isfinite(r := seed.loop.recent_return) else "-" for seed in self.seeds)
+        return "/".join(f"{r:.0f}" if math.isfinite(r := seed.progress.recent_return) else "-" for seed in self.seeds)
 
     def where(self, seed: _Seed) -> str:
         return f" in seed {seed.config.seed}" if len(self.seeds) > 1 else ""
 
     def non_finite(self, what: str) -> NonFiniteError:
-        loop = self.loop
-        kept = (f"the last good checkpoint (env step {loop.saved_at}) is kept in {self.group_run}"
-                if loop.saved_at is not None else f"no checkpoint was written yet; metrics so far are in {self.group_run}")
-        return NonFiniteError(f"non-finite {what} (env step {loop.env_steps}); {kept}")
+        counters = self.counters
+        kept = (f"the last good checkpoint (env step {counters.saved_at}) is kept in {self.group_run}"
+                if counters.saved_at is not None
+                else f"no checkpoint was written yet; metrics so far are in {self.group_run}")
+        return NonFiniteError(f"non-finite {what} (env step {counters.env_steps}); {kept}")
 
     def kept(self, once: str = "") -> str:
         """What is kept of the run and how to go on, ``once`` the cause is fixed."""
-        if self.loop.saved_at is None:
+        if self.counters.saved_at is None:
             return f"no checkpoint was written yet; {once}start again with --overwrite"
-        return (f"the checkpoint at env step {self.loop.saved_at} is kept; {once}continue with: "
+        return (f"the checkpoint at env step {self.counters.saved_at} is kept; {once}continue with: "
                 f"{checkpoint.resume_command(self.group_run)}")
 
     @contextlib.contextmanager
@@ -486,4 +496,5 @@ class _Training:
         try:
             yield
         except EnvFault as error:
-            raise EnvFault(f"{error} at env step {self.loop.env_steps}; {self.kept('once it is fixed, ')}") from None
+            kept = self.kept("once it is fixed, ")
+            raise EnvFault(f"{error} at env step {self.counters.env_steps}; {kept}") from None
