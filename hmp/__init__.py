@@ -1,8 +1,9 @@
 """hmp: Hyperparameter Mixture Policies (Seyde et al., CoRL 2021) in JAX.
 
 A mixture of diverse heads with a learned selector, trained by MPO with decoupled KL
-constraints and a Retrace critic. Entry points: the ``hmp`` command, ``hmp.loop.train_seeds``,
-``hmp.envs.register`` for your own environments and ``hmp.load_policy`` for a trained policy.
+constraints and a Retrace critic. Entry points: the ``hmp`` command, ``hmp.train`` (the same from
+Python, hmp/training.py), ``hmp.envs.register`` for your own environments and ``hmp.load_policy``
+for a trained policy.
 """
 import os as _os
 
@@ -18,7 +19,11 @@ if _os.environ.get("HMP_HOST_DEVICES", "2") != "1" and \
 
 
 def __getattr__(name: str):
-    if name == "load_policy":  # imported on first use: ``import hmp`` stays free of JAX
+    """``hmp.train`` and ``hmp.load_policy``, imported on first use: ``import hmp`` stays free of JAX."""
+    if name == "train":
+        from hmp import training
+        return training.train
+    if name == "load_policy":
         from hmp.policy import load_policy
         return load_policy
     raise AttributeError(f"module 'hmp' has no attribute {name!r}")

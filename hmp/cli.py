@@ -15,11 +15,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import os
 import shlex
 import sys
-import time
 import traceback
 from pathlib import Path
 
@@ -113,48 +111,6 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _read_config_file(file: str):
-    import json
-    from hmp.config import RunConfig, from_dict, from_saved
-    try:
-        data = json.loads(Path(file).read_text())
-    except OSError as error:
-        raise ValueError(f"--config {file}: {error.strerror}") from None
-    except json.JSONDecodeError as error:
-        raise ValueError(f"--config {file} is not JSON ({error})") from None
-    if isinstance(data, dict) and "run" in data and "env_spec" in data:  # a run folder's config.json
-        return from_saved(data["run"])
-    return from_dict(RunConfig, data)
-
-
-def _resolve_train_config(args):
-    from hmp.config import RunConfig
-    from hmp.envs import make_env
-    from hmp.overrides import apply_overrides
-    from hmp.presets import parse_mixture, preset
-    if args.seed is not None and args.seeds is not None:
-        raise ValueError("give --seed or --seeds, not both")
-    config = _read_config_file(args.config) if args.config else RunConfig()
-    given = {k: v for k, v in (("env", args.env), ("seed", args.seed), ("steps", args.steps),
-                                ("out", args.out), ("log", tuple(args.log or ()) or None)) if v is not None}
-    if args.preset is not None or not args.config:
-        given["preset"] = args.preset or RunConfig.preset
-        given["agent"] = preset(given["preset"])
-    if args.mixture:
-        given["agent"] = dataclasses.replace(given.get("agent", config.agent), components=parse_mixture(args.mixture))
-        given["preset"] = "custom"
-    config = apply_overrides(dataclasses.replace(config, **given), args.overrides)
-    config.validate()
-    from hmp.loggers import check_installed
-    check_installed(config.log)
-    seeds = parse_seeds(args.seeds) if args.seeds is not None else None
-    env = make_env(config.env, config.seed)  # unknown names fail here, before any file is written
-    env.close()
-    from hmp import budget
-    budget.check(config, env.spec.obs_dim, env.spec.action_dim, len(seeds or [config.seed]))
-    return config, seeds
-
-
 def parse_seeds(spec: str) -> list[int]:
     """``--seeds``: ``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]; ranges and lists combine:
     ``"0-2,9"``. At most loop.MAX_SEEDS seeds, counted before any list is built (``0-10**12`` is
@@ -183,139 +139,42 @@ def _print_config(config) -> int:
 
 
 def _train(args) -> int:
-    from hmp.signals import signals_while_starting
-    with signals_while_starting():  # until the loop's own handler (signals.StopOnSignal)
-        return _resume(args) if args.resume is not None else _train_new(args)
-
-
-def _train_new(args) -> int:
-    config, seeds = _resolve_train_config(args)
-    if args.print_config:
-        return _print_config(config)
-    from hmp import run_dir
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    env_slug, preset_slug = run_dir.slug(config.env), run_dir.slug(config.preset)
-    if seeds is None:
-        configs = [config]
-        runs = [Path(config.out or f"runs/{env_slug}-{preset_slug}-seed{config.seed}-{stamp}")]
-    else:
-        group = Path(config.out or f"runs/{env_slug}-{preset_slug}-seeds{args.seeds}-{stamp}")
-        runs = [run_dir.seed_run(group, s) for s in seeds]
-        configs = [dataclasses.replace(config, seed=s, out=str(run)) for s, run in zip(seeds, runs)]
-    stale = _check_out(runs, None if seeds is None else runs[0].parent, args.overwrite)
-    with run_dir.locked(runs):
-        for folder in stale:  # --overwrite: the other runs in the folder go, so that none is taken for the new one's
-            run_dir.remove_run(folder)
-        if seeds is None:
-            (runs[0] / run_dir.GROUP_MANIFEST).unlink(missing_ok=True)
-        return _run_training(configs, runs, args)
-
-
-def _check_out(runs: list[Path], group: Path | None, overwrite: bool) -> list[Path]:
-    """Refuse (ValueError) an --out that is a file, is in use, or holds another run or --seeds group
-    (unless ``overwrite``). ``group``: the --seeds folder of ``runs``, None for a single run.
-    Returns the stale runs --overwrite removes: a group's seed folders under a single run's folder,
-    a single run in a group's folder, the seeds of an earlier group that this one does not train."""
-    from hmp import run_dir
-    if group is None:
-        stale = run_dir.seed_folders(runs[0])
-    else:
-        stale = [group] * run_dir.holds_run(group) + [run for run in run_dir.seed_folders(group) if run not in runs]
-    for folder in runs + stale:
-        if folder.exists() and not folder.is_dir():
-            raise ValueError(f"--out {folder} is a file, not a folder")
-        holder = run_dir.lock_holder(folder)
-        if holder is not None:
-            raise run_dir.in_use(folder, holder)
-    if overwrite:
-        return stale
-    where = runs[0] if group is None else group
-    if group is not None and run_dir.holds_run(group):
-        raise _holds(group, "already holds a run", [group])
-    if any(run_dir.holds_run(run) for run in runs):
-        raise _holds(where, "already holds a run", runs if group is not None else runs[:1])
-    if run_dir.holds_group(where):
-        names = ", ".join(run.name for run in run_dir.group_runs(where)) or "its checkpoint manifest"
-        raise _holds(where, f"holds a --seeds group ({names})", run_dir.group_runs(where))
-    return stale
-
-
-def _holds(folder: Path, what: str, runs: list[Path]) -> ValueError:
-    """--out ``folder`` holds ``runs``: the one line that says how to go on (a resume only where
-    there is a checkpoint to resume from and the runs have not finished)."""
-    from hmp import checkpoint, run_dir
-    resumable = any(checkpoint.path(run).is_file() for run in runs) and not all(map(run_dir.finished, runs))
-    how = f"continue it with `{checkpoint.resume_command(folder)}` or " if resumable else ""
-    return ValueError(f"{folder} {what}; {how}start it again with --overwrite (or give another --out)")
-
-
-def _resume(args) -> int:
-    """Checks, in order: no conflicting flags, the folder, a group's seed folders, its lock, its
-    configs, their checkpoints (exit 2 each)."""
-    from hmp import checkpoint, run_dir
-    flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
-             "--seeds": args.seeds, "--config": args.config, "--steps": args.steps, "--out": args.out,
-             "--set": args.overrides or None, "--overwrite": args.overwrite or None, "--log": args.log}
-    conflicting = [flag for flag, value in flags.items() if value is not None]
-    if conflicting:
-        raise ValueError(f"--resume continues a run with its saved config; drop {', '.join(conflicting)}")
-    folder = Path(args.resume)
-    if not folder.is_dir():
-        raise ValueError(f"no run folder at {folder}")
-    group = run_dir.group_runs(folder)
-    runs = [folder] if (folder / run_dir.CONFIG).exists() or not run_dir.holds_group(folder) else group
-    if runs != [folder]:
-        checkpoint.check_group_folders(folder)
-    if not runs:
-        raise ValueError(f"{folder} holds no run to resume (its seed folders are gone)")
-    with run_dir.locked(runs):  # before reading: no other process may be writing the checkpoints
-        return _resume_locked(folder, runs, args)
-
-
-def _resume_locked(folder: Path, runs: list[Path], args) -> int:
-    from hmp import checkpoint, run_dir
-    if len(runs) > 1:  # a --seeds group: finish or undo a group checkpoint write cut short
-        checkpoint.recover_group(runs)
-    configs, saved = [], []
-    for run in runs:
-        config = run_dir.read_config(run).config
-        config.validate()
-        checkpoint_ = checkpoint.load(run)
-        if checkpoint_.config != config:
-            raise ValueError(f"{checkpoint.path(run)} was written with another config than "
-                             f"{run / run_dir.CONFIG}; refusing to resume")
-        configs.append(config)
-        saved.append(checkpoint_)
-    if args.print_config:
-        return _print_config(configs[0])
-    if all(s.finished for s in saved):
-        print(f"{folder} already finished ({saved[0].env_steps} of {configs[0].steps} env steps); nothing to resume")
-        return 0
-    if any(s.finished for s in saved) or len({s.env_steps for s in saved}) != 1:
-        behind = [run for run, s in zip(runs, saved) if not s.finished]
-        commands = "; ".join(f"`{checkpoint.resume_command(run)}`" for run in behind)
-        raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume the unfinished "
-                         f"ones one by one: {commands}")
-    return _run_training(configs, runs, args, resume=saved)
-
-
-def _run_training(configs, runs: list[Path], args, resume=None) -> int:
-    from hmp.loop import NonFiniteError, never_learns, train_seeds
+    """``hmp train``: the flags as hmp.train's arguments (hmp/training.py), then a summary per seed."""
+    from hmp import training
+    from hmp.loop import NonFiniteError
     from hmp.signals import Interrupted
-    if never_learns(configs[0]):
-        print(f"hmp: note: {never_learns(configs[0])}")
+    if args.resume is not None:
+        flags = {"--env": args.env, "--preset": args.preset, "--mixture": args.mixture, "--seed": args.seed,
+                 "--seeds": args.seeds, "--config": args.config, "--steps": args.steps, "--out": args.out,
+                 "--set": args.overrides or None, "--overwrite": args.overwrite or None, "--log": args.log}
+        conflicting = [flag for flag, value in flags.items() if value is not None]
+        if conflicting:
+            raise ValueError(f"--resume continues a run with its saved config; drop {', '.join(conflicting)}")
+        if args.print_config:
+            return _print_config(training.resumed_config(args.resume))
+        arguments = {"resume": args.resume}
+    else:
+        if args.seed is not None and args.seeds is not None:
+            raise ValueError("give --seed or --seeds, not both")
+        arguments = {"env": args.env, "preset": args.preset, "mixture": args.mixture, "config": args.config,
+                     "seed": args.seed, "seeds": None if args.seeds is None else parse_seeds(args.seeds),
+                     "steps": args.steps, "out": args.out, "log": args.log, "sets": args.overrides}
+        if args.print_config:
+            return _print_config(training.resolve(**arguments))
+        arguments["overwrite"] = args.overwrite
     try:
-        results = train_seeds(configs, runs, progress=not args.no_progress, resume=resume)
+        trained = training.train(progress=not args.no_progress, **arguments)
     except NonFiniteError as error:
         print(f"hmp: error: {error}", file=sys.stderr)
         return NON_FINITE
     except Interrupted as stop:
         print(f"hmp: {stop}", file=sys.stderr)
         return stop.status
-    for config, run, rows in zip(configs, runs, results):
+    for run in trained if isinstance(trained, list) else [trained]:
+        rows = run.rows
         best = max(rows, key=lambda r: r["eval_return"])
-        print(f"run folder: {run}")
-        print(f"  seed {config.seed}: final eval return {rows[-1]['eval_return']:.1f} at {rows[-1]['env_steps']} "
+        print(f"run folder: {run.folder}")
+        print(f"  seed {run.config.seed}: final eval return {rows[-1]['eval_return']:.1f} at {rows[-1]['env_steps']} "
               f"env steps; best {best['eval_return']:.1f} at {best['env_steps']}; {rows[-1]['updates']} learner "
               f"updates; wall {rows[-1]['wall_time_s']:.0f} s")
     return 0

@@ -13,7 +13,7 @@ what would take minutes or hours replaced by the same command's checks:
   (*.toml) up to its figures: the study file read against its runs or record.
 
 Python blocks run as they stand, in that folder, with the tests' tiny network sizes added to any
-``hmp.cli.main(["train", ...])`` they make. Lines with placeholders (``<domain>``, ``...``) are
+``hmp.train(...)`` or ``hmp.cli.main(["train", ...])`` they make. Lines with placeholders (``<domain>``, ``...``) are
 templates, not run (a test keeps them few); other programs (pip, python benchmarks/) are not run,
 but examples/run_exported_policy.py is, as the README calls it.
 """
@@ -31,7 +31,7 @@ import pytest
 import hmp.analysis.study
 import hmp.cli
 from conftest import TINY
-from hmp import sweep
+from hmp import sweep, training
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
@@ -141,7 +141,7 @@ def test_readme_runs_the_exported_policy_example(scratch, monkeypatch):
 
 @pytest.mark.parametrize("block", blocks("python"), ids=lambda b: b.splitlines()[-1][:60])
 def test_readme_python_block(block, scratch, monkeypatch):
-    main, statuses = hmp.cli.main, []
+    main, train, statuses = hmp.cli.main, training.train, []
 
     def tiny_main(argv):
         if argv[:1] == ["train"]:
@@ -149,7 +149,13 @@ def test_readme_python_block(block, scratch, monkeypatch):
         statuses.append(main(argv))
         return statuses[-1]
 
+    def tiny_train(*args, **kwargs):  # hmp.train, and hmp.cli.main's train
+        if kwargs.get("resume") is None:
+            kwargs["sets"] = [*TINY, "eval_episodes=1", *kwargs.get("sets", ())]
+        return train(*args, **kwargs)
+
     monkeypatch.setattr(hmp.cli, "main", tiny_main)
+    monkeypatch.setattr(training, "train", tiny_train)
     try:
         exec(compile(block, "a documented example", "exec"), {"__name__": "__main__"})
     except SystemExit as exit_:
