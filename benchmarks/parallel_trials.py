@@ -8,9 +8,10 @@ against P of them at once on this machine.
 Each trial is a real ``hmp train --seeds`` process, as a sweep starts it. A first run fills a
 persistent compilation cache that the measured ones load, so compilation is left out. Throughput
 is environment steps per second per seed, from each run's metrics.csv: over the second half of
-the run, between its last two evaluation rows (wall_time_s), where the learner runs throughout. Prints the rate of one trial alone, the rate of each of P trials
-running at once, and the total throughput ratio P x (rate at once) / (rate alone): about P where
-the trials do not compete for the cores, about 1 where they only share them.
+the run, between its last two evaluation rows (wall_time_s), where the learner runs throughout.
+Prints the rate of one trial alone, the rate of each of P trials running at once, and the total
+throughput ratio P x (rate at once) / (rate alone): about P where the trials do not compete for
+the cores, about 1 where they only share them.
 """
 from __future__ import annotations
 

@@ -133,6 +133,7 @@ def parse_seeds(spec: str) -> list[int]:
 
 def _print_config(config) -> int:
     import json
+
     from hmp.config import to_dict
     print(json.dumps(to_dict(config), indent=2))
     return 0
@@ -183,6 +184,7 @@ def _train(args) -> int:
 def _eval(args) -> int:
     import jax
     import numpy as np
+
     from hmp.evaluate import cap_note, episode_cap, load_saved, run_episodes
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")

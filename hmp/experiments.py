@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-from typing import Callable, Mapping, Optional, Sequence, Union
+from collections.abc import Callable, Mapping, Sequence
 
 from hmp.config import AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, RunConfig, SelectorConfig
 from hmp.overrides import apply_overrides
 from hmp.presets import PRESETS, preset
 from hmp.run_dir import slug
 
-Variant = Union[AgentConfig, Callable[[], AgentConfig]]
+Variant = AgentConfig | Callable[[], AgentConfig]
 _TRIAL_FIELDS = ("env", "preset", "seed", "steps", "out")  # set by trials(), so not overridable
 
 
@@ -53,8 +53,8 @@ class Experiment:
         entry = self.variants[variant]
         return entry if isinstance(entry, AgentConfig) else entry()
 
-    def trials(self, tasks: Union[str, Sequence[str]], seeds: Sequence[int], steps: int,
-               overrides: Sequence[str] = (), variants: Optional[Sequence[str]] = None) -> list[Trial]:
+    def trials(self, tasks: str | Sequence[str], seeds: Sequence[int], steps: int,
+               overrides: Sequence[str] = (), variants: Sequence[str] | None = None) -> list[Trial]:
         """One validated Trial per (task, variant), tasks outer; ``variants`` picks a subset.
 
         ``overrides`` are ``key=value`` strings (overrides.apply_overrides) applied to every trial;

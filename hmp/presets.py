@@ -11,7 +11,6 @@ from hmp.config import AgentConfig, HeadConfig, from_dict
 from hmp.overrides import parse_value
 from hmp.random_mixture import sample_components
 
-
 PRESETS: dict[str, tuple[HeadConfig, ...]] = {
     "mpo": (HeadConfig("gaussian", sigma_ini=1.0),),
     "rhpo": tuple(HeadConfig("gaussian", sigma_ini=1.0) for _ in range(4)),

@@ -40,8 +40,8 @@ import dataclasses
 import datetime
 import json
 import os
-import signal
 import shlex
+import signal
 import subprocess
 import sys
 import time

@@ -327,7 +327,10 @@ def _env_name(env, name: str | None = None) -> str | None:
         except Exception as error:  # noqa: BLE001 (any failure to copy: the user passes a factory instead)
             raise ValueError(f"cannot copy the environment {label} ({type(error).__name__}: {error}); pass a "
                              "factory instead: hmp.train(lambda seed: make_my_env(seed), ...)") from None
-        make = lambda seed: copy.deepcopy(env)  # noqa: E731
+
+        def make(seed):
+            return copy.deepcopy(env)
+
     name = name or ENV_PREFIX + (re.sub(r"\W", "", label) or "env")
     register(name, make)
     return name

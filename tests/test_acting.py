@@ -16,10 +16,10 @@ from hmp.actor import Actor
 from hmp.config import RunConfig
 from hmp.envs import make_env
 from hmp.learner import Learner
+from hmp.loop import train_seed
 from hmp.networks import Critic, build_networks
 from hmp.overrides import apply_overrides
 from hmp.presets import preset
-from hmp.loop import train_seed
 
 
 class RecordingEnv:
@@ -120,7 +120,9 @@ def test_mode_rule_acts_with_the_mode_of_the_most_probable_component(seed):
 
     def kuma_mode(a, b):  # maximiser of the density on a grid of the clipped support, per element
         x = np.linspace(1e-6, 1 - 1e-6, 200_001)
-        log_f = lambda a_, b_: (a_ - 1) * np.log(x) + (b_ - 1) * np.log1p(-x**a_)
+        def log_f(a_, b_):
+            return (a_ - 1) * np.log(x) + (b_ - 1) * np.log1p(-x**a_)
+
         return np.array([2 * x[np.argmax(log_f(a_, b_))] - 1 for a_, b_ in zip(a.ravel(), b.ravel())]).reshape(a.shape)
 
     z = (bins - discrete["mean"][..., None]) / discrete["scale"][..., None]

@@ -411,6 +411,7 @@ seed = 0
 
 def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
     from rliable.metrics import probability_of_improvement
+
     from hmp.cli import main as hmp
     from hmp.sweep import SWEEP_FILE
     runs = tmp_path / "runs"
@@ -558,8 +559,9 @@ def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
     """docs/results/paper-figures.toml against docs/results/scripts/paper-figures.sh and hmp's experiments:
     a typo in a sweep or variant name would otherwise show as 'not started' for ever."""
     import re
-    import tomllib
     from pathlib import Path
+
+    import tomllib
 
     from hmp.experiments import get
     results = Path(__file__).resolve().parents[1] / "docs" / "results"

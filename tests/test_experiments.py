@@ -14,7 +14,6 @@ from hmp.networks import build_networks
 from hmp.overrides import apply_overrides
 from hmp.presets import preset
 
-
 # ----- random mixtures --------------------------------------------------------------------------
 
 def test_sampler_is_deterministic_per_seed_and_seeds_differ():

@@ -176,7 +176,9 @@ def test_m_step_losses_and_dual_gradients(seed):
     mean_kl = {n: np.tensordot(mask, terms[n][1], axes=(0, 0)) / valid for n in NAMES}  # [] or [D]
     # Per group and dimension, the bound below the mean KL (constraint violated) or above it.
     bounds = {n: float(np.mean(mean_kl[n])) * (0.5 if i % 2 == 0 else 2.0) for i, n in enumerate(NAMES)}
-    f32 = lambda tree: jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
+    def f32(tree):
+        return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
+
     (policy_loss, dual_loss, kls), (gp_terms, gp_raw), (gd_terms, gd_raw) = jax.tree.map(
         lambda x: np.asarray(x, np.float64), m_step_eval(f32(terms), f32(weights), f32(raw_mult), f32(bounds), f32(mask)))
     mult = {n: softplus(raw_mult[n]) + 1e-8 for n in NAMES}
@@ -314,8 +316,10 @@ def group_of(path):
 
 def draw_mixture_inputs(seed, same):
     rng = np.random.default_rng(seed)
-    raw = lambda: (rng.normal(0, 1, (B, MIXTURE.num_components)).astype(np.float32),
-                   tuple(rng.normal(0, 1, (B, h.raw_size())).astype(np.float32) for h in MIXTURE.heads))
+    def raw():
+        return (rng.normal(0, 1, (B, MIXTURE.num_components)).astype(np.float32),
+                tuple(rng.normal(0, 1, (B, h.raw_size())).astype(np.float32) for h in MIXTURE.heads))
+
     raw_target = raw()
     raw_online = raw_target if same else jax.tree.map(
         lambda x: (x + rng.normal(0, 0.3, x.shape)).astype(np.float32), raw_target)
@@ -380,8 +384,8 @@ def test_narrow_gaussian_keeps_its_own_samples_under_eq9_as_printed(dim):
     bang-bang head takes them (0.74 at D = 1, 0.997 at D = 6), which starved the Gaussian."""
     import dataclasses
 
-    from hmp.presets import preset
     from hmp.networks import build_networks
+    from hmp.presets import preset
     shares = {}
     for density in ("paper", "ball"):
         mixture, policy_net, _ = build_networks(dataclasses.replace(preset("hmp-nc"), discrete_density=density), dim)
@@ -389,7 +393,8 @@ def test_narrow_gaussian_keeps_its_own_samples_under_eq9_as_printed(dim):
         dist = policy_net.apply(policy_net.init(jax.random.PRNGKey(dim), obs), obs)
         np.testing.assert_allclose(np.exp(dist["selector"]), 0.5, atol=0.02)  # near-uniform at initialisation
         gaussian = mixture.heads[0]
-        own = jax.vmap(lambda k: gaussian.sample(k, dist["components"][0]))(jax.random.split(jax.random.PRNGKey(0), 20))
+        keys = jax.random.split(jax.random.PRNGKey(0), 20)
+        own = jax.vmap(lambda k: gaussian.sample(k, dist["components"][0]))(keys)  # noqa: B023 (called here)
         shares[density] = float(losses.responsibilities(mixture, dist, own, jnp.full(own.shape[:2], 0.05),
                                                         jnp.ones(256))[0])
     assert shares["paper"] > 0.55, shares

@@ -92,7 +92,9 @@ def ref_component_log_prob(kind, kw, raw, action):
     (discrete heads: the nearest bin's log-mass per dimension, less log 2 DELTA for "ball")."""
     raw, action = np.float64(raw), np.float64(action)
     dim = action.shape[-1]
-    sp = lambda x: np.logaddexp(0.0, x)
+    def sp(x):
+        return np.logaddexp(0.0, x)
+
     if kind == "gaussian":
         scale = sp(raw[:, dim:]) * kw["sigma_ini"] / LN2 + 1e-6
         return stats.norm.logpdf(action, raw[:, :dim], scale).sum(-1)
@@ -189,7 +191,7 @@ def test_sample_draws_components_by_selector_weight_and_actions_from_that_compon
             else:
                 c = centres(kw["n_bins"])
                 assert np.all(np.min(np.abs(x[..., None] - c), -1) < 1e-6)
-                log_p = np.float64(mixture.heads[i].bin_log_probs(jax.tree.map(lambda v: v[s], p))
+                log_p = np.float64(mixture.heads[i].bin_log_probs(jax.tree.map(lambda v: v[s], p))  # noqa: B023
                                    if kind == "discrete_gaussian" else p["logits"][s])
                 mean = np.exp(log_p) @ c
             se = np.maximum(x.std(0), 1e-3) / np.sqrt(len(x))
@@ -221,6 +223,7 @@ def test_head_and_mixture_means_match_monte_carlo(seed):
     selector-weighted sum of the head means (and so the average of clipped mixture samples)."""
     import jax
     import jax.numpy as jnp
+
     from hmp.heads import GaussianHead, make_head
     from hmp.mixture import Mixture
     rng = np.random.default_rng(seed)
@@ -232,7 +235,7 @@ def test_head_and_mixture_means_match_monte_carlo(seed):
                                   for h in heads)}
     keys = jax.random.split(jax.random.PRNGKey(seed), 40_000)
     for head, p in zip(heads, params["components"]):
-        raw_samples = np.asarray(jax.vmap(lambda k: head.sample(k, p))(keys))  # [S, 3, D]
+        raw_samples = np.asarray(jax.vmap(lambda k: head.sample(k, p))(keys))  # noqa: B023 (called here); [S, 3, D]
         samples = np.clip(raw_samples, -1.0, 1.0)
         stderr = samples.std(0) / np.sqrt(len(keys)) + 1e-6
         assert np.all(np.abs(np.asarray(head.mean(p)) - samples.mean(0)) < 5 * stderr + 1e-4), type(head).__name__

@@ -15,7 +15,9 @@ def numpy_critic(params: dict, obs: np.ndarray, action: np.ndarray) -> np.ndarra
     h = x @ torso["Dense_0"]["kernel"] + torso["Dense_0"]["bias"]
     mean, var = h.mean(-1, keepdims=True), h.var(-1, keepdims=True)
     h = (h - mean) / np.sqrt(var + 1e-6) * torso["LayerNorm_0"]["scale"] + torso["LayerNorm_0"]["bias"]
-    act = lambda v: np.where(v > 0, v, np.expm1(np.minimum(v, 0)))
+    def act(v):
+        return np.where(v > 0, v, np.expm1(np.minimum(v, 0)))
+
     h = act(h)
     for i in range(1, len([k for k in torso if k.startswith("Dense_")])):
         h = act(h @ torso[f"Dense_{i}"]["kernel"] + torso[f"Dense_{i}"]["bias"])

@@ -17,8 +17,21 @@ from hypothesis import strategies as st
 
 from conftest import TINY
 from hmp.cli import main
-from hmp.config import (COUNT, AgentConfig, CriticConfig, HeadConfig, LearnerConfig, MPOConfig, Range, RunConfig,
-                        SelectorConfig, check_ranges, config_class, is_numeric, ranged)
+from hmp.config import (
+    COUNT,
+    AgentConfig,
+    CriticConfig,
+    HeadConfig,
+    LearnerConfig,
+    MPOConfig,
+    Range,
+    RunConfig,
+    SelectorConfig,
+    check_ranges,
+    config_class,
+    is_numeric,
+    ranged,
+)
 from hmp.loop import MAX_SEEDS
 from hmp.presets import preset
 

@@ -234,8 +234,9 @@ def _markdown(results: dict) -> str:
 
 def add_arguments(parser) -> None:
     """The arguments of ``hmp report``."""
-    parser.add_argument("folder", help="a sweep folder (TASK/VARIANT/seed_S/), a folder of seed_* runs, one run, or a "
-                                       "study file (*.toml, hmp/analysis/study.py: several sweeps as the paper's figures)")
+    parser.add_argument("folder", help="a sweep folder (TASK/VARIANT/seed_S/), a folder of seed_* runs, one run, or "
+                                       "a study file (*.toml, hmp/analysis/study.py: several sweeps as the paper's "
+                                       "figures)")
     parser.add_argument("--out", help=f"report folder (default FOLDER/{REPORT}; for a study file, the file's path "
                                       "without .toml)")
     parser.add_argument("--episode-variant", metavar="NAME",

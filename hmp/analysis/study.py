@@ -55,8 +55,9 @@ import dataclasses
 import json
 import shutil
 import tempfile
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 MARKDOWN, JSON, RECORD = "study.md", "study.json", "record.json"
 
@@ -258,10 +259,11 @@ def _sweep_record(study: Study, sweeps: _Sweeps, name: str) -> dict:
 
 def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: int, reps: int) -> dict:
     """One figure's panels, task tables, comparisons and sweep records."""
+    import pandas as pd
+
     from hmp import run_dir
     from hmp.analysis.curves import plot_panels
     from hmp.analysis.report import task_summaries
-    import pandas as pd
     from hmp.analysis.runs import by_variant
     from hmp.analysis.scores import final_returns, known_maxima, normalize
     from hmp.analysis.usage import plot_usage

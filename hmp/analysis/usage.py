@@ -4,9 +4,9 @@ Four measures from metrics.csv: ``eval_usage_i``, the share of evaluation steps 
 component i was the most probable; ``train_usage_i``, the mean selector probability of component
 i in the learner's batch; ``train_resp_i``, its responsibility, the share of the E-step weight
 that the M-step attributes to it; and ``train_self_i``, the share of its own samples it is
-credited with (drawn as lines: the shares do not add up). A variant gets one panel per measure its rows have: the learner
-columns are absent or empty before learning starts (a short run may have none), and runs older
-than the responsibilities have no ``train_resp`` columns.
+credited with (drawn as lines: the shares do not add up). A variant gets one panel per measure
+its rows have: the learner columns are absent or empty before learning starts (a short run may
+have none), and runs older than the responsibilities have no ``train_resp`` columns.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import difflib
 import importlib
 import os
-from typing import Callable
+from collections.abc import Callable
 
 # Headless machines: no X display for GLFW; rendering (hmp eval --video) goes through EGL or OSMesa.
 os.environ.setdefault("MUJOCO_GL", "egl")

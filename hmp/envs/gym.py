@@ -28,7 +28,6 @@ import numpy as np
 
 from hmp.envs.base import EnvFault, EnvSpec, Step, check_action_bounds, render_gymnasium, rescale, scalar_info
 
-
 _STEP_API = ("step() returned {}; Gymnasium's API (which hmp needs) returns (obs, reward, terminated, truncated, "
              "info), the old Gym API 4 values")
 

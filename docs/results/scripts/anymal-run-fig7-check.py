@@ -31,6 +31,20 @@ from hmp.evaluate import load_saved, run_episodes
 
 FACTORS = ("move", "upright", "steady", "effort", "limits")
 
+
+def recording(policy):
+    """``policy`` that also records, per step, the share of action dimensions at +-1 and the state."""
+    saturated, states = [], []
+
+    def recorded(params, obs, key, t):
+        action, component = policy(params, obs, key, t)
+        saturated.append(np.mean(np.abs(np.asarray(action)) >= 0.99))
+        states.append(obs)
+        return action, component
+
+    return recorded, saturated, states
+
+
 if len(sys.argv) != 2:
     sys.exit(__doc__)
 folder = Path(sys.argv[1])
@@ -40,13 +54,7 @@ for variant in sorted(p.name for p in folder.iterdir() if p.is_dir()):
         seed = int(run.name.removeprefix("seed_"))
         saved = load_saved(run, seed)
         actor, mixture, env = saved.actor, saved.mixture, saved.env
-        mode_policy, saturated, states = actor.make_policy("mode"), [], []
-
-        def recorded(params, obs, key, t):
-            action, component = mode_policy(params, obs, key, t)
-            saturated.append(np.mean(np.abs(np.asarray(action)) >= 0.99))
-            states.append(obs)
-            return action, component
+        recorded, saturated, states = recording(actor.make_policy("mode"))
 
         mode = run_episodes(env, recorded, saved.params, 5, mixture.num_components)
         sampled = run_episodes(env, actor.make_policy("sample"), saved.params, 5, mixture.num_components,
