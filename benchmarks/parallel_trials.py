@@ -13,6 +13,7 @@ Prints the rate of one trial alone, the rate of each of P trials running at once
 throughput ratio P x (rate at once) / (rate alone): about P where the trials do not compete for
 the cores, about 1 where they only share them.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,8 +35,24 @@ def measuring(steps: int) -> list[str]:
 
 
 def _command(args, out: Path) -> list[str]:
-    return [sys.executable, "-m", "hmp.cli", "train", "--env", args.env, "--preset", args.preset, "--seeds", args.seeds,
-            "--steps", str(args.steps), *measuring(args.steps), "--out", str(out), "--no-progress"]
+    return [
+        sys.executable,
+        "-m",
+        "hmp.cli",
+        "train",
+        "--env",
+        args.env,
+        "--preset",
+        args.preset,
+        "--seeds",
+        args.seeds,
+        "--steps",
+        str(args.steps),
+        *measuring(args.steps),
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
 
 
 def _rate(folder: Path) -> float:
@@ -45,14 +62,17 @@ def _rate(folder: Path) -> float:
     with open(run / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     first, last = rows[-2], rows[-1]
-    return (float(last["env_steps"]) - float(first["env_steps"])) / (float(last["wall_time_s"]) -
-                                                                    float(first["wall_time_s"]))
+    return (float(last["env_steps"]) - float(first["env_steps"])) / (
+        float(last["wall_time_s"]) - float(first["wall_time_s"])
+    )
 
 
 def run_trials(args, count: int, root: Path, env: dict) -> list[float]:
     folders = [root / f"trial_{k}" for k in range(count)]
-    processes = [subprocess.Popen(_command(args, f), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                  text=True) for f in folders]
+    processes = [
+        subprocess.Popen(_command(args, f), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        for f in folders
+    ]
     for p in processes:
         _, err = p.communicate()
         if p.returncode:
@@ -70,25 +90,44 @@ def main() -> None:
     parser.add_argument("--json", default="benchmarks/results/parallel_trials.json")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache"),
-                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+        env = dict(
+            os.environ,
+            JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache"),
+            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        )
         run_trials(args, 1, Path(tmp) / "warm-up", env)  # fills the compilation cache
         start = time.perf_counter()
         alone = run_trials(args, 1, Path(tmp) / "alone", env)[0]
         together = run_trials(args, args.parallel, Path(tmp) / "together", env)
         wall = time.perf_counter() - start
     ratio = args.parallel * (sum(together) / len(together)) / alone
-    print(f"{args.preset} on {args.env}, seeds {args.seeds}, {args.steps} env steps ({platform.node()}, "
-          f"{os.cpu_count()} cores)")
+    print(
+        f"{args.preset} on {args.env}, seeds {args.seeds}, {args.steps} env steps ({platform.node()}, "
+        f"{os.cpu_count()} cores)"
+    )
     print(f"one trial alone: {alone:.0f} env steps/s per seed")
     print(f"{args.parallel} trials at once: " + ", ".join(f"{r:.0f}" for r in together) + " env steps/s per seed")
     print(f"total throughput, {args.parallel} at once / one alone: {ratio:.2f}x")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"preset": args.preset, "env": args.env, "seeds": args.seeds, "steps": args.steps,
-                               "machine": platform.node(), "cores": os.cpu_count(), "alone": alone,
-                               "together": together, "parallel": args.parallel, "throughput_ratio": ratio,
-                               "wall_s": wall}, indent=2))
+    out.write_text(
+        json.dumps(
+            {
+                "preset": args.preset,
+                "env": args.env,
+                "seeds": args.seeds,
+                "steps": args.steps,
+                "machine": platform.node(),
+                "cores": os.cpu_count(),
+                "alone": alone,
+                "together": together,
+                "parallel": args.parallel,
+                "throughput_ratio": ratio,
+                "wall_s": wall,
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {out}")
 
 

@@ -13,6 +13,7 @@ environment step). Prints, per agent, environment steps/s over the whole run (st
 compilation and hmp's step-0 evaluation included) and in steady state (after --warmup env steps),
 and the ratios of hmp-nkcd's rates to the others'.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,8 +54,9 @@ class Clock:
 
 
 def run_hmp(name: str, env_name: str, steps: int, warmup: int) -> tuple[float, Clock]:
-    config = RunConfig(env=env_name, preset=name, steps=steps, eval_every=10 * steps, eval_episodes=1,
-                       agent=preset(name))
+    config = RunConfig(
+        env=env_name, preset=name, steps=steps, eval_every=10 * steps, eval_episodes=1, agent=preset(name)
+    )
     clocks = []
 
     def make(env, seed=0, action_repeat=1):  # the first env train() makes is the training env
@@ -76,6 +78,7 @@ def run_hmp(name: str, env_name: str, steps: int, warmup: int) -> tuple[float, C
 
 def run_sac(env_name: str, steps: int, warmup: int, repeat: int, seed: int = 0) -> tuple[float, Clock]:
     import gymnasium as gym  # a core dependency
+
     sbx = require("sbx", "bench", "the SAC side of this benchmark")
 
     class View(gym.Env):
@@ -102,9 +105,11 @@ def run_sac(env_name: str, steps: int, warmup: int, repeat: int, seed: int = 0) 
 
 
 def rates(start: float, clock: Clock) -> dict:
-    return {"total_env_steps_per_s": clock.steps / (clock.last - start),
-            "steady_env_steps_per_s": (clock.steps - clock.mark) / (clock.last - clock.marked_at),
-            "env_steps": clock.steps}
+    return {
+        "total_env_steps_per_s": clock.steps / (clock.last - start),
+        "steady_env_steps_per_s": (clock.steps - clock.mark) / (clock.last - clock.marked_at),
+        "env_steps": clock.steps,
+    }
 
 
 def main() -> None:
@@ -118,30 +123,50 @@ def main() -> None:
     args = parser.parse_args()
     require("sbx", "bench", "the SAC side of this benchmark")  # before any run: a missing extra fails at once
 
-    agents = {"hmp-nkcd": lambda: run_hmp("hmp-nkcd", args.env, args.steps, args.warmup),
-              "hmp mpo": lambda: run_hmp("mpo", args.env, args.steps, args.warmup),
-              "sbx SAC": lambda: run_sac(args.env, args.steps, args.warmup, args.sac_repeat)}
+    agents = {
+        "hmp-nkcd": lambda: run_hmp("hmp-nkcd", args.env, args.steps, args.warmup),
+        "hmp mpo": lambda: run_hmp("mpo", args.env, args.steps, args.warmup),
+        "sbx SAC": lambda: run_sac(args.env, args.steps, args.warmup, args.sac_repeat),
+    }
     runs = {name: [] for name in agents}
     for round_ in range(args.rounds):
         for name, run in agents.items():
             runs[name].append(rates(*run()))
             r = runs[name][-1]
-            print(f"round {round_ + 1} {name:9}: {r['total_env_steps_per_s']:7.1f} env steps/s total, "
-                  f"{r['steady_env_steps_per_s']:7.1f} steady", flush=True)
+            print(
+                f"round {round_ + 1} {name:9}: {r['total_env_steps_per_s']:7.1f} env steps/s total, "
+                f"{r['steady_env_steps_per_s']:7.1f} steady",
+                flush=True,
+            )
 
-    mean = {name: {k: statistics.mean(r[k] for r in rs) for k in ("total_env_steps_per_s", "steady_env_steps_per_s")}
-            for name, rs in runs.items()}
-    print(f"\nmachine: {platform.node()} {platform.processor() or platform.machine()}; env {args.env}, "
-          f"{args.steps} env steps per run, {args.rounds} rounds; SAC action repeat {args.sac_repeat}")
+    mean = {
+        name: {k: statistics.mean(r[k] for r in rs) for k in ("total_env_steps_per_s", "steady_env_steps_per_s")}
+        for name, rs in runs.items()
+    }
+    print(
+        f"\nmachine: {platform.node()} {platform.processor() or platform.machine()}; env {args.env}, "
+        f"{args.steps} env steps per run, {args.rounds} rounds; SAC action repeat {args.sac_repeat}"
+    )
     print(f"{'agent':10} {'total env steps/s':>18} {'steady env steps/s':>19} {'hmp-nkcd / agent (steady)':>26}")
     for name, m in mean.items():
         ratio = mean["hmp-nkcd"]["steady_env_steps_per_s"] / m["steady_env_steps_per_s"]
         print(f"{name:10} {m['total_env_steps_per_s']:18.1f} {m['steady_env_steps_per_s']:19.1f} {ratio:25.2f}x")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"env": args.env, "machine": platform.node(), "steps": args.steps,
-                               "warmup": args.warmup, "sac_action_repeat": args.sac_repeat, "runs": runs,
-                               "mean": mean}, indent=2))
+    out.write_text(
+        json.dumps(
+            {
+                "env": args.env,
+                "machine": platform.node(),
+                "steps": args.steps,
+                "warmup": args.warmup,
+                "sac_action_repeat": args.sac_repeat,
+                "runs": runs,
+                "mean": mean,
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {out}")
 
 

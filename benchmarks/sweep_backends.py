@@ -13,6 +13,7 @@ half of its run, as in parallel_trials.py), and the throughput of each against o
 On a cluster with more cores than one trial uses, Ray's ratio is what a sweep gains; on this
 2-core VM the trials share the cores, as with --parallel.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,9 +33,25 @@ from hmp.run_dir import slug
 
 def run_sweep(args, out: Path, backend: list[str], env: dict) -> tuple[float, list[float]]:
     """(wall seconds, steady rate of each trial) of one sweep run to its end."""
-    command = [sys.executable, "-m", "hmp.cli", "sweep", args.experiment, "--tasks", args.env, "--seeds", args.seeds,
-               "--steps", str(args.steps), "--variants", *args.variants, "--out", str(out), *measuring(args.steps),
-               *backend]
+    command = [
+        sys.executable,
+        "-m",
+        "hmp.cli",
+        "sweep",
+        args.experiment,
+        "--tasks",
+        args.env,
+        "--seeds",
+        args.seeds,
+        "--steps",
+        str(args.steps),
+        "--variants",
+        *args.variants,
+        "--out",
+        str(out),
+        *measuring(args.steps),
+        *backend,
+    ]
     start = time.perf_counter()
     done = subprocess.run(command, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - start
@@ -55,31 +72,56 @@ def main() -> None:
     parser.add_argument("--json", default="benchmarks/results/sweep_backends.json")
     args = parser.parse_args()
     count = len(args.variants)
-    backends = {"one at a time": ["--parallel", "1"], f"--parallel {count}": ["--parallel", str(count)],
-                "ray local": ["--ray-address", "local", "--cpus-per-trial", str(args.cpus_per_trial)]}
+    backends = {
+        "one at a time": ["--parallel", "1"],
+        f"--parallel {count}": ["--parallel", str(count)],
+        "ray local": ["--ray-address", "local", "--cpus-per-trial", str(args.cpus_per_trial)],
+    }
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache"),
-                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+        env = dict(
+            os.environ,
+            JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache"),
+            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        )
         run_sweep(args, Path(tmp) / "warm-up", ["--parallel", "1"], env)
         for k, (name, backend) in enumerate(backends.items()):
             wall, rates = run_sweep(args, Path(tmp) / f"sweep_{k}", backend, env)
             results[name] = {"wall_s": wall, "rates": rates}
     base = results["one at a time"]
-    print(f"{args.experiment} {' '.join(args.variants)} on {args.env}, seeds {args.seeds}, {args.steps} env steps "
-          f"({platform.node()}, {os.cpu_count()} cores)")
+    print(
+        f"{args.experiment} {' '.join(args.variants)} on {args.env}, seeds {args.seeds}, {args.steps} env steps "
+        f"({platform.node()}, {os.cpu_count()} cores)"
+    )
     for name, r in results.items():
         r["wall_ratio"] = base["wall_s"] / r["wall_s"]
         # Trials' worth of progress per unit time: each trial's rate as a share of its rate alone, summed.
         r["throughput_ratio"] = sum(x / alone for x, alone in zip(r["rates"], base["rates"])) / (
-            1 if name != "one at a time" else count)
-        print(f"{name:>14}: sweep {r['wall_s']:.0f} s ({r['wall_ratio']:.2f}x one at a time); steady rates "
-              + ", ".join(f"{x:.0f}" for x in r["rates"]) + f" env steps/s per seed; throughput {r['throughput_ratio']:.2f}x")
+            1 if name != "one at a time" else count
+        )
+        print(
+            f"{name:>14}: sweep {r['wall_s']:.0f} s ({r['wall_ratio']:.2f}x one at a time); steady rates "
+            + ", ".join(f"{x:.0f}" for x in r["rates"])
+            + f" env steps/s per seed; throughput {r['throughput_ratio']:.2f}x"
+        )
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"experiment": args.experiment, "variants": args.variants, "env": args.env,
-                               "seeds": args.seeds, "steps": args.steps, "cpus_per_trial": args.cpus_per_trial,
-                               "machine": platform.node(), "cores": os.cpu_count(), "backends": results}, indent=2))
+    out.write_text(
+        json.dumps(
+            {
+                "experiment": args.experiment,
+                "variants": args.variants,
+                "env": args.env,
+                "seeds": args.seeds,
+                "steps": args.steps,
+                "cpus_per_trial": args.cpus_per_trial,
+                "machine": platform.node(),
+                "cores": os.cpu_count(),
+                "backends": results,
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {out}")
 
 

@@ -8,6 +8,7 @@ and prints them, or saves them to actions.npy. Rescale the actions to your robot
 simulator's bounds. Anything wrong (a missing or damaged file, observations of another width)
 is one line on stderr and exit status 2.
 """
+
 import hashlib
 import json
 import sys

@@ -18,4 +18,8 @@ def elu(x: jax.Array) -> jax.Array:
 
 # In this order: hmp/random_mixture.py draws an index into it.
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
-    "elu": elu, "leaky_relu": jax.nn.leaky_relu, "tanh": jnp.tanh, "relu": jax.nn.relu}
+    "elu": elu,
+    "leaky_relu": jax.nn.leaky_relu,
+    "tanh": jnp.tanh,
+    "relu": jax.nn.relu,
+}

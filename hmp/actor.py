@@ -1,4 +1,5 @@
 """Acting: the target policy picks actions and records the behaviour log-density for Retrace."""
+
 from __future__ import annotations
 
 import dataclasses

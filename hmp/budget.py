@@ -15,6 +15,7 @@ needs at least this much.
 
 Everything per seed (``--seeds`` trains S copies).
 """
+
 from __future__ import annotations
 
 import math
@@ -35,8 +36,9 @@ def _mlp(sizes: list[int]) -> int:
 def estimate(config: RunConfig, obs_dim: int, action_dim: int) -> dict[str, float]:
     """Bytes per part of one seed, keyed by what drives the part (see the module docstring)."""
     agent, lp = config.agent, config.agent.learner
-    heads = [make_head(h.kind, action_dim, sigma_ini=h.sigma_ini, c_ini=h.c_ini, n_bins=h.n_bins)
-             for h in agent.components]
+    heads = [
+        make_head(h.kind, action_dim, sigma_ini=h.sigma_ini, c_ini=h.c_ini, n_bins=h.n_bins) for h in agent.components
+    ]
     policy = sum(_mlp([obs_dim, *h.layers, head.raw_size()]) for h, head in zip(agent.components, heads))
     components = len(agent.components)
     selector = _mlp([obs_dim, *agent.selector.layers, components]) if agent.selector.conditional else components
@@ -46,15 +48,19 @@ def estimate(config: RunConfig, obs_dim: int, action_dim: int) -> dict[str, floa
     widest_critic = max(agent.critic.layers)
     policy_activations = states * sum(sum(h.layers) + head.raw_size() for h, head in zip(agent.components, heads))
     return {
-        "the policy's parameters and activations (agent.components: their layers and number)":
-            FLOAT * (POLICY_COPIES * (policy + selector) + policy_activations),
+        "the policy's parameters and activations (agent.components: their layers and number)": FLOAT
+        * (POLICY_COPIES * (policy + selector) + policy_activations),
         "the critic's parameters (agent.critic.layers)": FLOAT * CRITIC_COPIES * critic,
-        "the replay (agent.learner.replay_capacity, steps)":
-            FLOAT * transition * min(lp.replay_capacity, math.ceil(config.steps / config.action_repeat)),
+        "the replay (agent.learner.replay_capacity, steps)": FLOAT
+        * transition
+        * min(lp.replay_capacity, math.ceil(config.steps / config.action_repeat)),
         "the learner's per-update arrays (agent.learner.batch_size, agent.mpo.num_samples, agent.critic.layers, "
-        "agent.learner.updates_per_call)":
-            FLOAT * (lp.updates_per_call * states * transition + agent.mpo.num_samples * states * widest_critic
-                     + agent.mpo.num_samples * states * action_dim * components),
+        "agent.learner.updates_per_call)": FLOAT
+        * (
+            lp.updates_per_call * states * transition
+            + agent.mpo.num_samples * states * widest_critic
+            + agent.mpo.num_samples * states * action_dim * components
+        ),
     }
 
 
@@ -78,6 +84,8 @@ def check(config: RunConfig, obs_dim: int, action_dim: int, seeds: int = 1, memo
     if need > memory:
         largest = max(parts, key=parts.get)
         each = f" for {seeds} seeds" if seeds > 1 else ""
-        raise ValueError(f"this config needs at least {need / 2**30:.1f} GiB of memory{each}, more than the "
-                         f"{memory / 2**30:.1f} GiB here; most of it ({parts[largest] / 2**30:.1f} GiB) is {largest}: "
-                         "lower them")
+        raise ValueError(
+            f"this config needs at least {need / 2**30:.1f} GiB of memory{each}, more than the "
+            f"{memory / 2**30:.1f} GiB here; most of it ({parts[largest] / 2**30:.1f} GiB) is {largest}: "
+            "lower them"
+        )

@@ -45,6 +45,7 @@ brings many dependencies for nothing this run needs. The meta part is JSON insid
 because numpy's PCG64 state holds 128-bit integers that msgpack cannot, and JSON keeps floats
 (NaN included) exact.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -112,11 +113,14 @@ def _split_loop(data: dict) -> tuple[Counters, Progress]:
     unknown = set(data) - counters - progress
     if unknown:
         raise TypeError(f"unknown loop field {sorted(unknown)[0]!r}")
-    return (Counters(**{k: v for k, v in data.items() if k in counters}),
-            Progress(**{k: v for k, v in data.items() if k in progress}))
+    return (
+        Counters(**{k: v for k, v in data.items() if k in counters}),
+        Progress(**{k: v for k, v in data.items() if k in progress}),
+    )
 
 
 # ----- the file ----------------------------------------------------------------------------------
+
 
 def encode(tree: dict) -> bytes:
     return FRAMING.encode(tree)
@@ -176,8 +180,10 @@ def check_group_folders(group: Path) -> None:
     missing = [name for name in folders if not (Path(group) / name).is_dir()]
     if missing:
         one = len(missing) == 1
-        raise CheckpointError(f"{group} was checkpointed as a group of {', '.join(folders)}, but {', '.join(missing)} "
-                              f"{'is' if one else 'are'} missing; put {'it' if one else 'them'} back to resume the group")
+        raise CheckpointError(
+            f"{group} was checkpointed as a group of {', '.join(folders)}, but {', '.join(missing)} "
+            f"{'is' if one else 'are'} missing; put {'it' if one else 'them'} back to resume the group"
+        )
 
 
 def recover_group(runs: list[Path]) -> None:
@@ -227,13 +233,18 @@ class Checkpoint:
         for (where, saved), reference in zip(leaves, jax.tree.leaves(template), strict=True):
             saved = np.asarray(saved)
             if saved.shape != reference.shape or saved.dtype != reference.dtype:
-                raise CheckpointError(f"{self.where} does not fit this config: learner{jax.tree_util.keystr(where)} "
-                                      f"is {saved.dtype}{list(saved.shape)}, expected "
-                                      f"{reference.dtype}{list(reference.shape)}")
+                raise CheckpointError(
+                    f"{self.where} does not fit this config: learner{jax.tree_util.keystr(where)} "
+                    f"is {saved.dtype}{list(saved.shape)}, expected "
+                    f"{reference.dtype}{list(reference.shape)}"
+                )
         state = jax.tree.map(jnp.array, state)  # fresh device buffers (the learner step donates them)
         size = int(self.replay.get("size", -1))
-        if not 0 <= size <= replay.capacity or "cursor" not in self.replay or any(
-                np.shape(self.replay.get(f)) != (size,) + v.shape[1:] for f, v in replay.data.items()):
+        if (
+            not 0 <= size <= replay.capacity
+            or "cursor" not in self.replay
+            or any(np.shape(self.replay.get(f)) != (size,) + v.shape[1:] for f, v in replay.data.items())
+        ):
             raise CheckpointError(f"{self.where}: the replay buffer does not fit this config")
         try:
             counters, progress = _split_loop(self.meta["loop"])
@@ -247,8 +258,9 @@ class Checkpoint:
         except (KeyError, TypeError, ValueError) as error:
             raise CheckpointError(f"{self.where}: unusable loop or random state ({error!r})") from None
         if obs is not None and obs.shape != (replay.data["obs"].shape[1],):
-            raise CheckpointError(f"{self.where}: its observation has shape {list(obs.shape)}, expected "
-                                  f"[{replay.data['obs'].shape[1]}]")
+            raise CheckpointError(
+                f"{self.where}: its observation has shape {list(obs.shape)}, expected [{replay.data['obs'].shape[1]}]"
+            )
         replay.restore(self.replay)
         return state, act_key, counters, progress, obs
 
@@ -273,19 +285,40 @@ def non_finite_leaf(state) -> str | None:
     """Where a learner state holds a NaN or Inf: the path of its first such leaf as the checkpoint
     saves it (``['duals']['temperature']``), None where every leaf is finite."""
     learner = flax.serialization.to_state_dict(jax.device_get(state))
-    bad = [jax.tree_util.keystr(where) for where, leaf in jax.tree_util.tree_leaves_with_path(learner)
-           if np.issubdtype(np.asarray(leaf).dtype, np.floating) and not np.isfinite(leaf).all()]
+    bad = [
+        jax.tree_util.keystr(where)
+        for where, leaf in jax.tree_util.tree_leaves_with_path(learner)
+        if np.issubdtype(np.asarray(leaf).dtype, np.floating) and not np.isfinite(leaf).all()
+    ]
     return bad[0] if bad else None
 
 
-def capture(config: RunConfig, state, act_key, replay, rng: np.random.Generator, env, eval_env,
-            counters: Counters, progress: Progress, obs: np.ndarray | None = None, finished: bool = False) -> dict:
+def capture(
+    config: RunConfig,
+    state,
+    act_key,
+    replay,
+    rng: np.random.Generator,
+    env,
+    eval_env,
+    counters: Counters,
+    progress: Progress,
+    obs: np.ndarray | None = None,
+    finished: bool = False,
+) -> dict:
     """The tree ``save`` writes; ``obs`` [O] is the observation acted on next where the episode is
     under way (an environment that ``resumes_mid_episode``), None between episodes."""
     learner = flax.serialization.to_state_dict(jax.device_get(state))
-    meta = {"format": FORMAT_VERSION, "finished": finished, "config": to_dict(config),
-            "loop": _loop_map(counters, progress), "numpy_rng": rng.bit_generator.state,
-            "act_key": np.asarray(act_key).tolist(), "env": env.get_state(), "eval_env": eval_env.get_state(),
-            "obs": None if obs is None else np.asarray(obs).tolist(),
-            "versions": {"jax": jax.__version__, "flax": flax.__version__, "numpy": np.__version__}}
+    meta = {
+        "format": FORMAT_VERSION,
+        "finished": finished,
+        "config": to_dict(config),
+        "loop": _loop_map(counters, progress),
+        "numpy_rng": rng.bit_generator.state,
+        "act_key": np.asarray(act_key).tolist(),
+        "env": env.get_state(),
+        "eval_env": eval_env.get_state(),
+        "obs": None if obs is None else np.asarray(obs).tolist(),
+        "versions": {"jax": jax.__version__, "flax": flax.__version__, "numpy": np.__version__},
+    }
     return {"meta": json.dumps(meta), "learner": learner, "replay": replay.state()}

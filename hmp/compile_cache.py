@@ -6,6 +6,7 @@ shape) reads the compiled programs back. The folder: ``HMP_COMPILE_CACHE`` if se
 turns the cache off), else ``$XDG_CACHE_HOME/hmp/jax`` (``~/.cache/hmp/jax``). A cache folder
 already chosen through JAX's own ``JAX_COMPILATION_CACHE_DIR`` is left as it is.
 """
+
 from __future__ import annotations
 
 import os
@@ -26,6 +27,7 @@ def enable() -> Path | None:
     """Point JAX's persistent cache at ``cache_folder()``; returns the folder in use (None: off).
     A folder that cannot be made leaves the cache off: compiling again is slower, never wrong."""
     import jax
+
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
     folder = cache_folder()

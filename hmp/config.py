@@ -14,6 +14,7 @@ The ``--set`` overrides and profiles are in hmp/overrides.py; the named presets 
 Where the paper is silent the values are the reference MPO defaults (docs/DESIGN.md lists them);
 each deviation says why next to the field. ``docs/CONFIG.md`` lists the choices in one place.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -87,8 +88,10 @@ def config_class(cls):
     hints = typing.get_type_hints(cls)
     for field in dataclasses.fields(cls):
         if is_numeric(hints[field.name]) and not isinstance(field.metadata.get("range"), Range):
-            raise TypeError(f"{cls.__name__}.{field.name}: a numeric config field declares its range "
-                            "(= ranged(default, Range(...)))")
+            raise TypeError(
+                f"{cls.__name__}.{field.name}: a numeric config field declares its range "
+                "(= ranged(default, Range(...)))"
+            )
     return cls
 
 
@@ -242,16 +245,23 @@ class RunConfig:
         if self.eval_action not in EVAL_ACTIONS:
             raise ValueError(f"unknown eval_action {self.eval_action!r}; choose from {', '.join(EVAL_ACTIONS)}")
         if self.action_repeat > self.steps:
-            raise ValueError(f"action_repeat must be in [1, {self.steps}] (steps: one agent step is action_repeat "
-                             f"env steps), got {self.action_repeat}")
+            raise ValueError(
+                f"action_repeat must be in [1, {self.steps}] (steps: one agent step is action_repeat "
+                f"env steps), got {self.action_repeat}"
+            )
         # A Retrace sequence is retrace_steps stored agent steps; sampling starts at min_replay of them.
         learner, agent_steps = self.agent.learner, math.ceil(self.steps / self.action_repeat)
-        limits = {"learner.min_replay": learner.min_replay, "learner.replay_capacity": learner.replay_capacity,
-                  "the run's agent steps, steps / action_repeat": agent_steps}
+        limits = {
+            "learner.min_replay": learner.min_replay,
+            "learner.replay_capacity": learner.replay_capacity,
+            "the run's agent steps, steps / action_repeat": agent_steps,
+        }
         name, bound = min(limits.items(), key=lambda item: item[1])
         if self.agent.critic.retrace_steps > bound:
-            raise ValueError(f"agent.critic.retrace_steps must be in [1, {bound}] (at most {name}: a Retrace "
-                             f"sequence is that many stored agent steps), got {self.agent.critic.retrace_steps}")
+            raise ValueError(
+                f"agent.critic.retrace_steps must be in [1, {bound}] (at most {name}: a Retrace "
+                f"sequence is that many stored agent steps), got {self.agent.critic.retrace_steps}"
+            )
 
 
 def check_ranges(node, where: str = "") -> None:
@@ -266,7 +276,7 @@ def check_ranges(node, where: str = "") -> None:
             for i, item in enumerate(value):
                 check_ranges(item, f"{path}.{i}.")
         else:
-            for number in (value if isinstance(value, tuple) else (value,)):
+            for number in value if isinstance(value, tuple) else (value,):
                 if isinstance(number, numbers.Real) and not isinstance(number, bool):
                     allowed = field.metadata["range"]
                     if number not in allowed:
@@ -280,6 +290,7 @@ def _check_activation(what: str, activation: str) -> None:
 
 
 # ----- (de)serialisation ------------------------------------------------------------------------
+
 
 def to_dict(config) -> dict:
     """Plain JSON-ready data (tuples become lists)."""

@@ -1,5 +1,6 @@
 """Evaluation episodes, acting by one of the rules of ``Actor.make_policy`` (mode, mean, sample),
 and a run folder's saved policy loaded to act (``load_saved``)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -21,6 +22,7 @@ from hmp.networks import Policy, build_networks
 class SavedAgent:
     """A finished run's policy with a fresh environment of its task: what ``hmp eval``, the
     Figure 2 episode view and analysis scripts act with."""
+
     config: RunConfig
     env: Env  # seeded with the ``seed`` given to load_saved
     mixture: Mixture
@@ -78,12 +80,15 @@ def cap_note(config: RunConfig, spec) -> str | None:
     """The line that says the evaluation episodes are cut (``episode_cap``), where they are."""
     if episode_cap(config, spec) is None:
         return None
-    return (f"hmp: note: {spec.name} has no time limit; evaluation episodes end after eval_max_steps="
-            f"{config.eval_max_steps} agent steps where it does not end them itself (--set eval_max_steps=N)")
+    return (
+        f"hmp: note: {spec.name} has no time limit; evaluation episodes end after eval_max_steps="
+        f"{config.eval_max_steps} agent steps where it does not end them itself (--set eval_max_steps=N)"
+    )
 
 
-def run_episodes(env, policy, params, episodes: int, num_components: int, key=None,
-                 max_steps: int | None = None) -> EvalResult:
+def run_episodes(
+    env, policy, params, episodes: int, num_components: int, key=None, max_steps: int | None = None
+) -> EvalResult:
     """``episodes`` episodes acting with ``policy(params, obs, key, t) -> (action, component)``,
     t counting the agent steps of this call (a sampling policy folds it into ``key``); each ends
     where the environment ends it or after ``max_steps`` agent steps (``episode_cap``)."""
@@ -107,6 +112,10 @@ def run_episodes(env, policy, params, episodes: int, num_components: int, key=No
         lengths.append(t - start)
         if succeeded is not None:
             successes.append(float(succeeded))
-    return EvalResult(returns, component_usage(components, num_components),
-                      float(np.mean(successes)) if successes else None,
-                      {name: float(np.mean(values)) for name, values in info.items()}, lengths)
+    return EvalResult(
+        returns,
+        component_usage(components, num_components),
+        float(np.mean(successes)) if successes else None,
+        {name: float(np.mean(values)) for name, values in info.items()},
+        lengths,
+    )

@@ -9,6 +9,7 @@ The comparisons follow the paper: a diverse mixture against the homogeneous RHPO
 with MPO parameters (four standard Gaussians: the same capacity without the diversity) and
 against each of its components alone.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -48,13 +49,20 @@ class Experiment:
 
     def agent(self, variant: str) -> AgentConfig:
         if variant not in self.variants:
-            raise ValueError(f"experiment {self.name}: unknown variant {variant!r}; "
-                             f"choose from {', '.join(self.variants)}")
+            raise ValueError(
+                f"experiment {self.name}: unknown variant {variant!r}; choose from {', '.join(self.variants)}"
+            )
         entry = self.variants[variant]
         return entry if isinstance(entry, AgentConfig) else entry()
 
-    def trials(self, tasks: str | Sequence[str], seeds: Sequence[int], steps: int,
-               overrides: Sequence[str] = (), variants: Sequence[str] | None = None) -> list[Trial]:
+    def trials(
+        self,
+        tasks: str | Sequence[str],
+        seeds: Sequence[int],
+        steps: int,
+        overrides: Sequence[str] = (),
+        variants: Sequence[str] | None = None,
+    ) -> list[Trial]:
         """One validated Trial per (task, variant), tasks outer; ``variants`` picks a subset.
 
         ``overrides`` are ``key=value`` strings (overrides.apply_overrides) applied to every trial;
@@ -92,6 +100,7 @@ def _check_distinct(what: str, items: tuple) -> None:
 
 # ----- building blocks --------------------------------------------------------------------------
 
+
 def _agent(*components: HeadConfig) -> AgentConfig:
     return AgentConfig(components=components)
 
@@ -108,15 +117,21 @@ def _variation(field: str, values: Sequence, label: Callable[[object], str]) -> 
 
 def _tiny(*components: HeadConfig) -> AgentConfig:
     """Small networks and batches (like tests/conftest.py TINY): a sweep that runs in seconds."""
-    return AgentConfig(components=tuple(dataclasses.replace(h, layers=(16,)) for h in components),
-                       selector=SelectorConfig(layers=(16,)), critic=CriticConfig(layers=(32, 32)),
-                       mpo=MPOConfig(num_samples=4),
-                       learner=LearnerConfig(batch_size=8, min_replay=200, updates_per_call=4))
+    return AgentConfig(
+        components=tuple(dataclasses.replace(h, layers=(16,)) for h in components),
+        selector=SelectorConfig(layers=(16,)),
+        critic=CriticConfig(layers=(32, 32)),
+        mpo=MPOConfig(num_samples=4),
+        learner=LearnerConfig(batch_size=8, min_replay=200, updates_per_call=4),
+    )
 
 
 _NKCD = preset("hmp-nkcd")
-_NARROW, _BANG_BANG, _FINE_BINS = (HeadConfig("gaussian", sigma_ini=0.3), HeadConfig("categorical", n_bins=2),
-                                   HeadConfig("categorical", n_bins=9))
+_NARROW, _BANG_BANG, _FINE_BINS = (
+    HeadConfig("gaussian", sigma_ini=0.3),
+    HeadConfig("categorical", n_bins=2),
+    HeadConfig("categorical", n_bins=9),
+)
 
 # Poor by construction: the three are frozen at their initial distribution (Adam moves a weight by
 # about the learning rate per update, so 1e-7 changes nothing over a run) and each fails differently.
@@ -141,51 +156,102 @@ def _credit(agent: AgentConfig, credit: str, support: str = "exact") -> AgentCon
 
 
 _EXPERIMENTS = (
-    Experiment("nc", "Section 5.2, Figure 3: a narrow Gaussian (sigma 0.3) with a bang-bang categorical "
-                     "(2 bins), and the Gaussian replaced by a fine categorical (9 bins)",
-               {"hmp-nc": _agent(_NARROW, _BANG_BANG), "hmp-cc": _agent(_FINE_BINS, _BANG_BANG),
-                "rhpo": preset("rhpo"),
-                **_alone({"gaussian-0.3": _NARROW, "categorical-2": _BANG_BANG, "categorical-9": _FINE_BINS})}),
-    Experiment("nkcd", "Section 5.2, Figure 4: Gaussian, Kumaraswamy, Categorical and Discrete Gaussian, "
-                       "their mixture, RHPO and DDPG",
-               {"hmp-nkcd": _NKCD, "rhpo": preset("rhpo"), "ddpg": lambda: preset("ddpg"),
-                **_alone({head.kind: head for head in PRESETS["hmp-nkcd"]})}),
-    Experiment("random", "Section 5.2, Figure 5: ten mixtures of 10 random components "
-                         "(hmp-random:seed=0..9) against RHPO",
-               {**{f"random-s{s}": preset(f"hmp-random:seed={s}") for s in range(10)}, "rhpo": preset("rhpo")}),
-    Experiment("sigma", "Section 5.3, Figure 7 row 1: Gaussian initial scale sigma_ini in {0.3, 1, 3}",
-               _variation("sigma_ini", (0.3, 1.0, 3.0), lambda v: f"sigma-{v}")),
-    Experiment("layers", "Section 5.3, Figure 7 row 2: policy layers [20], [200], [200, 200]",
-               _variation("layers", ((20,), (200,), (200, 200)), lambda v: "layers-" + "x".join(map(str, v)))),
-    Experiment("activations", "Section 5.3, Figure 7 row 3: policy activations ELU, Leaky ReLU, tanh",
-               _variation("activation", ("elu", "leaky_relu", "tanh"), str)),
-    Experiment("learning_rates", "Section 5.3, Figure 7 row 4: policy learning rates 2 x {1e-5, 1e-4, 1e-3}",
-               _variation("learning_rate", (2e-5, 2e-4, 2e-3), lambda v: f"lr-{v:g}")),
-    Experiment("unconditional", "beyond the paper: hmp-nkcd with a state-independent selector (free logits) "
-                                "against the state-conditional one, and RHPO",
-               {"hmp-nkcd": _NKCD,
-                "hmp-nkcd-unconditional": dataclasses.replace(
-                    _NKCD, selector=dataclasses.replace(_NKCD.selector, conditional=False)),
-                "rhpo": preset("rhpo")}),
-    Experiment("distractors", "beyond the paper: hmp-nkcd with and without three frozen, useless components "
-                              "(experiments.DISTRACTORS): the selector has to learn to ignore them",
-               {"hmp-nkcd": _NKCD, "hmp-nkcd-distractors": dataclasses.replace(
-                   _NKCD, components=_NKCD.components + DISTRACTORS)}),
-    Experiment("guard", "a standard Gaussian beside a component that cannot learn (frozen at its initial, "
-                        "uniform distribution): the mixture should learn as the Gaussian alone (mpo) does; "
-                        "under each credit assignment (docs/ALGORITHM.md)",
-               {"guard-kumaraswamy": _agent(HeadConfig(), _FROZEN_KUMARASWAMY),
-                "guard-categorical": _agent(HeadConfig(), _FROZEN_CATEGORICAL),
-                "guard-kumaraswamy-mixture": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture"),
-                "guard-kumaraswamy-clip": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture", "clip"),
-                "mpo": preset("mpo")}),
-    Experiment("credit", "hmp-nkcd under each credit assignment: per component (the default), by posterior "
-                         "share of mixture samples (paper Eq. 8), and Eq. 8 with every action clipped into "
-                         "the Kumaraswamy's support",
-               {"hmp-nkcd": _NKCD, "hmp-nkcd-mixture": _credit(_NKCD, "mixture"),
-                "hmp-nkcd-clip": _credit(_NKCD, "mixture", "clip")}),
-    Experiment("smoke", "mpo and hmp-nc with tiny networks and batches: tries a sweep in seconds",
-               {"mpo": _tiny(*PRESETS["mpo"]), "hmp-nc": _tiny(*PRESETS["hmp-nc"])}),
+    Experiment(
+        "nc",
+        "Section 5.2, Figure 3: a narrow Gaussian (sigma 0.3) with a bang-bang categorical "
+        "(2 bins), and the Gaussian replaced by a fine categorical (9 bins)",
+        {
+            "hmp-nc": _agent(_NARROW, _BANG_BANG),
+            "hmp-cc": _agent(_FINE_BINS, _BANG_BANG),
+            "rhpo": preset("rhpo"),
+            **_alone({"gaussian-0.3": _NARROW, "categorical-2": _BANG_BANG, "categorical-9": _FINE_BINS}),
+        },
+    ),
+    Experiment(
+        "nkcd",
+        "Section 5.2, Figure 4: Gaussian, Kumaraswamy, Categorical and Discrete Gaussian, their mixture, RHPO and DDPG",
+        {
+            "hmp-nkcd": _NKCD,
+            "rhpo": preset("rhpo"),
+            "ddpg": lambda: preset("ddpg"),
+            **_alone({head.kind: head for head in PRESETS["hmp-nkcd"]}),
+        },
+    ),
+    Experiment(
+        "random",
+        "Section 5.2, Figure 5: ten mixtures of 10 random components (hmp-random:seed=0..9) against RHPO",
+        {**{f"random-s{s}": preset(f"hmp-random:seed={s}") for s in range(10)}, "rhpo": preset("rhpo")},
+    ),
+    Experiment(
+        "sigma",
+        "Section 5.3, Figure 7 row 1: Gaussian initial scale sigma_ini in {0.3, 1, 3}",
+        _variation("sigma_ini", (0.3, 1.0, 3.0), lambda v: f"sigma-{v}"),
+    ),
+    Experiment(
+        "layers",
+        "Section 5.3, Figure 7 row 2: policy layers [20], [200], [200, 200]",
+        _variation("layers", ((20,), (200,), (200, 200)), lambda v: "layers-" + "x".join(map(str, v))),
+    ),
+    Experiment(
+        "activations",
+        "Section 5.3, Figure 7 row 3: policy activations ELU, Leaky ReLU, tanh",
+        _variation("activation", ("elu", "leaky_relu", "tanh"), str),
+    ),
+    Experiment(
+        "learning_rates",
+        "Section 5.3, Figure 7 row 4: policy learning rates 2 x {1e-5, 1e-4, 1e-3}",
+        _variation("learning_rate", (2e-5, 2e-4, 2e-3), lambda v: f"lr-{v:g}"),
+    ),
+    Experiment(
+        "unconditional",
+        "beyond the paper: hmp-nkcd with a state-independent selector (free logits) "
+        "against the state-conditional one, and RHPO",
+        {
+            "hmp-nkcd": _NKCD,
+            "hmp-nkcd-unconditional": dataclasses.replace(
+                _NKCD, selector=dataclasses.replace(_NKCD.selector, conditional=False)
+            ),
+            "rhpo": preset("rhpo"),
+        },
+    ),
+    Experiment(
+        "distractors",
+        "beyond the paper: hmp-nkcd with and without three frozen, useless components "
+        "(experiments.DISTRACTORS): the selector has to learn to ignore them",
+        {
+            "hmp-nkcd": _NKCD,
+            "hmp-nkcd-distractors": dataclasses.replace(_NKCD, components=_NKCD.components + DISTRACTORS),
+        },
+    ),
+    Experiment(
+        "guard",
+        "a standard Gaussian beside a component that cannot learn (frozen at its initial, "
+        "uniform distribution): the mixture should learn as the Gaussian alone (mpo) does; "
+        "under each credit assignment (docs/ALGORITHM.md)",
+        {
+            "guard-kumaraswamy": _agent(HeadConfig(), _FROZEN_KUMARASWAMY),
+            "guard-categorical": _agent(HeadConfig(), _FROZEN_CATEGORICAL),
+            "guard-kumaraswamy-mixture": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture"),
+            "guard-kumaraswamy-clip": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture", "clip"),
+            "mpo": preset("mpo"),
+        },
+    ),
+    Experiment(
+        "credit",
+        "hmp-nkcd under each credit assignment: per component (the default), by posterior "
+        "share of mixture samples (paper Eq. 8), and Eq. 8 with every action clipped into "
+        "the Kumaraswamy's support",
+        {
+            "hmp-nkcd": _NKCD,
+            "hmp-nkcd-mixture": _credit(_NKCD, "mixture"),
+            "hmp-nkcd-clip": _credit(_NKCD, "mixture", "clip"),
+        },
+    ),
+    Experiment(
+        "smoke",
+        "mpo and hmp-nc with tiny networks and batches: tries a sweep in seconds",
+        {"mpo": _tiny(*PRESETS["mpo"]), "hmp-nc": _tiny(*PRESETS["hmp-nc"])},
+    ),
 )
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in _EXPERIMENTS}
 

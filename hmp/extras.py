@@ -1,5 +1,6 @@
 """Optional dependencies: each feature beyond the core imports its packages through ``require``,
 so a missing one is one line naming the ``pip install`` that brings it (exit status 2)."""
+
 from __future__ import annotations
 
 import importlib

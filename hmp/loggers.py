@@ -7,6 +7,7 @@ offline unless ``WANDB_MODE`` says otherwise, in ``<run>/wandb``, with the run's
 resume the rows from the checkpoint on are sent again (TensorBoard then shows those steps twice;
 the CSV is rewritten to hold each once).
 """
+
 from __future__ import annotations
 
 import math
@@ -19,8 +20,11 @@ from hmp.extras import require
 
 
 def _scalars(row: dict) -> dict[str, float]:
-    return {k: float(v) for k, v in row.items()
-            if k != "env_steps" and isinstance(v, (int, float, np.number)) and math.isfinite(float(v))}
+    return {
+        k: float(v)
+        for k, v in row.items()
+        if k != "env_steps" and isinstance(v, (int, float, np.number)) and math.isfinite(float(v))
+    }
 
 
 def _import(name: str):
@@ -52,9 +56,16 @@ class TensorBoard:
                 counts = np.asarray(usage, np.float64)
                 index = np.arange(len(counts), dtype=np.float64)
                 self._writer.add_histogram_raw(
-                    measure, min=0.0, max=float(len(counts) - 1), num=float(counts.sum()),
-                    sum=float(index @ counts), sum_squares=float(index**2 @ counts),
-                    bucket_limits=(index + 0.5).tolist(), bucket_counts=counts.tolist(), global_step=step)
+                    measure,
+                    min=0.0,
+                    max=float(len(counts) - 1),
+                    num=float(counts.sum()),
+                    sum=float(index @ counts),
+                    sum_squares=float(index**2 @ counts),
+                    bucket_limits=(index + 0.5).tolist(),
+                    bucket_counts=counts.tolist(),
+                    global_step=step,
+                )
         self._writer.flush()  # evaluations are rare: nothing waits in a buffer when the run stops
 
     def close(self) -> None:
@@ -68,10 +79,16 @@ class WandB:
 
     def __init__(self, run: Path, config):
         from hmp.config import to_dict
+
         wandb = _import("wandb")
-        self._run = wandb.init(project=os.environ.get("WANDB_PROJECT", "hmp"), dir=str(run),
-                               name=f"{Path(run).name}", config=to_dict(config),
-                               mode=os.environ.get("WANDB_MODE", "offline"), reinit="create_new")
+        self._run = wandb.init(
+            project=os.environ.get("WANDB_PROJECT", "hmp"),
+            dir=str(run),
+            name=f"{Path(run).name}",
+            config=to_dict(config),
+            mode=os.environ.get("WANDB_MODE", "offline"),
+            reinit="create_new",
+        )
 
     def write(self, row: dict) -> None:
         self._run.log(_scalars(row), step=int(row["env_steps"]))

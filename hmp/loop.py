@@ -14,6 +14,7 @@ bookkeeping (checkpoint.Progress: returns, learner metrics, metrics rows). Every
 (environments, metric writers) is closed when it ends, however it ends. A NaN or Inf stops it with
 NonFiniteError, a signal with signals.Interrupted, each after writing what it can.
 """
+
 from __future__ import annotations
 
 import collections
@@ -117,10 +118,12 @@ def never_learns(config: RunConfig) -> str | None:
     agent_steps, first = math.ceil(config.steps / config.action_repeat), first_learner_call(config)
     if agent_steps >= first:
         return None
-    return (f"the learner never runs: {agent_steps} agent steps (steps / action_repeat) do not reach "
-            f"learner.min_replay {config.agent.learner.min_replay}" + (
-                "" if first == config.agent.learner.min_replay else f" and the learner call at agent step {first}")
-            + "; raise --steps or lower learner.min_replay to train")
+    return (
+        f"the learner never runs: {agent_steps} agent steps (steps / action_repeat) do not reach "
+        f"learner.min_replay {config.agent.learner.min_replay}"
+        + ("" if first == config.agent.learner.min_replay else f" and the learner call at agent step {first}")
+        + "; raise --steps or lower learner.min_replay to train"
+    )
 
 
 # Seeds in one process: each holds its own environments and replay buffer in this process's memory,
@@ -131,9 +134,11 @@ MAX_SEEDS = 32
 def check_seed_count(count: int, given: str = "seeds") -> None:
     """Refuse (ValueError) more than MAX_SEEDS seeds in one process; ``given`` names them in the message."""
     if count > MAX_SEEDS:
-        raise ValueError(f"{given}: {count} seeds, at most {MAX_SEEDS} train in one process (each keeps its "
-                         "environments and replay buffer in memory, and the learner's time grows with them); "
-                         "split them over several runs")
+        raise ValueError(
+            f"{given}: {count} seeds, at most {MAX_SEEDS} train in one process (each keeps its "
+            "environments and replay buffer in memory, and the learner's time grows with them); "
+            "split them over several runs"
+        )
 
 
 def check_group(configs: list[RunConfig]) -> None:
@@ -180,15 +185,24 @@ class PhaseTimer:
             self.seconds[phase] += time.perf_counter() - begin
 
 
-def train_seed(config: RunConfig, run: Path, progress: bool = True,
-               resume: checkpoint.Checkpoint | None = None, timer: PhaseTimer | None = None) -> list[dict]:
+def train_seed(
+    config: RunConfig,
+    run: Path,
+    progress: bool = True,
+    resume: checkpoint.Checkpoint | None = None,
+    timer: PhaseTimer | None = None,
+) -> list[dict]:
     """Train one seed into the folder ``run``; returns its evaluation rows (see ``train_seeds``)."""
     return train_seeds([config], [run], progress, None if resume is None else [resume], timer)[0]
 
 
-def train_seeds(configs: list[RunConfig], runs: list[Path], progress: bool = True,
-                resume: list[checkpoint.Checkpoint] | None = None,
-                timer: PhaseTimer | None = None) -> list[list[dict]]:
+def train_seeds(
+    configs: list[RunConfig],
+    runs: list[Path],
+    progress: bool = True,
+    resume: list[checkpoint.Checkpoint] | None = None,
+    timer: PhaseTimer | None = None,
+) -> list[list[dict]]:
     """Train the seeds of ``configs`` together, seed i into the folder ``runs[i]``; returns each
     seed's evaluation rows.
 
@@ -210,13 +224,16 @@ class _Training:
     ``learn_if_due`` (a learner call every ``call_period`` agent steps), and ``finish``.
     """
 
-    def __init__(self, configs: list[RunConfig], runs: list[Path], resume, timer: PhaseTimer,
-                 opened: contextlib.ExitStack):
+    def __init__(
+        self, configs: list[RunConfig], runs: list[Path], resume, timer: PhaseTimer, opened: contextlib.ExitStack
+    ):
         self.first, self.resume, self.timer, self.opened = configs[0], resume, timer, opened
         agent, repeat, self.lp = self.first.agent, self.first.action_repeat, self.first.agent.learner
         # Per seed: the training environment, then the evaluation one (its seed from its own stream).
-        envs = [(self.open(make_env(c.env, c.seed, repeat)),
-                 self.open(make_env(c.env, evaluation_seed(c.seed), repeat))) for c in configs]
+        envs = [
+            (self.open(make_env(c.env, c.seed, repeat)), self.open(make_env(c.env, evaluation_seed(c.seed), repeat)))
+            for c in configs
+        ]
         self.spec = spec = envs[0][0].spec
         self.mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
         learner = Learner(agent, self.mixture, policy_net, critic_net)
@@ -224,26 +241,43 @@ class _Training:
         self.learner_step, act_one = learner.make_step(vectorised=True), actor.make_act()
         self.deterministic, self.sampled = actor.make_policy(self.first.eval_action), actor.make_policy("sample")
         # [S] params, [S, O] observations, [S] actor keys, the agent step -> [S, D] actions, [S] log-densities
-        self.act_call = jax.jit(jax.vmap(
-            lambda params, obs, key, step: act_one(params, obs, jax.random.fold_in(key, step)), in_axes=(0, 0, 0, None)))
+        self.act_call = jax.jit(
+            jax.vmap(
+                lambda params, obs, key, step: act_one(params, obs, jax.random.fold_in(key, step)),
+                in_axes=(0, 0, 0, None),
+            )
+        )
 
         self.seeds, states, saved = [], [], []
         for i, (config, run, (env, eval_env)) in enumerate(zip(configs, runs, envs)):
             key = jax.random.PRNGKey(config.seed)
-            seed = _Seed(config, Path(run), env, eval_env,
-                         SequenceReplay(min(self.lp.replay_capacity, math.ceil(config.steps / repeat)),
-                                        spec.obs_dim, spec.action_dim, agent.critic.retrace_steps),
-                         np.random.default_rng(config.seed), jax.random.fold_in(key, 1), Progress())
+            seed = _Seed(
+                config,
+                Path(run),
+                env,
+                eval_env,
+                SequenceReplay(
+                    min(self.lp.replay_capacity, math.ceil(config.steps / repeat)),
+                    spec.obs_dim,
+                    spec.action_dim,
+                    agent.critic.retrace_steps,
+                ),
+                np.random.default_rng(config.seed),
+                jax.random.fold_in(key, 1),
+                Progress(),
+            )
             state = learner.init(key, spec.obs_dim)
             if resume is not None:  # everything as it was at the checkpoint (the environments too)
                 state, seed.act_key, counters, seed.progress, seed.obs = resume[i].restore(
-                    state, seed.replay, seed.rng, seed.env, seed.eval_env)
+                    state, seed.replay, seed.rng, seed.env, seed.eval_env
+                )
                 saved.append(counters)
             self.seeds.append(seed)
             states.append(state)
         if len({counters.env_steps for counters in saved}) > 1:
-            raise checkpoint.CheckpointError("the seeds' checkpoints were written at different env steps; "
-                                             "refusing to resume them together")
+            raise checkpoint.CheckpointError(
+                "the seeds' checkpoints were written at different env steps; refusing to resume them together"
+            )
         self.state = stack_seeds(states, jax.numpy)  # every leaf [S, ...]
         # The step counters, one set for all seeds: the first seed's checkpoint's when resuming.
         self.counters = saved[0] if saved else Counters(next_checkpoint=self.first.checkpoint_every)
@@ -265,8 +299,9 @@ class _Training:
 
     def run(self, progress: bool) -> list[list[dict]]:
         first, counters = self.first, self.counters
-        bar = tqdm(total=first.steps, initial=counters.env_steps, unit="env step", disable=not progress,
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=first.steps, initial=counters.env_steps, unit="env step", disable=not progress, dynamic_ncols=True
+        )
         stop = StopOnSignal(counters, checkpoint.resume_command(self.group_run))
         with stop, bar, self.storage_errors(), self.env_faults():
             self.open_folders()
@@ -305,8 +340,11 @@ class _Training:
         if cap_note(self.first, self.spec):
             print(cap_note(self.first, self.spec))
         if self.resume is not None and not getattr(self.seeds[0].env, "exact_resume", True):
-            print(f"hmp: note: {self.spec.name} does not let its random state be captured; the run continues from "
-                  "its checkpoint, but not bit-for-bit as the uninterrupted run would have", file=sys.stderr)
+            print(
+                f"hmp: note: {self.spec.name} does not let its random state be captured; the run continues from "
+                "its checkpoint, but not bit-for-bit as the uninterrupted run would have",
+                file=sys.stderr,
+            )
 
     def checkpoint_if_due(self, stop):
         """Called where every seed can be captured exactly (hmp/checkpoint.py): between episodes,
@@ -357,31 +395,42 @@ class _Training:
         for i, seed in enumerate(self.seeds):
             params = seed_slice(self.state.target_policy, i)
             cap = episode_cap(first, self.spec)
-            result = run_episodes(seed.eval_env, self.deterministic, params, first.eval_episodes, components,
-                                  max_steps=cap)
+            result = run_episodes(
+                seed.eval_env, self.deterministic, params, first.eval_episodes, components, max_steps=cap
+            )
             # The stochastic return: its own key stream per seed and evaluation, so resumes repeat it.
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed.config.seed), 2), env_steps)
             stochastic = run_episodes(seed.eval_env, self.sampled, params, first.eval_episodes, components, key, cap)
-            row = {"env_steps": env_steps, "eval_return": result.mean, "eval_return_std": result.std,
-                   "eval_return_sample": stochastic.mean, "eval_return_sample_std": stochastic.std,
-                   "eval_length": result.mean_length, "eval_length_sample": stochastic.mean_length,
-                   **({"eval_success": result.success} if result.success is not None else {}),
-                   **{f"eval_info/{name}": value for name, value in result.info.items()},
-                   **{f"eval_usage_{c}": u for c, u in enumerate(result.usage)},
-                   "train_return": seed.progress.recent_return, "updates": int(self.state.updates[i]),
-                   "wall_time_s": time.time() - self.start, **seed.progress.train_metrics}
+            row = {
+                "env_steps": env_steps,
+                "eval_return": result.mean,
+                "eval_return_std": result.std,
+                "eval_return_sample": stochastic.mean,
+                "eval_return_sample_std": stochastic.std,
+                "eval_length": result.mean_length,
+                "eval_length_sample": stochastic.mean_length,
+                **({"eval_success": result.success} if result.success is not None else {}),
+                **{f"eval_info/{name}": value for name, value in result.info.items()},
+                **{f"eval_usage_{c}": u for c, u in enumerate(result.usage)},
+                "train_return": seed.progress.recent_return,
+                "updates": int(self.state.updates[i]),
+                "wall_time_s": time.time() - self.start,
+                **seed.progress.train_metrics,
+            }
             seed.progress.rows.append(row)
             seed.writer.write(row)
-            run_dir.plot_curve(seed.run, seed.progress.rows,
-                               f"{seed.config.preset} on {seed.config.env} (seed {seed.config.seed})")
+            run_dir.plot_curve(
+                seed.run, seed.progress.rows, f"{seed.config.preset} on {seed.config.env} (seed {seed.config.seed})"
+            )
 
     def act(self):
         """One agent step of every seed: the actor's call, the environments' steps, the replay."""
         counters = self.counters
         observations = np.stack([seed.obs for seed in self.seeds])  # [S, O]
         with self.timer("acting"):
-            actions, log_probs, _ = jax.device_get(self.act_call(self.acting, observations, self.act_keys,
-                                                                 counters.agent_steps))
+            actions, log_probs, _ = jax.device_get(
+                self.act_call(self.acting, observations, self.act_keys, counters.agent_steps)
+            )
         for seed, action, log_prob in zip(self.seeds, actions, log_probs):
             if not np.isfinite(action).all():  # e.g. a head's parameters overflowed: stop before acting
                 raise self.non_finite(f"action from the policy at agent step {counters.agent_steps}{self.where(seed)}")
@@ -391,9 +440,15 @@ class _Training:
                 raise self.non_finite(f"reward from the environment{self.where(seed)}")
             if not np.isfinite(step.obs).all():
                 raise self.non_finite(f"observation from the environment{self.where(seed)}")
-            seed.replay.add(obs=seed.obs, action=action, reward=step.reward,
-                            discount=0.0 if step.terminated else 1.0, end=float(step.terminated or step.truncated),
-                            next_obs=step.obs, behaviour_log_prob=float(log_prob))
+            seed.replay.add(
+                obs=seed.obs,
+                action=action,
+                reward=step.reward,
+                discount=0.0 if step.terminated else 1.0,
+                end=float(step.terminated or step.truncated),
+                next_obs=step.obs,
+                behaviour_log_prob=float(log_prob),
+            )
             progress = seed.progress
             progress.episode_return += step.reward
             if step.terminated or step.truncated:
@@ -410,8 +465,9 @@ class _Training:
         if self.counters.agent_steps < lp.min_replay or self.counters.agent_steps % self.call_period:
             return
         with self.timer("replay sampling"):
-            batches = stack_seeds([seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call)
-                                   for seed in self.seeds])  # {field: [S, K, T, B, ...]}
+            batches = stack_seeds(
+                [seed.replay.sample(seed.rng, lp.batch_size, lp.updates_per_call) for seed in self.seeds]
+            )  # {field: [S, K, T, B, ...]}
         with self.timer("learner"):  # waiting for the previous call, then starting this one
             self.fetch_metrics()
             if lp.actor_lag:  # the actor runs this call's starting point while the call runs
@@ -424,8 +480,9 @@ class _Training:
     def finish(self):
         self.fetch_metrics()
         for i, seed in enumerate(self.seeds):
-            run_dir.save_params(seed.run, seed_slice(self.state.target_policy, i),
-                                seed_slice(self.state.target_critic, i))
+            run_dir.save_params(
+                seed.run, seed_slice(self.state.target_policy, i), seed_slice(self.state.target_critic, i)
+            )
         with self.timer("checkpoint"):
             self.save_checkpoints(finished=True)  # after the parameters: a finished checkpoint means they are there
         for seed in self.seeds:  # last: the mark says that everything above is written
@@ -442,8 +499,9 @@ class _Training:
             seed.progress.train_metrics = _scalar_metrics(seed_slice(metrics, i))
             bad = [k for k, v in seed.progress.train_metrics.items() if not np.isfinite(v)]
             if bad:
-                raise self.non_finite(f"{', '.join(bad)} at learner update {int(self.state.updates[i])}"
-                                      f"{self.where(seed)}")
+                raise self.non_finite(
+                    f"{', '.join(bad)} at learner update {int(self.state.updates[i])}{self.where(seed)}"
+                )
 
     def save_checkpoints(self, finished: bool = False):
         counters, trees = self.counters, []
@@ -453,8 +511,21 @@ class _Training:
             bad = checkpoint.non_finite_leaf(state)
             if bad is not None:  # never a checkpoint of a broken state: the last ones stay
                 raise self.non_finite(f"learner state {bad} at learner update {int(state.updates)}{self.where(seed)}")
-            trees.append(checkpoint.capture(seed.config, state, seed.act_key, seed.replay, seed.rng, seed.env,
-                                            seed.eval_env, counters, seed.progress, seed.obs, finished))
+            trees.append(
+                checkpoint.capture(
+                    seed.config,
+                    state,
+                    seed.act_key,
+                    seed.replay,
+                    seed.rng,
+                    seed.env,
+                    seed.eval_env,
+                    counters,
+                    seed.progress,
+                    seed.obs,
+                    finished,
+                )
+            )
         # All captured first: a NaN in one seed writes none. Several seeds are written as one group.
         checkpoint.save_all([seed.run for seed in self.seeds], trees)
         counters.saved_at = counters.env_steps
@@ -468,17 +539,21 @@ class _Training:
 
     def non_finite(self, what: str) -> NonFiniteError:
         counters = self.counters
-        kept = (f"the last good checkpoint (env step {counters.saved_at}) is kept in {self.group_run}"
-                if counters.saved_at is not None
-                else f"no checkpoint was written yet; metrics so far are in {self.group_run}")
+        kept = (
+            f"the last good checkpoint (env step {counters.saved_at}) is kept in {self.group_run}"
+            if counters.saved_at is not None
+            else f"no checkpoint was written yet; metrics so far are in {self.group_run}"
+        )
         return NonFiniteError(f"non-finite {what} (env step {counters.env_steps}); {kept}")
 
     def kept(self, once: str = "") -> str:
         """What is kept of the run and how to go on, ``once`` the cause is fixed."""
         if self.counters.saved_at is None:
             return f"no checkpoint was written yet; {once}start again with --overwrite"
-        return (f"the checkpoint at env step {self.counters.saved_at} is kept; {once}continue with: "
-                f"{checkpoint.resume_command(self.group_run)}")
+        return (
+            f"the checkpoint at env step {self.counters.saved_at} is kept; {once}continue with: "
+            f"{checkpoint.resume_command(self.group_run)}"
+        )
 
     @contextlib.contextmanager
     def storage_errors(self):

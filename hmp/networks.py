@@ -5,6 +5,7 @@ torso keeps the input scale in check) and Linear -> activation after it. Output 
 near zero, so every head starts at its configured initial distribution (sigma_ini, c_ini,
 uniform bins) whatever the state.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -35,7 +36,7 @@ class JoinedDense(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(sizes), self.width))
         bias = self.param("bias", nn.initializers.zeros, (self.width,))
         starts = [sum(sizes[:k]) for k in range(len(sizes))]
-        return sum(x @ kernel[start:start + size] for x, start, size in zip(inputs, starts, sizes)) + bias
+        return sum(x @ kernel[start : start + size] for x, start, size in zip(inputs, starts, sizes)) + bias
 
 
 class MLP(nn.Module):
@@ -97,7 +98,8 @@ class Policy(nn.Module):
         log_weights = Selector(len(self.heads), sel.conditional, sel.layers, sel.activation, name="selector")(obs)
         components = tuple(
             head.params(Component(cfg.layers, cfg.activation, head.raw_size(), name=f"component_{i}")(obs))
-            for i, (cfg, head) in enumerate(zip(self.config.components, self.heads)))
+            for i, (cfg, head) in enumerate(zip(self.config.components, self.heads))
+        )
         return {"selector": log_weights, "components": components}
 
 
@@ -117,9 +119,20 @@ class Critic(nn.Module):
 def build_mixture(config: AgentConfig, action_dim: int) -> Mixture:
     """Heads as configured, discrete ones scored by ``config.discrete_density``, bounded continuous
     ones by ``config.bounded_support``."""
-    return Mixture(tuple(make_head(c.kind, action_dim, sigma_ini=c.sigma_ini, c_ini=c.c_ini, n_bins=c.n_bins,
-                                   discrete_density=config.discrete_density, bounded_support=config.bounded_support)
-                         for c in config.components))
+    return Mixture(
+        tuple(
+            make_head(
+                c.kind,
+                action_dim,
+                sigma_ini=c.sigma_ini,
+                c_ini=c.c_ini,
+                n_bins=c.n_bins,
+                discrete_density=config.discrete_density,
+                bounded_support=config.bounded_support,
+            )
+            for c in config.components
+        )
+    )
 
 
 def build_networks(config: AgentConfig, action_dim: int) -> tuple[Mixture, Policy, Critic]:

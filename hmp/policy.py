@@ -9,6 +9,7 @@ order). The deterministic action is the run's ``eval_action`` rule unless anothe
 
 Shape legend: B states, O observation dims, D action dims.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -44,8 +45,9 @@ class Policy:
     def _check(self, obs) -> np.ndarray:
         obs = np.asarray(obs, np.float32)
         if obs.shape[-1:] != (self.obs_dim,) or obs.ndim not in (1, 2):
-            raise ValueError(f"expected an observation of shape ({self.obs_dim},) or (B, {self.obs_dim}), "
-                             f"got {obs.shape}")
+            raise ValueError(
+                f"expected an observation of shape ({self.obs_dim},) or (B, {self.obs_dim}), got {obs.shape}"
+            )
         return obs
 
     def __call__(self, obs) -> np.ndarray:
@@ -70,8 +72,9 @@ def load_policy(run, action: str | None = None) -> Policy:
     mixture, policy_net, _ = build_networks(config.agent, spec["action_dim"])
     actor = Actor(mixture, policy_net)
     params = jax.tree.map(jnp.asarray, run_dir.load_policy_params(run, policy_net, spec["obs_dim"]))
-    return Policy(config, spec["obs_dim"], spec["action_dim"], rule, params, actor.make_policy(rule),
-                  actor.make_policy("sample"))
+    return Policy(
+        config, spec["obs_dim"], spec["action_dim"], rule, params, actor.make_policy(rule), actor.make_policy("sample")
+    )
 
 
 def check_export_target(out, overwrite: bool = False) -> None:
@@ -104,9 +107,17 @@ def export(run, out, action: str | None = None, overwrite: bool = False) -> dict
     data = exported.serialize()
     out = Path(out)
     run_dir.atomic_write(out, bytes(data))
-    meta = {"format": EXPORT_FORMAT, "file": out.name, "sha256": hashlib.sha256(data).hexdigest(),
-            "obs_dim": policy.obs_dim, "action_dim": policy.action_dim, "rule": policy.rule,
-            "env": policy.config.env, "preset": policy.config.preset, "action_space": "[-1, 1] per dimension",
-            "versions": {"hmp": __version__, "jax": jax.__version__}}
+    meta = {
+        "format": EXPORT_FORMAT,
+        "file": out.name,
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "obs_dim": policy.obs_dim,
+        "action_dim": policy.action_dim,
+        "rule": policy.rule,
+        "env": policy.config.env,
+        "preset": policy.config.preset,
+        "action_space": "[-1, 1] per dimension",
+        "versions": {"hmp": __version__, "jax": jax.__version__},
+    }
     run_dir.atomic_write(out.with_name(out.name + ".json"), json.dumps(meta, indent=2).encode())
     return meta

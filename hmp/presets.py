@@ -2,6 +2,7 @@
 
 ``hmp presets`` lists them; ``docs/CONFIG.md`` describes each.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,8 +16,12 @@ PRESETS: dict[str, tuple[HeadConfig, ...]] = {
     "mpo": (HeadConfig("gaussian", sigma_ini=1.0),),
     "rhpo": tuple(HeadConfig("gaussian", sigma_ini=1.0) for _ in range(4)),
     "hmp-nc": (HeadConfig("gaussian", sigma_ini=0.3), HeadConfig("categorical", n_bins=2)),
-    "hmp-nkcd": (HeadConfig("gaussian", sigma_ini=1.0), HeadConfig("kumaraswamy", c_ini=1.0),
-                 HeadConfig("categorical", n_bins=5), HeadConfig("discrete_gaussian", n_bins=5)),
+    "hmp-nkcd": (
+        HeadConfig("gaussian", sigma_ini=1.0),
+        HeadConfig("kumaraswamy", c_ini=1.0),
+        HeadConfig("categorical", n_bins=5),
+        HeadConfig("discrete_gaussian", n_bins=5),
+    ),
     # DDPG: a deterministic actor with N(0, 0.2^2) exploration noise (the usual DDPG/TD3 scale).
     "ddpg": (HeadConfig("deterministic", sigma_ini=0.2),),
 }
@@ -32,8 +37,7 @@ def preset(name: str) -> AgentConfig:
     if name.partition(":")[0] == RANDOM_PRESET:
         return AgentConfig(components=sample_components(**_random_options(name)))
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}, "
-                         f"{RANDOM_PRESET}[:seed=S,k=K]")
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}, {RANDOM_PRESET}[:seed=S,k=K]")
     return AgentConfig(components=PRESETS[name], policy_loss=PRESET_POLICY_LOSS.get(name, "mpo"))
 
 
@@ -44,8 +48,9 @@ def _random_options(name: str) -> dict:
     for option in options.split(",") if sep else ():
         key, eq, text = (part.strip() for part in option.partition("="))
         if not eq or key not in values or key in given or not text.isdecimal():
-            raise ValueError(f"preset {name!r}: options must be seed=INT,k=INT (each at most once, "
-                             f"integers >= 0), got {option!r}")
+            raise ValueError(
+                f"preset {name!r}: options must be seed=INT,k=INT (each at most once, integers >= 0), got {option!r}"
+            )
         given.add(key)
         values[key] = int(text)
     return values

@@ -8,6 +8,7 @@ use keep their defaults, so config.json shows only what was sampled.
 The sampling seed is separate from the run seed: the run seeds of one trial, trained together,
 share one sampled architecture (``preset("hmp-random:seed=S,k=K")``).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -41,8 +42,12 @@ def _sample_head(rng: np.random.Generator) -> HeadConfig:
         fields["c_ini"] = _log_uniform(rng, *C_RANGE)
     if kind in ("categorical", "discrete_gaussian"):
         fields["n_bins"] = N_BINS[rng.integers(len(N_BINS))]
-    return HeadConfig(kind, **fields, layers=LAYERS[rng.integers(len(LAYERS))],
-                      activation=tuple(ACTIVATIONS)[rng.integers(len(ACTIVATIONS))])
+    return HeadConfig(
+        kind,
+        **fields,
+        layers=LAYERS[rng.integers(len(LAYERS))],
+        activation=tuple(ACTIVATIONS)[rng.integers(len(ACTIVATIONS))],
+    )
 
 
 def _log_uniform(rng: np.random.Generator, low: float, high: float) -> float:

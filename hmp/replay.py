@@ -8,6 +8,7 @@ Fields per transition: obs [O], action [D] (the action as sampled, the one its b
 log-density scores), reward, discount (0 at termination), end (episode ended here),
 next_obs [O] (kept so that a truncation bootstraps from the true last state), behaviour_log_prob.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -11,6 +11,7 @@ truncation still bootstraps from V(s'_t) because d_t = 1.
 with c_t = lambda min(1, pi'(a_t|s_t) / mu(a_t|s_t)), Q' the target critic, V(s') the target
 critic averaged over target-policy samples.
 """
+
 from __future__ import annotations
 
 import jax
@@ -33,8 +34,9 @@ def retrace_targets(reward, discount, end, next_value, target_q, log_rho, gamma:
         g = r + gamma * d * (v + w * (g_next - q_next))
         return g, g
 
-    _, targets = jax.lax.scan(backward, jnp.zeros_like(reward[0]),
-                              (reward, discount, next_value, carry_weight, next_q), reverse=True)
+    _, targets = jax.lax.scan(
+        backward, jnp.zeros_like(reward[0]), (reward, discount, next_value, carry_weight, next_q), reverse=True
+    )
     return jax.lax.stop_gradient(targets)
 
 

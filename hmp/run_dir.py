@@ -1,18 +1,19 @@
 """The run folder: resolved config, metrics CSVs, learning-curve plot, parameters.
 
-    config.json      the full resolved RunConfig, the environment spec and the code that ran it
-                     (``code_version``: hmp's version, its git commit, whether hmp/ was modified),
-                     and under "resumed" the code and env step of each ``hmp train --resume``
-    metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
-    learning_curve.png
-    params.msgpack   final target policy and critic (what `hmp eval` loads), framed like the
-                     checkpoint (``Framing``: magic, version, SHA-256)
-    checkpoint.msgpack  everything needed to continue the run (hmp/checkpoint.py)
-    finished.json    written last, once the run has reached its step count: {"env_steps": N}. A
-                     few bytes, so that a record of a study (config, metrics and this) still says
-                     which runs finished when the parameters and checkpoints are not kept
-    lock             the one-writer lock (``locked``): the PID of the process that holds it last
+config.json      the full resolved RunConfig, the environment spec and the code that ran it
+                 (``code_version``: hmp's version, its git commit, whether hmp/ was modified),
+                 and under "resumed" the code and env step of each ``hmp train --resume``
+metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
+learning_curve.png
+params.msgpack   final target policy and critic (what `hmp eval` loads), framed like the
+                 checkpoint (``Framing``: magic, version, SHA-256)
+checkpoint.msgpack  everything needed to continue the run (hmp/checkpoint.py)
+finished.json    written last, once the run has reached its step count: {"env_steps": N}. A
+                 few bytes, so that a record of a study (config, metrics and this) still says
+                 which runs finished when the parameters and checkpoints are not kept
+lock             the one-writer lock (``locked``): the PID of the process that holds it last
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -81,10 +82,11 @@ class Framing:
             reads = sorted(self.older + (self.version,))
             reads = f"version{'s' if len(reads) > 1 else ''} {', '.join(map(str, reads))}"
             raise self.error(f"{where} has format version {version}; this hmp reads {reads}")
-        payload = data[self.HEADER.size:]
+        payload = data[self.HEADER.size :]
         if len(payload) != length:
-            raise self.error(f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); "
-                             "refusing to load it")
+            raise self.error(
+                f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); refusing to load it"
+            )
         if hashlib.sha256(payload).digest() != digest:
             raise self.error(f"{where} is corrupt (checksum mismatch); refusing to load it")
         try:
@@ -238,8 +240,9 @@ def code_version() -> dict:
 
     def git(*args) -> str | None:
         try:
-            return subprocess.run(["git", "-C", str(package), *args], capture_output=True, text=True, timeout=30,
-                                  check=True).stdout.strip()
+            return subprocess.run(
+                ["git", "-C", str(package), *args], capture_output=True, text=True, timeout=30, check=True
+            ).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return None
 
@@ -267,6 +270,7 @@ class ConfigFile:
     """What a run's config.json holds: its config, its environment's spec (EnvSpec as a dict),
     the code_version it started on ({} for runs from before it was recorded) and one entry per
     resume (record_resume: env_steps and code_version)."""
+
     config: RunConfig
     env_spec: dict
     code: dict
@@ -279,8 +283,9 @@ def read_config(run: Path) -> ConfigFile:
         raise ValueError(f"{run} is not a run folder (no {CONFIG})")
     try:
         data = json.loads(path.read_text())
-        return ConfigFile(from_saved(data["run"]), data["env_spec"], data.get("code", {}),
-                          tuple(data.get("resumed", ())))
+        return ConfigFile(
+            from_saved(data["run"]), data["env_spec"], data.get("code", {}), tuple(data.get("resumed", ()))
+        )
     except (json.JSONDecodeError, KeyError, TypeError) as error:
         raise ValueError(f"{path} is not a readable run config ({type(error).__name__}: {error})") from None
 
@@ -342,8 +347,12 @@ def finished(run: Path) -> bool:
 
 
 def save_params(run: Path, policy, critic) -> None:
-    atomic_write(run / PARAMS, PARAMS_FRAMING.encode(
-        {"policy": flax.serialization.to_state_dict(policy), "critic": flax.serialization.to_state_dict(critic)}))
+    atomic_write(
+        run / PARAMS,
+        PARAMS_FRAMING.encode(
+            {"policy": flax.serialization.to_state_dict(policy), "critic": flax.serialization.to_state_dict(critic)}
+        ),
+    )
 
 
 def load_params(run: Path) -> dict:
@@ -361,8 +370,10 @@ def load_params(run: Path) -> dict:
         tree = None
     if not (isinstance(tree, dict) and set(tree) == {"policy", "critic"}):
         raise FileFormatError(f"{path} is not an hmp {PARAMS_FRAMING.what}; refusing to load it")
-    print(f"hmp: warning: {path} has no checksum (written before hmp framed parameters); loaded unverified",
-          file=sys.stderr)
+    print(
+        f"hmp: warning: {path} has no checksum (written before hmp framed parameters); loaded unverified",
+        file=sys.stderr,
+    )
     return tree
 
 
@@ -371,17 +382,23 @@ def load_policy_params(run: Path, policy_net, obs_dim: int):
     structure, shapes and dtypes); ValueError naming the file if they are another config's."""
     import jax
     import numpy as np
+
     saved = load_params(run)["policy"]
     template = flax.serialization.to_state_dict(
-        policy_net.init(jax.random.PRNGKey(0), np.zeros((1, obs_dim), np.float32)))
+        policy_net.init(jax.random.PRNGKey(0), np.zeros((1, obs_dim), np.float32))
+    )
 
     def layout(tree):
-        return [(jax.tree_util.keystr(where), np.shape(x), np.asarray(x).dtype)
-                for where, x in jax.tree_util.tree_leaves_with_path(tree)]
+        return [
+            (jax.tree_util.keystr(where), np.shape(x), np.asarray(x).dtype)
+            for where, x in jax.tree_util.tree_leaves_with_path(tree)
+        ]
 
     if jax.tree.structure(saved) != jax.tree.structure(template) or layout(saved) != layout(template):
-        raise FileFormatError(f"{Path(run) / PARAMS} does not fit the networks of {Path(run) / CONFIG} "
-                              "(parameters of another config?); refusing to load it")
+        raise FileFormatError(
+            f"{Path(run) / PARAMS} does not fit the networks of {Path(run) / CONFIG} "
+            "(parameters of another config?); refusing to load it"
+        )
     return jax.tree.map(np.asarray, saved)
 
 
@@ -394,11 +411,16 @@ def plot_curve(run: Path, rows: list[dict], title: str) -> None:
         return
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     steps = [r["env_steps"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(steps, [r["eval_return"] for r in rows], marker="o")
-    ax.fill_between(steps, [r["eval_return"] - r["eval_return_std"] for r in rows],
-                    [r["eval_return"] + r["eval_return_std"] for r in rows], alpha=0.2)
+    ax.fill_between(
+        steps,
+        [r["eval_return"] - r["eval_return_std"] for r in rows],
+        [r["eval_return"] + r["eval_return_std"] for r in rows],
+        alpha=0.2,
+    )
     ax.set(xlabel="environment steps", ylabel="evaluation return", title=title)
     ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -9,6 +9,7 @@ checkpoint at the next moment one can be written (``StopOnSignal``), after which
 with ``Interrupted`` (exit status 128 + the signal number); a second stops at once and keeps the
 previous checkpoint. A signal during start-up (``signals_while_starting``) counts as the loop's first.
 """
+
 from __future__ import annotations
 
 import os
@@ -64,11 +65,15 @@ def signals_while_starting() -> Signals:
     first compilations), before the loop's StopOnSignal: the first is kept, and StopOnSignal,
     entered over it, takes it as its own (the run checkpoints as its loop starts and exits with
     128 + the signal number); a second raises KeyboardInterrupt."""
+
     def then(signum):
         if len(starting.received) > 1:
             raise KeyboardInterrupt
-        os.write(2, f"\nhmp: {signal.Signals(signum).name} while starting up: the run checkpoints as its loop "
-                    f"starts (send it again to stop at once)\n".encode())
+        os.write(
+            2,
+            f"\nhmp: {signal.Signals(signum).name} while starting up: the run checkpoints as its loop "
+            f"starts (send it again to stop at once)\n".encode(),
+        )
 
     starting = Signals(then)
     return starting
@@ -101,21 +106,33 @@ class StopOnSignal(Signals):
         name = signal.Signals(signum).name
         if len(self.received) > 1:
             saved_at = self.counters.saved_at
-            kept = (f"the checkpoint at env step {saved_at} is kept: {self.resume_command}" if saved_at is not None
-                    else "no checkpoint was written yet; start again with --overwrite")
+            kept = (
+                f"the checkpoint at env step {saved_at} is kept: {self.resume_command}"
+                if saved_at is not None
+                else "no checkpoint was written yet; start again with --overwrite"
+            )
             raise Interrupted(f"stopped by a second {name} before the next checkpoint; {kept}", signum)
         # os.write, not print: a handler may run while the main thread is printing (tqdm).
-        os.write(2, f"\nhmp: {name}: writing a checkpoint at the next step that allows one (send it again to "
-                    f"stop at once)\n".encode())
+        os.write(
+            2,
+            f"\nhmp: {name}: writing a checkpoint at the next step that allows one (send it again to "
+            f"stop at once)\n".encode(),
+        )
 
     def finishing(self) -> None:
         """A signal that came in the last episode: the run has done its steps, so it evaluates and
         finishes (a second signal still stops at once, keeping the checkpoint just written)."""
         name = signal.Signals(self.signum).name
-        os.write(2, f"hmp: {name} came during the last episode: the run finished its steps, so it evaluates "
-                    f"the final policy and finishes instead of stopping\n".encode())
+        os.write(
+            2,
+            f"hmp: {name} came during the last episode: the run finished its steps, so it evaluates "
+            f"the final policy and finishes instead of stopping\n".encode(),
+        )
 
     def interrupted(self) -> Interrupted:
         name = signal.Signals(self.signum).name
-        return Interrupted(f"stopped by {name} at env step {self.counters.env_steps}, checkpoint written; "
-                           f"continue with: {self.resume_command}", self.signum)
+        return Interrupted(
+            f"stopped by {name} at env step {self.counters.env_steps}, checkpoint written; "
+            f"continue with: {self.resume_command}",
+            self.signum,
+        )

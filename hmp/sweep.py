@@ -33,6 +33,7 @@ trials not finished yet (``Tuner.restore`` would only replay the trial list that
 already encode). A Ctrl-C stops the trials as locally (``run_ray``): they checkpoint, and the
 sweep exits 130. The sweep folder must be one that every node of the cluster sees.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -79,14 +80,30 @@ class Spec:
         """The ``hmp sweep`` command line that runs (or continues) this sweep into ``out``, with
         the runner's ``options`` (--parallel, --ray-address, ...)."""
         sets = [word for item in self.overrides for word in ("--set", item)]
-        return shlex.join(["hmp", "sweep", self.experiment, "--tasks", *self.tasks, "--seeds",
-                           ",".join(map(str, self.seeds)), "--steps", str(self.steps), "--out", str(out), *sets,
-                           *(["--variants", *self.variants] if self.variants else []), *options])
+        return shlex.join(
+            [
+                "hmp",
+                "sweep",
+                self.experiment,
+                "--tasks",
+                *self.tasks,
+                "--seeds",
+                ",".join(map(str, self.seeds)),
+                "--steps",
+                str(self.steps),
+                "--out",
+                str(out),
+                *sets,
+                *(["--variants", *self.variants] if self.variants else []),
+                *options,
+            ]
+        )
 
 
 def check_sweep_file(out: Path, spec: Spec) -> None:
     """Write ``out/sweep.json``, or check that the one there is this sweep's (ValueError if not)."""
     from hmp import run_dir
+
     path = out / SWEEP_FILE
     if not path.exists():
         out.mkdir(parents=True, exist_ok=True)
@@ -102,8 +119,10 @@ def check_sweep_file(out: Path, spec: Spec) -> None:
     differing = sorted(key for key in set(saved) | set(given) if saved.get(key) != given.get(key))
     if differing:
         key = differing[0]
-        raise ValueError(f"{out} holds another sweep ({key}: {saved.get(key)!r} there, {given.get(key)!r} given); "
-                         "give another --out folder, or delete it to start again")
+        raise ValueError(
+            f"{out} holds another sweep ({key}: {saved.get(key)!r} there, {given.get(key)!r} given); "
+            "give another --out folder, or delete it to start again"
+        )
 
 
 def trial_state(folder: Path, seeds: tuple[int, ...]) -> str:
@@ -112,6 +131,7 @@ def trial_state(folder: Path, seeds: tuple[int, ...]) -> str:
     of the seed folders and their group manifest (a group write cut short is resumable: `hmp train
     --resume` finishes it)."""
     from hmp import checkpoint, run_dir
+
     runs = [run_dir.seed_run(folder, s) for s in seeds]
     if all(run_dir.finished(run) for run in runs):
         return FINISHED
@@ -134,8 +154,16 @@ def train_command(trial: Trial, folder: Path, state: str) -> list[str]:
     if state == RESUME:
         return train + ["--resume", str(folder), "--no-progress"]
     seeds = ",".join(map(str, trial.seeds))
-    return train + ["--config", str(folder / TRIAL_CONFIG), "--seeds", seeds, "--out", str(folder),
-                    "--overwrite", "--no-progress"]
+    return train + [
+        "--config",
+        str(folder / TRIAL_CONFIG),
+        "--seeds",
+        seeds,
+        "--out",
+        str(folder),
+        "--overwrite",
+        "--no-progress",
+    ]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,26 +189,33 @@ class Job:
     def prepare(self) -> None:
         """Create the folder; write a NEW trial's config (what its command reads)."""
         from hmp import config, run_dir
+
         self.folder.mkdir(parents=True, exist_ok=True)
         if self.state == NEW:
-            run_dir.atomic_write(self.folder / TRIAL_CONFIG,
-                                 json.dumps(config.to_dict(self.trial.config), indent=2).encode())
+            run_dir.atomic_write(
+                self.folder / TRIAL_CONFIG, json.dumps(config.to_dict(self.trial.config), indent=2).encode()
+            )
 
 
 def plan(spec: Spec, out: Path) -> list[Job]:
     """The sweep's jobs, each with its trial's state on disk; bad trials or tasks raise ValueError."""
     from hmp import experiments
     from hmp.envs import make_env
-    trials = experiments.get(spec.experiment).trials(spec.tasks, spec.seeds, spec.steps, spec.overrides,
-                                                     spec.variants or None)
+
+    trials = experiments.get(spec.experiment).trials(
+        spec.tasks, spec.seeds, spec.steps, spec.overrides, spec.variants or None
+    )
     for task in spec.tasks:
         make_env(task, 0).close()  # unknown names fail here, before any file is written
     out = out.resolve()
-    return [Job(trial, out / trial.relative_dir, trial_state(out / trial.relative_dir, tuple(trial.seeds)))
-            for trial in trials]
+    return [
+        Job(trial, out / trial.relative_dir, trial_state(out / trial.relative_dir, tuple(trial.seeds)))
+        for trial in trials
+    ]
 
 
 # ----- trial processes ---------------------------------------------------------------------------
+
 
 def launch(command: list[str], log: Path, threads: int) -> subprocess.Popen:
     """Start a trial's process in its own session (signals reach it through the sweep alone),
@@ -188,8 +223,9 @@ def launch(command: list[str], log: Path, threads: int) -> subprocess.Popen:
     with open(log, "a") as f:
         f.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(command)}\n")
         f.flush()
-        return subprocess.Popen(command, stdout=f, stderr=subprocess.STDOUT, env=child_env(threads),
-                                start_new_session=True)
+        return subprocess.Popen(
+            command, stdout=f, stderr=subprocess.STDOUT, env=child_env(threads), start_new_session=True
+        )
 
 
 def child_env(threads: int) -> dict:
@@ -202,6 +238,7 @@ def child_env(threads: int) -> dict:
 
 
 # ----- local ---------------------------------------------------------------------------------------
+
 
 def run_local(jobs: list[Job], parallel: int, start_before: float | None = None) -> tuple[dict[str, int], int | None]:
     """Run the jobs, at most ``parallel`` at once, starting none after ``start_before`` (a time.time()
@@ -219,8 +256,10 @@ def run_local(jobs: list[Job], parallel: int, start_before: float | None = None)
                 job = pending.pop(0)
                 job.prepare()
                 running[job] = (launch(job.command, job.log, threads), time.monotonic())
-                print(f"start  {job.name} ({job.state}, seeds {','.join(map(str, job.trial.seeds))}); "
-                      f"log {job.log}", flush=True)
+                print(
+                    f"start  {job.name} ({job.state}, seeds {','.join(map(str, job.trial.seeds))}); log {job.log}",
+                    flush=True,
+                )
             for signum in signals.received[forwarded:]:
                 for process, _ in running.values():
                     process.send_signal(signum)
@@ -229,8 +268,10 @@ def run_local(jobs: list[Job], parallel: int, start_before: float | None = None)
                 if process.poll() is not None:
                     status[job.name] = process.returncode
                     del running[job]
-                    print(f"finish {job.name}: exit {process.returncode} after {time.monotonic() - started:.0f} s",
-                          flush=True)
+                    print(
+                        f"finish {job.name}: exit {process.returncode} after {time.monotonic() - started:.0f} s",
+                        flush=True,
+                    )
             if signals.received and not running:
                 break
             time.sleep(_POLL_S)
@@ -239,11 +280,13 @@ def run_local(jobs: list[Job], parallel: int, start_before: float | None = None)
 
 # ----- Ray Tune -----------------------------------------------------------------------------------
 
+
 def _ray_trial(config: dict, jobs: list[dict], threads: int, stop_file: str) -> None:
     """One Tune trial: run job ``config["job"]``'s command, its output to its log, and report its
     exit status; once ``stop_file`` exists, SIGTERM the process (it checkpoints) or do not start it.
     SIGTERM, not SIGINT: Ray blocks SIGINT in the trial's thread, and the process inherits the mask."""
     from ray import tune
+
     job = jobs[config["job"]]
     if os.path.exists(stop_file):
         tune.report({"exit_code": None})
@@ -262,8 +305,9 @@ def _import_ray():
     return require("ray", "ray", "--ray-address"), require("ray.tune", "ray", "--ray-address")
 
 
-def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int | None, storage: Path,
-            name: str) -> tuple[dict[str, int], int | None]:
+def run_ray(
+    jobs: list[Job], address: str, cpus_per_trial: float, parallel: int | None, storage: Path, name: str
+) -> tuple[dict[str, int], int | None]:
     """Run the jobs as Ray Tune trials; returns each finished job's exit status and the signal that
     interrupted the sweep (None if none did).
 
@@ -279,8 +323,9 @@ def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int 
     storage.mkdir(parents=True, exist_ok=True)
     stop_file.unlink(missing_ok=True)
     records = [{"log": str(job.log), "command": job.command} for job in jobs]
-    trainable = tune.with_parameters(_ray_trial, jobs=records, threads=max(1, int(cpus_per_trial)),
-                                     stop_file=str(stop_file))
+    trainable = tune.with_parameters(
+        _ray_trial, jobs=records, threads=max(1, int(cpus_per_trial)), stop_file=str(stop_file)
+    )
     os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"  # Signals below handles SIGINT
 
     def stop(signum):
@@ -291,10 +336,12 @@ def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int 
     ray.init(address=address, log_to_driver=False)
     try:
         with Signals(then=stop) as signals:
-            tuner = tune.Tuner(tune.with_resources(trainable, {"cpu": cpus_per_trial}),
-                               param_space={"job": tune.grid_search(list(range(len(jobs))))},
-                               tune_config=tune.TuneConfig(max_concurrent_trials=parallel),
-                               run_config=tune.RunConfig(storage_path=str(storage), name=name, verbose=0))
+            tuner = tune.Tuner(
+                tune.with_resources(trainable, {"cpu": cpus_per_trial}),
+                param_space={"job": tune.grid_search(list(range(len(jobs))))},
+                tune_config=tune.TuneConfig(max_concurrent_trials=parallel),
+                run_config=tune.RunConfig(storage_path=str(storage), name=name, verbose=0),
+            )
             results = list(tuner.fit())
     finally:
         ray.shutdown()
@@ -310,25 +357,45 @@ def run_ray(jobs: list[Job], address: str, cpus_per_trial: float, parallel: int 
 
 # ----- command line -------------------------------------------------------------------------------
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("experiment", help="experiment name (hmp/experiments.py)")
     parser.add_argument("--tasks", nargs="+", required=True, metavar="TASK", help="e.g. dmc:cartpole-swingup")
     parser.add_argument("--seeds", required=True, help="e.g. 0-2 or 0,3,5 (trained together in each trial)")
     parser.add_argument("--steps", type=int, required=True, help="environment steps per run")
     parser.add_argument("--out", help="sweep folder (default sweeps/<experiment>); an existing one is resumed")
-    parser.add_argument("--parallel", type=int, help="trials at once (default: half the CPU cores locally, "
-                                                     "as resources allow on Ray)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config field in every trial (as in hmp train)")
-    parser.add_argument("--variants", nargs="+", default=[], metavar="VARIANT",
-                        help="run only these of the experiment's variants (see `hmp experiments`)")
-    parser.add_argument("--ray-address", metavar="ADDR", help="run on Ray Tune: 'local' starts a cluster here, "
-                                                              "'auto' or host:port joins one")
+    parser.add_argument(
+        "--parallel", type=int, help="trials at once (default: half the CPU cores locally, as resources allow on Ray)"
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field in every trial (as in hmp train)",
+    )
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        default=[],
+        metavar="VARIANT",
+        help="run only these of the experiment's variants (see `hmp experiments`)",
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="run on Ray Tune: 'local' starts a cluster here, 'auto' or host:port joins one",
+    )
     parser.add_argument("--cpus-per-trial", type=float, help="CPUs Ray reserves per trial (default 1)")
-    parser.add_argument("--start-before", type=_time, metavar="TIME",
-                        help="start no trial after this time, ISO 8601 (2026-12-17T04:10Z; no zone: local time), "
-                             "for a machine taken away at a known time; exit 75 when trials are left for the same "
-                             "command to continue (local runs only)")
+    parser.add_argument(
+        "--start-before",
+        type=_time,
+        metavar="TIME",
+        help="start no trial after this time, ISO 8601 (2026-12-17T04:10Z; no zone: local time), "
+        "for a machine taken away at a known time; exit 75 when trials are left for the same "
+        "command to continue (local runs only)",
+    )
 
 
 def _time(text: str) -> datetime.datetime:
@@ -348,8 +415,15 @@ def main(args: argparse.Namespace) -> int:
     if args.start_before is not None and args.ray_address is not None:
         raise ValueError("--start-before applies to local runs; Ray Tune schedules its own trials")
     from hmp.cli import parse_seeds
-    spec = Spec(args.experiment, tuple(args.tasks), tuple(parse_seeds(args.seeds)), args.steps, tuple(args.overrides),
-                tuple(args.variants))
+
+    spec = Spec(
+        args.experiment,
+        tuple(args.tasks),
+        tuple(parse_seeds(args.seeds)),
+        args.steps,
+        tuple(args.overrides),
+        tuple(args.variants),
+    )
     out = Path(args.out or f"sweeps/{spec.experiment}")
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a folder")
@@ -357,6 +431,7 @@ def main(args: argparse.Namespace) -> int:
         _import_ray()  # before sweep.json is written
     jobs = plan(spec, out)
     from hmp import run_dir
+
     with run_dir.locked([out]):  # one sweep process per sweep folder
         return _run(spec, out, jobs, args)
 
@@ -365,17 +440,23 @@ def _run(spec: Spec, out: Path, jobs: list[Job], args: argparse.Namespace) -> in
     """Write (or check) sweep.json, run the unfinished trials, say how the sweep ended."""
     check_sweep_file(out, spec)
     todo = [job for job in jobs if job.state != FINISHED]
-    print(f"sweep {spec.experiment} in {out}: {len(jobs)} trials, {len(jobs) - len(todo)} finished, "
-          f"{sum(job.state == RESUME for job in todo)} to resume, {sum(job.state == NEW for job in todo)} to start",
-          flush=True)
+    print(
+        f"sweep {spec.experiment} in {out}: {len(jobs)} trials, {len(jobs) - len(todo)} finished, "
+        f"{sum(job.state == RESUME for job in todo)} to resume, {sum(job.state == NEW for job in todo)} to start",
+        flush=True,
+    )
     if not todo:
         status, stopped = {}, None
     elif args.ray_address is None:
-        status, stopped = run_local(todo, args.parallel or max(1, (os.cpu_count() or 1) // 2),
-                                    None if args.start_before is None else args.start_before.timestamp())
+        status, stopped = run_local(
+            todo,
+            args.parallel or max(1, (os.cpu_count() or 1) // 2),
+            None if args.start_before is None else args.start_before.timestamp(),
+        )
     else:
-        status, stopped = run_ray(todo, args.ray_address, args.cpus_per_trial or 1.0, args.parallel,
-                                  out.resolve() / "ray", spec.experiment)
+        status, stopped = run_ray(
+            todo, args.ray_address, args.cpus_per_trial or 1.0, args.parallel, out.resolve() / "ray", spec.experiment
+        )
     if stopped is not None:
         print(f"sweep interrupted by {signal.Signals(stopped).name}; the trials it had started:", flush=True)
         for job in todo:
@@ -390,8 +471,11 @@ _STANDING = {FINISHED: "finished", RESUME: "resumes from its checkpoint", NEW: "
 
 
 def _runner_options(args: argparse.Namespace) -> tuple[str, ...]:
-    given = (("--parallel", args.parallel), ("--ray-address", args.ray_address),
-             ("--cpus-per-trial", args.cpus_per_trial))
+    given = (
+        ("--parallel", args.parallel),
+        ("--ray-address", args.ray_address),
+        ("--cpus-per-trial", args.cpus_per_trial),
+    )
     return tuple(word for flag, value in given if value is not None for word in (flag, str(value)))
 
 
@@ -405,8 +489,11 @@ def summarise(jobs: list[Job], status: dict[str, int], spec: Spec, out: Path, op
             print(f"  {job.name}: exit {status[job.name]}, log {job.log}", file=sys.stderr)
         return FAILED
     if waiting := [job for job in jobs if job.name not in status]:
-        print(f"{len(waiting)} of {len(jobs)} trials not started: the --start-before time has passed; continue "
-              f"with: {spec.command(out, options)}", flush=True)
+        print(
+            f"{len(waiting)} of {len(jobs)} trials not started: the --start-before time has passed; continue "
+            f"with: {spec.command(out, options)}",
+            flush=True,
+        )
         return NOT_STARTED
     print(f"sweep {spec.experiment} finished: every trial is done in {out}", flush=True)
     return 0

@@ -59,10 +59,23 @@ class Run:
         return load_policy(self.folder)
 
 
-def train(env=None, preset: str | None = None, *, steps: int | None = None, out=None, seed: int | None = None,
-          seeds: Iterable[int] | None = None, config=None, mixture: Sequence | None = None,
-          log: Sequence[str] | None = None, sets: Sequence[str] = (), overwrite: bool = False, resume=None,
-          progress: bool = True, **overrides) -> Run | list[Run]:
+def train(
+    env=None,
+    preset: str | None = None,
+    *,
+    steps: int | None = None,
+    out=None,
+    seed: int | None = None,
+    seeds: Iterable[int] | None = None,
+    config=None,
+    mixture: Sequence | None = None,
+    log: Sequence[str] | None = None,
+    sets: Sequence[str] = (),
+    overwrite: bool = False,
+    resume=None,
+    progress: bool = True,
+    **overrides,
+) -> Run | list[Run]:
     """Train an agent into a run folder; what ``hmp train`` does with the same flags.
 
     Args:
@@ -100,9 +113,19 @@ def train(env=None, preset: str | None = None, *, steps: int | None = None, out=
         envs.EnvFault: the run stopped (see the module docstring).
     """
     if resume is not None:
-        named = {"env": env if isinstance(env, str) else None, "preset": preset, "steps": steps, "out": out,
-                 "seed": seed, "seeds": seeds, "config": config, "mixture": mixture, "log": log,
-                 "sets": sets or None, "overwrite": overwrite or None}
+        named = {
+            "env": env if isinstance(env, str) else None,
+            "preset": preset,
+            "steps": steps,
+            "out": out,
+            "seed": seed,
+            "seeds": seeds,
+            "config": config,
+            "mixture": mixture,
+            "log": log,
+            "sets": sets or None,
+            "overwrite": overwrite or None,
+        }
         given = [name for name, value in {**named, **overrides}.items() if value is not None]
         if given:
             raise ValueError(f"resume continues a run with its saved config; drop {', '.join(given)}")
@@ -110,14 +133,36 @@ def train(env=None, preset: str | None = None, *, steps: int | None = None, out=
             return _resume(Path(resume), env, progress)
     seeds = None if seeds is None else _check_seeds(seeds)
     with signals_while_starting():
-        resolved = resolve(env, preset, steps=steps, out=out, seed=seed, seeds=seeds, config=config,
-                           mixture=mixture, log=log, sets=sets, **overrides)
+        resolved = resolve(
+            env,
+            preset,
+            steps=steps,
+            out=out,
+            seed=seed,
+            seeds=seeds,
+            config=config,
+            mixture=mixture,
+            log=log,
+            sets=sets,
+            **overrides,
+        )
         return _train_new(resolved, seeds, overwrite, progress)
 
 
-def resolve(env=None, preset: str | None = None, *, steps: int | None = None, out=None, seed: int | None = None,
-            seeds: Iterable[int] | None = None, config=None, mixture: Sequence | None = None,
-            log: Sequence[str] | None = None, sets: Sequence[str] = (), **overrides) -> RunConfig:
+def resolve(
+    env=None,
+    preset: str | None = None,
+    *,
+    steps: int | None = None,
+    out=None,
+    seed: int | None = None,
+    seeds: Iterable[int] | None = None,
+    config=None,
+    mixture: Sequence | None = None,
+    log: Sequence[str] | None = None,
+    sets: Sequence[str] = (),
+    **overrides,
+) -> RunConfig:
     """The validated RunConfig ``train`` runs with these arguments (with ``seeds``: the config they
     share, its seed aside), in the order docs/CONFIG.md gives; ValueError for bad input. Makes the
     environment once (an unknown name fails here) and checks that the run fits this machine."""
@@ -133,8 +178,13 @@ def resolve(env=None, preset: str | None = None, *, steps: int | None = None, ou
     if mixture:
         heads = tuple(h if isinstance(h, HeadConfig) else presets.parse_mixture([h])[0] for h in mixture)
         agent, base = dataclasses.replace(agent, components=heads), dataclasses.replace(base, preset="custom")
-    named = {"env": _env_name(env), "seed": seed, "steps": steps, "out": None if out is None else str(out),
-             "log": None if log is None else list(log)}
+    named = {
+        "env": _env_name(env),
+        "seed": seed,
+        "steps": steps,
+        "out": None if out is None else str(out),
+        "log": None if log is None else list(log),
+    }
     pairs = [(key, value) for key, value in named.items() if value is not None]
     pairs += parse_items(sets) + from_keywords(overrides)
     resolved = set_paths(dataclasses.replace(base, agent=agent), pairs)
@@ -248,15 +298,18 @@ def _resume(folder: Path, env, progress: bool) -> Run | list[Run]:
         if env is not None:  # an instance or factory: registered again under the name the run saved
             _env_name(env, configs[0].env)
         if all(s.finished for s in saved):
-            print(f"{folder} already finished ({saved[0].env_steps} of {configs[0].steps} env steps); "
-                  "nothing to resume")
+            print(
+                f"{folder} already finished ({saved[0].env_steps} of {configs[0].steps} env steps); nothing to resume"
+            )
             finished = [Run(run, c, s.meta["loop"]["rows"]) for run, c, s in zip(runs, configs, saved)]
             return finished if group else finished[0]
         if any(s.finished for s in saved) or len({s.env_steps for s in saved}) != 1:
             behind = [run for run, s in zip(runs, saved) if not s.finished]
             commands = "; ".join(f"`{checkpoint.resume_command(run)}`" for run in behind)
-            raise ValueError(f"the seeds in {folder} were checkpointed at different env steps; resume the "
-                             f"unfinished ones one by one: {commands}")
+            raise ValueError(
+                f"the seeds in {folder} were checkpointed at different env steps; resume the "
+                f"unfinished ones one by one: {commands}"
+            )
         trained = _train_locked(configs, runs, progress, resume=saved)
     return trained if group else trained[0]
 
@@ -283,8 +336,10 @@ def _resumable(folder: Path):
             config.validate()
             checkpoint_ = checkpoint.load(run)
             if checkpoint_.config != config:
-                raise ValueError(f"{checkpoint.path(run)} was written with another config than "
-                                 f"{run / run_dir.CONFIG}; refusing to resume")
+                raise ValueError(
+                    f"{checkpoint.path(run)} was written with another config than "
+                    f"{run / run_dir.CONFIG}; refusing to resume"
+                )
             configs.append(config)
             saved.append(checkpoint_)
         yield runs, configs, saved
@@ -325,8 +380,10 @@ def _env_name(env, name: str | None = None) -> str | None:
         try:
             copy.deepcopy(env)
         except Exception as error:  # noqa: BLE001 (any failure to copy: the user passes a factory instead)
-            raise ValueError(f"cannot copy the environment {label} ({type(error).__name__}: {error}); pass a "
-                             "factory instead: hmp.train(lambda seed: make_my_env(seed), ...)") from None
+            raise ValueError(
+                f"cannot copy the environment {label} ({type(error).__name__}: {error}); pass a "
+                "factory instead: hmp.train(lambda seed: make_my_env(seed), ...)"
+            ) from None
 
         def make(seed):
             return copy.deepcopy(env)
@@ -342,8 +399,11 @@ def _factory(make: Callable) -> Callable[[int], object]:
         parameters = inspect.signature(make).parameters.values()
     except (TypeError, ValueError):  # no signature to read (some builtins): assume it takes the seed
         return make
-    positional = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD,
-                  inspect.Parameter.VAR_POSITIONAL)
+    positional = (
+        inspect.Parameter.POSITIONAL_ONLY,
+        inspect.Parameter.POSITIONAL_OR_KEYWORD,
+        inspect.Parameter.VAR_POSITIONAL,
+    )
     if any(p.kind in positional for p in parameters):
         return make
     return lambda seed: make()

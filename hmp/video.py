@@ -6,6 +6,7 @@ with one swatch per component, the acting one full height: the paper's Figure 2 
 Rendering goes through MuJoCo's offscreen context, chosen the MuJoCo way by ``MUJOCO_GL``
 (``egl``, the default here, or ``osmesa``).
 """
+
 from __future__ import annotations
 
 import os
@@ -18,12 +19,27 @@ import numpy as np
 from hmp.extras import require
 
 # How to set up offscreen rendering on a headless Debian / Ubuntu machine (README, Installing).
-SETUP = ("MUJOCO_GL=egl needs apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri, MUJOCO_GL=osmesa needs "
-         "apt-get install libosmesa6")
+SETUP = (
+    "MUJOCO_GL=egl needs apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri, MUJOCO_GL=osmesa needs "
+    "apt-get install libosmesa6"
+)
 
 # matplotlib's tab10, so that a component has the colour of hmp report's figures (without matplotlib).
-COLORS = np.array([(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-                   (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)], np.uint8)
+COLORS = np.array(
+    [
+        (31, 119, 180),
+        (255, 127, 14),
+        (44, 160, 44),
+        (214, 39, 40),
+        (148, 103, 189),
+        (140, 86, 75),
+        (227, 119, 194),
+        (127, 127, 127),
+        (188, 189, 34),
+        (23, 190, 207),
+    ],
+    np.uint8,
+)
 BORDER, STRIP = 6, 10  # pixels
 
 
@@ -36,7 +52,7 @@ def label_frame(frame: np.ndarray, component: int, num_components: int) -> np.nd
     swatch = (width - 2 * BORDER) // max(num_components, 1)
     for i in range(num_components):
         top = height - BORDER - (STRIP if i == component else STRIP // 3)
-        out[top:height - BORDER, BORDER + i * swatch:BORDER + (i + 1) * swatch] = COLORS[i % len(COLORS)]
+        out[top : height - BORDER, BORDER + i * swatch : BORDER + (i + 1) * swatch] = COLORS[i % len(COLORS)]
     return out
 
 
@@ -71,8 +87,10 @@ class Recorder:
             _quiet_renderer_cleanup()
             backend = os.environ.get("MUJOCO_GL", "egl")
             cause = str(error).strip().splitlines()[0] if str(error).strip() else ""
-            raise ValueError(f"--video: offscreen rendering with MUJOCO_GL={backend} failed ({type(error).__name__}: "
-                             f"{cause[:200]}); {SETUP}") from None
+            raise ValueError(
+                f"--video: offscreen rendering with MUJOCO_GL={backend} failed ({type(error).__name__}: "
+                f"{cause[:200]}); {SETUP}"
+            ) from None
 
     def reset(self):
         obs = self.env.reset()

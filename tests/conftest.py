@@ -8,8 +8,14 @@ os.environ.setdefault("MENAGERIE_ROOT", str(Path(__file__).resolve().parents[2] 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 # Small networks and batches, so end-to-end tests run in seconds on a 2-core CPU.
-TINY = ["critic.layers=[32,32]", "selector.layers=[16]", "learner.batch_size=8", "mpo.num_samples=4",
-        "learner.min_replay=200", "learner.updates_per_call=4"]
+TINY = [
+    "critic.layers=[32,32]",
+    "selector.layers=[16]",
+    "learner.batch_size=8",
+    "mpo.num_samples=4",
+    "learner.min_replay=200",
+    "learner.updates_per_call=4",
+]
 
 
 def one_error_line(capsys) -> str:
@@ -27,6 +33,7 @@ def compile_cache(tmp_path_factory):
     compiling. Under pytest-xdist each worker has its own."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache
+
     folder = tmp_path_factory.mktemp("jax-cache")
     previous = jax.config.jax_persistent_cache_min_compile_time_secs
     compilation_cache.set_cache_dir(str(folder))
@@ -45,9 +52,24 @@ def tiny_run(tmp_path_factory):
     """A finished hmp-nkcd run on cartpole-swingup with TINY sizes (1200 env steps), shared by the
     tests that read a run folder's policy (load_policy, export, video)."""
     from hmp.cli import main
+
     folder = tmp_path_factory.mktemp("tiny") / "run"
-    args = ["train", "--env", "dmc:cartpole-swingup", "--preset", "hmp-nkcd", "--steps", "1200", "--out",
-            str(folder), "--no-progress", "--set", "eval_every=1200", "--set", "eval_episodes=1"]
+    args = [
+        "train",
+        "--env",
+        "dmc:cartpole-swingup",
+        "--preset",
+        "hmp-nkcd",
+        "--steps",
+        "1200",
+        "--out",
+        str(folder),
+        "--no-progress",
+        "--set",
+        "eval_every=1200",
+        "--set",
+        "eval_episodes=1",
+    ]
     assert main(args + [a for item in TINY for a in ("--set", item)]) == 0
     return folder
 
@@ -58,12 +80,20 @@ def uniform_replay(env, transitions: int, sequence_length: int, rng):
     import math
 
     from hmp.replay import SequenceReplay
+
     replay = SequenceReplay(transitions, env.spec.obs_dim, env.spec.action_dim, sequence_length)
     obs = env.reset()
     for _ in range(transitions):
         action = rng.uniform(-1, 1, env.spec.action_dim)
         step = env.step(action)
-        replay.add(obs=obs, action=action, reward=step.reward, discount=1.0, end=float(step.truncated),
-                   next_obs=step.obs, behaviour_log_prob=math.log(0.5))
+        replay.add(
+            obs=obs,
+            action=action,
+            reward=step.reward,
+            discount=1.0,
+            end=float(step.truncated),
+            next_obs=step.obs,
+            behaviour_log_prob=math.log(0.5),
+        )
         obs = env.reset() if step.truncated else step.obs
     return replay

@@ -1,6 +1,7 @@
 """How the agent acts: unclipped Gaussian samples (the environment and the critic clip them, replay
 and every density keep them as sampled) and the evaluation rules (mode of the most probable
 component, the mixture mean, a sample), each against an independent computation."""
+
 from __future__ import annotations
 
 import jax
@@ -40,8 +41,10 @@ def test_wide_gaussian_samples_enter_replay_unclipped_and_are_scored_unclipped(t
     """mpo with sigma_ini 3: many samples fall outside [-1, 1]. Replay stores exactly what the
     actor sampled, and the behaviour log-density is the Gaussian density of that value (before
     learning starts the acting parameters are the initial ones, so it can be recomputed)."""
-    config = apply_overrides(RunConfig(env="dmc:cartpole-swingup", preset="mpo", steps=600, agent=preset("mpo")),
-                             TINY + ["components.0.sigma_ini=3.0", "eval_every=100000", "eval_episodes=1"])
+    config = apply_overrides(
+        RunConfig(env="dmc:cartpole-swingup", preset="mpo", steps=600, agent=preset("mpo")),
+        TINY + ["components.0.sigma_ini=3.0", "eval_every=100000", "eval_episodes=1"],
+    )
     made = []
 
     def make(name, seed=0, action_repeat=1):
@@ -60,8 +63,9 @@ def test_wide_gaussian_samples_enter_replay_unclipped_and_are_scored_unclipped(t
 
     env = make_env(config.env, 0, config.action_repeat)
     mixture, policy_net, critic_net = build_networks(config.agent, env.spec.action_dim)
-    state = Learner(config.agent, mixture, policy_net, critic_net).init(jax.random.PRNGKey(config.seed),
-                                                                        env.spec.obs_dim)
+    state = Learner(config.agent, mixture, policy_net, critic_net).init(
+        jax.random.PRNGKey(config.seed), env.spec.obs_dim
+    )
     n = 150  # all before learning starts (min_replay 200)
     dist = policy_net.apply(state.target_policy, jnp.asarray(replay["obs"][:n]))
     mean, scale = (np.asarray(dist["components"][0][k], np.float64) for k in ("mean", "scale"))
@@ -88,6 +92,7 @@ def test_environment_and_critic_see_the_clipped_action():
 
 
 # ----- evaluation rules -----------------------------------------------------------------------------
+
 
 def random_policy(seed: int, scale: float = 1.0):
     """hmp-nkcd on a 2-d action, with N(0, scale^2) parameters: large enough that the selector and
@@ -120,16 +125,19 @@ def test_mode_rule_acts_with_the_mode_of_the_most_probable_component(seed):
 
     def kuma_mode(a, b):  # maximiser of the density on a grid of the clipped support, per element
         x = np.linspace(1e-6, 1 - 1e-6, 200_001)
+
         def log_f(a_, b_):
-            return (a_ - 1) * np.log(x) + (b_ - 1) * np.log1p(-x**a_)
+            return (a_ - 1) * np.log(x) + (b_ - 1) * np.log1p(-(x**a_))
 
         return np.array([2 * x[np.argmax(log_f(a_, b_))] - 1 for a_, b_ in zip(a.ravel(), b.ravel())]).reshape(a.shape)
 
     z = (bins - discrete["mean"][..., None]) / discrete["scale"][..., None]
-    modes = [np.clip(gaussian["mean"], -1, 1),
-             kuma_mode(kumaraswamy["a"], kumaraswamy["b"]),
-             bins[np.argmax(categorical["logits"], -1)],
-             bins[np.argmax(-0.5 * z**2, -1)]]
+    modes = [
+        np.clip(gaussian["mean"], -1, 1),
+        kuma_mode(kumaraswamy["a"], kumaraswamy["b"]),
+        bins[np.argmax(categorical["logits"], -1)],
+        bins[np.argmax(-0.5 * z**2, -1)],
+    ]
     want = np.stack(modes, 1)[np.arange(len(obs)), top]  # [B, D]
     np.testing.assert_allclose(action, want, atol=2e-4)
 
@@ -146,6 +154,7 @@ def test_mean_rule_acts_with_the_mixture_mean():
     clipped = np.trapezoid(np.clip(m[..., None] + s[..., None] * x, -1, 1) * stats.norm.pdf(x), x, axis=-1)
     a, b = kumaraswamy["a"], kumaraswamy["b"]
     from scipy.special import beta
+
     kuma = 2 * b * beta(1 + 1 / a, b) - 1
     cat = (special_softmax(categorical["logits"]) * bins).sum(-1)
     z = (bins - discrete["mean"][..., None]) / discrete["scale"][..., None]
@@ -167,7 +176,7 @@ def test_sample_rule_draws_a_component_from_the_selector_then_an_action_from_it(
     selector = np.exp(numpy_dist(policy_net, params, obs)["selector"])  # [B, M]
     most_even = np.argmax(selector.min(-1))
     assert selector[most_even].min() > 0.03  # every component is drawn often enough to be checked
-    one = obs[most_even:most_even + 1]
+    one = obs[most_even : most_even + 1]
     key = jax.random.PRNGKey(7)
     draws = [policy(params, one, key, t) for t in range(8000)]
     components = np.array([int(c[0]) for _, c in draws])

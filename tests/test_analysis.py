@@ -4,6 +4,7 @@ The sweep: two Control Suite tasks x two variants ("mix": gaussian + categorical
 gaussian) x seeds 0-2, three evaluations each (env steps 0, 1000, 2000) with random returns kept
 in RETURNS, so every table number can be recomputed with numpy here.
 """
+
 import argparse
 import json
 import shutil
@@ -30,21 +31,23 @@ from hmp.networks import build_networks
 
 TASKS = ("dmc:cartpole-swingup", "dmc:cartpole-balance")
 SPEC = dict(obs_dim=5, action_dim=1, episode_steps=1000)  # both cartpole tasks
-VARIANTS = {"mix": (HeadConfig("gaussian", sigma_ini=0.3, layers=(8,)),
-                    HeadConfig("categorical", n_bins=2, layers=(8,))),
-            "single": (HeadConfig("gaussian", layers=(8,)),)}
+VARIANTS = {
+    "mix": (HeadConfig("gaussian", sigma_ini=0.3, layers=(8,)), HeadConfig("categorical", n_bins=2, layers=(8,))),
+    "single": (HeadConfig("gaussian", layers=(8,)),),
+}
 SEEDS, STEPS = (0, 1, 2), (0, 1000, 2000)
 _rng = np.random.default_rng(0)
 RETURNS = {(t, v): _rng.uniform(0, 1000, (len(SEEDS), len(STEPS))) for t in TASKS for v in VARIANTS}  # [seed, eval]
 WALL = {(t, v): _rng.uniform(0.1, 1, len(SEEDS)) for t in TASKS for v in VARIANTS}  # [seed] seconds per env step
 USAGE = {(t, v): _rng.dirichlet(np.ones(len(VARIANTS[v])), (len(SEEDS), len(STEPS))) for t in TASKS for v in VARIANTS}
 SUCCESS = {(TASKS[1], v): _rng.integers(0, 6, (len(SEEDS), len(STEPS))) / 5 for v in VARIANTS}  # a success rate, as
-                                                                                               # Meta-World logs
+# Meta-World logs
 
 
 def _agent(variant: str) -> AgentConfig:
-    return AgentConfig(components=VARIANTS[variant], selector=SelectorConfig(layers=(8,)),
-                       critic=CriticConfig(layers=(8,)))
+    return AgentConfig(
+        components=VARIANTS[variant], selector=SelectorConfig(layers=(8,)), critic=CriticConfig(layers=(8,))
+    )
 
 
 def _write_run(run, task: str, variant: str, seed: int, params: tuple) -> None:
@@ -55,9 +58,13 @@ def _write_run(run, task: str, variant: str, seed: int, params: tuple) -> None:
     writer = run_dir.MetricsWriter(run / run_dir.METRICS)
     usage = USAGE[task, variant][seed]
     for k, steps in enumerate(STEPS):
-        row = {"env_steps": steps, "eval_return": RETURNS[task, variant][seed, k], "eval_return_std": 1.0,
-               "eval_return_sample": 0.5 * RETURNS[task, variant][seed, k] + 3.0,
-               "wall_time_s": WALL[task, variant][seed] * steps}
+        row = {
+            "env_steps": steps,
+            "eval_return": RETURNS[task, variant][seed, k],
+            "eval_return_std": 1.0,
+            "eval_return_sample": 0.5 * RETURNS[task, variant][seed, k] + 3.0,
+            "wall_time_s": WALL[task, variant][seed] * steps,
+        }
         row |= {f"eval_usage_{i}": u for i, u in enumerate(usage[k])}
         if (task, variant) in SUCCESS:
             row["eval_success"] = SUCCESS[task, variant][seed, k]
@@ -88,15 +95,17 @@ def sweep(tmp_path_factory):
     for task in TASKS:
         for variant in VARIANTS:
             for seed in SEEDS:
-                _write_run(root / task.replace(":", "-") / variant / f"seed_{seed}", task, variant, seed,
-                           params[variant, seed])
+                _write_run(
+                    root / task.replace(":", "-") / variant / f"seed_{seed}", task, variant, seed, params[variant, seed]
+                )
     return root
 
 
 def test_find_runs_reads_task_variant_seed(sweep, tmp_path):
     runs = find_runs(sweep)
     assert [(r.task, r.variant, r.seed) for r in runs] == sorted(
-        (t, v, s) for t in TASKS for v in VARIANTS for s in SEEDS)
+        (t, v, s) for t in TASKS for v in VARIANTS for s in SEEDS
+    )
     assert runs[0].labels == ["0 gaussian", "1 categorical"]
     one_variant = find_runs(sweep / "dmc-cartpole-swingup" / "single")  # a folder of seed_* folders
     assert {(r.task, r.variant) for r in one_variant} == {("dmc:cartpole-swingup", "single")}
@@ -181,8 +190,14 @@ def test_final_returns_and_normalisation(sweep):
     scores, basis = normalize(final.reset_index(), known_maxima(runs))
     np.testing.assert_allclose(scores["score"], scores["final_return"] / 1000)
     # Without a known maximum the best variant's mean final return scores 1.
-    frame = pd.DataFrame({"task": "gym:Hopper-v5", "variant": ["a", "a", "b", "b"], "seed": [0, 1, 0, 1],
-                          "final_return": [100.0, 300.0, 50.0, 70.0]})
+    frame = pd.DataFrame(
+        {
+            "task": "gym:Hopper-v5",
+            "variant": ["a", "a", "b", "b"],
+            "seed": [0, 1, 0, 1],
+            "final_return": [100.0, 300.0, 50.0, 70.0],
+        }
+    )
     scores, basis = normalize(frame, {"gym:Hopper-v5": None})
     np.testing.assert_allclose(scores["score"], [0.5, 1.5, 0.25, 0.35])
     assert basis["gym:Hopper-v5"] == "best variant a (200.0)"
@@ -190,8 +205,9 @@ def test_final_returns_and_normalisation(sweep):
     scores, basis = normalize(frame.assign(final_return=-frame["final_return"]), {"gym:Hopper-v5": None})
     assert scores["score"].isna().all() and basis["gym:Hopper-v5"].startswith("none (no known maximum")
     # ... unless a normalisation is given: (return - low) / (high - low).
-    scores, basis = normalize(frame.assign(final_return=-frame["final_return"]), {"gym:Hopper-v5": None},
-                              {"gym:Hopper-v5": (-400.0, 0.0)})
+    scores, basis = normalize(
+        frame.assign(final_return=-frame["final_return"]), {"gym:Hopper-v5": None}, {"gym:Hopper-v5": (-400.0, 0.0)}
+    )
     np.testing.assert_allclose(scores["score"], (400 - frame["final_return"]) / 400)
     assert basis["gym:Hopper-v5"] == "given: -400 to 0"
 
@@ -204,12 +220,19 @@ def _negative_run(run, seed: int) -> None:
     run_dir.write_config(run, config, EnvSpec("gym:Pendulum-v1", obs_dim=3, action_dim=1, episode_steps=200))
     writer = run_dir.MetricsWriter(run / run_dir.METRICS)
     for steps in STEPS:
-        writer.write({"env_steps": steps, "eval_return": -1500.0 + steps / 10 + seed, "eval_return_std": 5.0,
-                      "eval_return_sample": -1400.0, "wall_time_s": steps / 100, "eval_usage_0": 1.0})
+        writer.write(
+            {
+                "env_steps": steps,
+                "eval_return": -1500.0 + steps / 10 + seed,
+                "eval_return_std": 5.0,
+                "eval_return_sample": -1400.0,
+                "wall_time_s": steps / 100,
+                "eval_usage_0": 1.0,
+            }
+        )
 
 
-def test_report_on_negative_returns_draws_curves_and_tables_and_aggregates_only_given_normalisations(tmp_path,
-                                                                                                    capsys):
+def test_report_on_negative_returns_draws_curves_and_tables_and_aggregates_only_given_normalisations(tmp_path, capsys):
     folder = tmp_path / "pendulum"
     for seed in (0, 1):
         _negative_run(folder / f"seed_{seed}", seed)
@@ -220,14 +243,19 @@ def test_report_on_negative_returns_draws_curves_and_tables_and_aggregates_only_
     task = results["tasks"]["gym:Pendulum-v1"]
     assert task["variants"]["pendulum"]["final_mean"] == pytest.approx(-1299.5)  # the last rows: -1300, -1299
     assert task["variants"]["pendulum"]["score_mean"] is None and task["normalization"].startswith("none")
-    assert results["aggregate"] == {} and (folder / "report" / results["figures"]["curves"]["gym:Pendulum-v1"]).is_file()
+    assert (
+        results["aggregate"] == {} and (folder / "report" / results["figures"]["curves"]["gym:Pendulum-v1"]).is_file()
+    )
     assert "give one with `--normalise TASK=LOW,HIGH`" in (folder / "report" / "results.md").read_text()
     assert main(args.parse_args([str(folder), "--no-tsne", "--normalise", "gym:Pendulum-v1=-1500,0"])) == 0
     results = json.loads((folder / "report" / "results.json").read_text())
     assert results["tasks"]["gym:Pendulum-v1"]["variants"]["pendulum"]["score_mean"] == pytest.approx(200.5 / 1500)
     assert results["aggregate"]["pendulum"]["runs"] == 2
-    for bad, message in (("gym:Pendulum-v2=0,1", "no task 'gym:Pendulum-v2' here"),
-                         ("gym:Pendulum-v1=0", "expected TASK=LOW,HIGH"), ("gym:Pendulum-v1=1,0", "LOW must be below")):
+    for bad, message in (
+        ("gym:Pendulum-v2=0,1", "no task 'gym:Pendulum-v2' here"),
+        ("gym:Pendulum-v1=0", "expected TASK=LOW,HIGH"),
+        ("gym:Pendulum-v1=1,0", "LOW must be below"),
+    ):
         with pytest.raises(ValueError, match=message):
             main(args.parse_args([str(folder), "--no-tsne", "--normalise", bad]))
 
@@ -248,8 +276,14 @@ def test_aggregate_iqm_median_mean_against_numpy():
         assert v[f"{name}_low"] < v[name] < v[f"{name}_high"]
         assert table.loc["flat", [f"{name}_low", name, f"{name}_high"]].tolist() == pytest.approx([0.5] * 3)
     # IQM by hand: of 8 scores the middle 4 (the lowest and highest 2 cut) are 2, 3, 4, 5.
-    by_hand = pd.DataFrame({"task": ["a"] * 4 + ["b"] * 4, "variant": "h", "seed": [0, 1, 2, 3] * 2,
-                            "score": [7.0, 0.0, 5.0, 2.0, 1.0, 6.0, 3.0, 4.0]})
+    by_hand = pd.DataFrame(
+        {
+            "task": ["a"] * 4 + ["b"] * 4,
+            "variant": "h",
+            "seed": [0, 1, 2, 3] * 2,
+            "score": [7.0, 0.0, 5.0, 2.0, 1.0, 6.0, 3.0, 4.0],
+        }
+    )
     assert aggregate(by_hand, reps=50).loc["h", "iqm"] == pytest.approx(3.5)
 
 
@@ -257,11 +291,18 @@ def test_a_variants_intervals_ignore_other_variants_and_row_order():
     """A report's intervals for one variant must not move when another variant's runs join it or
     when runs are listed in another order (same seed, same scores, same interval)."""
     rng = np.random.default_rng()
-    rows = pd.DataFrame([{"task": f"t{t}", "variant": v, "seed": s, "score": rng.uniform()}
-                         for v in ("m", "z") for t in range(3) for s in range(3)])
+    rows = pd.DataFrame(
+        [
+            {"task": f"t{t}", "variant": v, "seed": s, "score": rng.uniform()}
+            for v in ("m", "z")
+            for t in range(3)
+            for s in range(3)
+        ]
+    )
     alone = aggregate(rows[rows["variant"] == "m"], reps=300).loc["m"]
-    joined = pd.concat([rows, pd.DataFrame([{"task": "t0", "variant": "a", "seed": s, "score": rng.uniform()}
-                                            for s in range(3)])])
+    joined = pd.concat(
+        [rows, pd.DataFrame([{"task": "t0", "variant": "a", "seed": s, "score": rng.uniform()} for s in range(3)])]
+    )
     shuffled = joined.sample(frac=1.0, random_state=int(rng.integers(1 << 30)))
     assert aggregate(shuffled, reps=300).loc["m"].to_dict() == pytest.approx(alone.to_dict())
     assert improvement(shuffled, "m", "z", reps=300) == pytest.approx(improvement(rows, "m", "z", reps=300))
@@ -272,6 +313,7 @@ def test_a_variants_intervals_ignore_other_variants_and_row_order():
     by_hand = np.percentile(draws, [2.5, 97.5])
     table = aggregate(m, reps=4000).loc["m"]
     assert [table["mean_low"], table["mean_high"]] == pytest.approx(by_hand, abs=0.03)
+
 
 def test_episode_arrays_are_the_mixture_on_the_visited_states(sweep):
     run = sweep / "dmc-cartpole-swingup" / "mix" / "seed_0"
@@ -312,8 +354,9 @@ def test_write_report_files_and_numbers(sweep):
     out = sweep / "report"
     assert path == out / "results.md"
     slugs = [t.replace(":", "-") for t in TASKS]
-    expected = [f"curves_{s}.png" for s in slugs] + [f"{kind}_{s}_mix.png" for s in slugs
-                                                     for kind in ("usage", "episode", "tsne")]
+    expected = [f"curves_{s}.png" for s in slugs] + [
+        f"{kind}_{s}_mix.png" for s in slugs for kind in ("usage", "episode", "tsne")
+    ]
     assert sorted(p.name for p in out.iterdir()) == sorted(expected + ["results.md", "results.json"])
     assert all(p.stat().st_size > 0 for p in out.iterdir())
     results = json.loads((out / "results.json").read_text())
@@ -326,20 +369,31 @@ def test_write_report_files_and_numbers(sweep):
         assert (entry["best_mean"], entry["best_steps"]) == (pytest.approx(curve.max()), STEPS[curve.argmax()])
         assert entry["seeds"] == list(SEEDS) and entry["final_returns"] == pytest.approx(final.tolist())
         sampled = 0.5 * final + 3.0
-        assert (entry["sample_final_mean"], entry["sample_final_std"]) == (pytest.approx(sampled.mean()),
-                                                                           pytest.approx(sampled.std()))
+        assert (entry["sample_final_mean"], entry["sample_final_std"]) == (
+            pytest.approx(sampled.mean()),
+            pytest.approx(sampled.std()),
+        )
         success = SUCCESS[task, variant][:, -1] if (task, variant) in SUCCESS else None
         if success is None:
             assert "success_final_mean" not in entry
         else:
-            assert (entry["success_final_mean"], entry["success_final_std"]) == (pytest.approx(success.mean()),
-                                                                                 pytest.approx(success.std()))
+            assert (entry["success_final_mean"], entry["success_final_std"]) == (
+                pytest.approx(success.mean()),
+                pytest.approx(success.std()),
+            )
         success_cell = "" if success is None else f" | {success.mean():.2f} ± {success.std():.2f}"
-        assert (f"| {variant} | {final.mean():.1f} ± {final.std():.1f} | {sampled.mean():.1f} ± {sampled.std():.1f} | "
-                f"{curve.max():.1f} at {STEPS[curve.argmax()]}{success_cell} | 3 | {STEPS[-1]} | "
-                f"{final.mean() / 1000:.3f} |") in markdown
-    assert markdown.count("| variant | final return (mean ± std) | sampled (mean ± std) | best | success (mean ± std) "
-                          "| seeds | steps | score |\n|---|---|---|---|---|---|---|---|") == 1  # TASKS[1] only
+        assert (
+            f"| {variant} | {final.mean():.1f} ± {final.std():.1f} | {sampled.mean():.1f} ± {sampled.std():.1f} | "
+            f"{curve.max():.1f} at {STEPS[curve.argmax()]}{success_cell} | 3 | {STEPS[-1]} | "
+            f"{final.mean() / 1000:.3f} |"
+        ) in markdown
+    assert (
+        markdown.count(
+            "| variant | final return (mean ± std) | sampled (mean ± std) | best | success (mean ± std) "
+            "| seeds | steps | score |\n|---|---|---|---|---|---|---|---|"
+        )
+        == 1
+    )  # TASKS[1] only
     for variant in VARIANTS:
         scores = np.concatenate([RETURNS[t, variant][:, -1] for t in TASKS]) / 1000
         assert results["aggregate"][variant]["iqm"] == pytest.approx(trim_mean(scores, 0.25))
@@ -353,14 +407,25 @@ def test_cli_reports_one_task_with_the_named_variant(sweep, tmp_path, capsys):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     out = tmp_path / "one-task"
-    args = parser.parse_args([str(sweep / "dmc-cartpole-swingup"), "--out", str(out),
-                              "--episode-variant", "single", "--no-tsne", "--last-k", "2"])
+    args = parser.parse_args(
+        [
+            str(sweep / "dmc-cartpole-swingup"),
+            "--out",
+            str(out),
+            "--episode-variant",
+            "single",
+            "--no-tsne",
+            "--last-k",
+            "2",
+        ]
+    )
     assert main(args) == 0
     assert capsys.readouterr().out.strip() == str(out / "results.md")
     names = {p.name for p in out.iterdir()}
     assert {"episode_dmc-cartpole-swingup_single.png", "usage_dmc-cartpole-swingup_mix.png"} <= names
-    assert not any(name.startswith("tsne") or name.endswith("_mix.png") and name.startswith("episode")
-                   for name in names)
+    assert not any(
+        name.startswith("tsne") or name.endswith("_mix.png") and name.startswith("episode") for name in names
+    )
     results = json.loads((out / "results.json").read_text())
     assert list(results["tasks"]) == ["dmc:cartpole-swingup"]
     entry = results["tasks"]["dmc:cartpole-swingup"]["variants"]["mix"]
@@ -369,16 +434,23 @@ def test_cli_reports_one_task_with_the_named_variant(sweep, tmp_path, capsys):
 
 def test_improvement_is_rliables_probability_of_improvement():
     from rliable.metrics import probability_of_improvement
+
     rng = np.random.default_rng(2)
     x, y = rng.uniform(size=(4, 3)), rng.uniform(size=(4, 3)) + 0.2  # [runs, tasks]
     y[:, 1] = x[:, 1]  # a task where the two are equal: 1/2
-    rows = [{"task": f"t{t}", "variant": name, "seed": s, "score": a[s, t]}
-            for name, a in (("x", x), ("y", y)) for s in range(4) for t in range(3)]
+    rows = [
+        {"task": f"t{t}", "variant": name, "seed": s, "score": a[s, t]}
+        for name, a in (("x", x), ("y", y))
+        for s in range(4)
+        for t in range(3)
+    ]
     p = improvement(pd.DataFrame(rows), "x", "y", reps=300)
     assert p["point"] == pytest.approx(probability_of_improvement(x, y))
     assert p["low"] <= p["point"] <= p["high"] and p["tasks"] == 3
-    unequal = pd.DataFrame([{"task": "t", "variant": "x", "seed": s, "score": v} for s, v in enumerate([1.0, 3.0])]
-                           + [{"task": "t", "variant": "y", "seed": s, "score": v} for s, v in enumerate([0.0, 2.0, 3.0])])
+    unequal = pd.DataFrame(
+        [{"task": "t", "variant": "x", "seed": s, "score": v} for s, v in enumerate([1.0, 3.0])]
+        + [{"task": "t", "variant": "y", "seed": s, "score": v} for s, v in enumerate([0.0, 2.0, 3.0])]
+    )
     assert improvement(unequal, "x", "y", reps=50)["point"] == pytest.approx((1 + 0 + 0 + 1 + 1 + 0.5) / 6)
     with pytest.raises(ValueError, match="share no task"):
         improvement(unequal.assign(task=["a", "a", "b", "b", "b"]), "x", "y", reps=10)
@@ -414,11 +486,21 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
 
     from hmp.cli import main as hmp
     from hmp.sweep import SWEEP_FILE
+
     runs = tmp_path / "runs"
     shutil.copytree(sweep, runs / "sweep-a", ignore=shutil.ignore_patterns("report"))
-    (runs / "sweep-a" / SWEEP_FILE).write_text(json.dumps(
-        {"experiment": "x", "tasks": list(TASKS), "seeds": list(SEEDS), "steps": STEPS[-1], "overrides": [],
-         "variants": list(VARIANTS)}))
+    (runs / "sweep-a" / SWEEP_FILE).write_text(
+        json.dumps(
+            {
+                "experiment": "x",
+                "tasks": list(TASKS),
+                "seeds": list(SEEDS),
+                "steps": STEPS[-1],
+                "overrides": [],
+                "variants": list(VARIANTS),
+            }
+        )
+    )
     unfinished = runs / "sweep-a" / "dmc-cartpole-balance" / "single" / "seed_2"
     (unfinished / run_dir.PARAMS).unlink()  # still training: tabled, left out of the comparisons
     starting = runs / "sweep-a" / "dmc-cartpole-swingup" / "late" / "seed_0"  # no evaluation row yet
@@ -426,7 +508,7 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
     run_dir.write_config(starting, RunConfig(env=TASKS[0], agent=_agent("single")), EnvSpec(TASKS[0], **SPEC))
     (starting / run_dir.METRICS).write_text("env_steps,eval_return\n")
     for config in (runs / "sweep-a").rglob(run_dir.CONFIG):  # the code each run recorded; one from before
-        data = json.loads(config.read_text())                 # runs recorded it, which the study's commit names
+        data = json.loads(config.read_text())  # runs recorded it, which the study's commit names
         assert data["code"] == run_dir.code_version()
         data["code"] = {"hmp": "0.1.0", "commit": "1234567", "modified": "balance/mix/seed_0" in str(config)}
         if "balance/single/seed_0" in str(config):
@@ -439,30 +521,49 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
     results, markdown = json.loads((tmp_path / "out" / "study.json").read_text()), path.read_text()
     episode_params = "sweep-a.dmc-cartpole-swingup.mix.seed_1.params.msgpack"
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
-        "episode_dmc-cartpole-swingup_mix.png", "fig-a.png", "record.json", "study.json", "study.md", episode_params,
-        "usage_dmc-cartpole-balance_mix.png", "usage_dmc-cartpole-swingup_mix.png"]
+        "episode_dmc-cartpole-swingup_mix.png",
+        "fig-a.png",
+        "record.json",
+        "study.json",
+        "study.md",
+        episode_params,
+        "usage_dmc-cartpole-balance_mix.png",
+        "usage_dmc-cartpole-swingup_mix.png",
+    ]
     assert "![usage mix](usage_dmc-cartpole-swingup_mix.png)" in path.read_text()
     # The record: every finished run's config, metrics and mark in one file, the episode run's
     # parameters beside it; restored, a sweep that hmp report reads with the same numbers.
     record = json.loads((tmp_path / "out" / "record.json").read_text())
-    finished = [f"sweep-a/{t.replace(':', '-')}/{v}/seed_{s}" for t in sorted(TASKS) for v in sorted(VARIANTS)
-                for s in SEEDS if (t, v, s) != ("dmc:cartpole-balance", "single", 2)]
-    assert sorted(record["files"]) == sorted(["sweep-a/sweep.json"] + [
-        f"{run}/{name}" for run in finished for name in ("config.json", "metrics.csv", "finished.json")])
+    finished = [
+        f"sweep-a/{t.replace(':', '-')}/{v}/seed_{s}"
+        for t in sorted(TASKS)
+        for v in sorted(VARIANTS)
+        for s in SEEDS
+        if (t, v, s) != ("dmc:cartpole-balance", "single", 2)
+    ]
+    assert sorted(record["files"]) == sorted(
+        ["sweep-a/sweep.json"]
+        + [f"{run}/{name}" for run in finished for name in ("config.json", "metrics.csv", "finished.json")]
+    )
     assert record["binary"] == {"sweep-a/dmc-cartpole-swingup/mix/seed_1/params.msgpack": episode_params}
     assert (tmp_path / "out" / episode_params).read_bytes() == (
-        runs / "sweep-a" / "dmc-cartpole-swingup" / "mix" / "seed_1" / run_dir.PARAMS).read_bytes()
+        runs / "sweep-a" / "dmc-cartpole-swingup" / "mix" / "seed_1" / run_dir.PARAMS
+    ).read_bytes()
     assert json.loads(record["files"][f"{finished[0]}/finished.json"]) == {"env_steps": STEPS[-1]}  # made for it
     restored = tmp_path / "restored"
     assert hmp(["restore", str(tmp_path / "out" / "record.json"), str(restored)]) == 0
     assert f"restored {len(finished)} finished runs" in capsys.readouterr().out
     original = read_metrics([r for r in find_runs(runs / "sweep-a") if run_dir.finished(r.path)])
     pd.testing.assert_frame_equal(read_metrics(find_runs(restored / "sweep-a")), original.reset_index(drop=True))
-    figure, = results["figures"]
+    (figure,) = results["figures"]
     assert [(s["sweep"], s["commit"], s["started"]) for s in figure["sweeps"]] == [
-        ("sweep-a", "abc1234", True), ("later", "def5678", False)]
+        ("sweep-a", "abc1234", True),
+        ("later", "def5678", False),
+    ]
     assert figure["sweeps"][0]["trials_finished"] == 3 and figure["sweeps"][0]["trials"] == 4
-    assert figure["sweeps"][0]["runs_starting"] == 1 and "late" not in figure["tasks"]["dmc:cartpole-swingup"]["variants"]
+    assert (
+        figure["sweeps"][0]["runs_starting"] == 1 and "late" not in figure["tasks"]["dmc:cartpole-swingup"]["variants"]
+    )
     assert "| sweep-a | `1234567`, `1234567+modified`, `7654321`, `abc1234` | 3 of 4 (1 run starting) |" in markdown
     assert "| later | `def5678` | not started | |" in markdown
     assert "hmp sweep x --tasks dmc:cartpole-swingup dmc:cartpole-balance --seeds 0,1,2 --steps 2000" in markdown
@@ -480,31 +581,38 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
     assert single["mixture_iqm"]["iqm"] == pytest.approx(trim_mean(mix_scores.ravel(), 0.25))
     kept = np.concatenate([single_scores[:, 0], single_scores[:2, 1]])  # TASKS[1]'s seed 2 unfinished
     assert (single["other_iqm"]["iqm"], single["other_iqm"]["runs"]) == (pytest.approx(trim_mean(kept, 0.25)), 5)
-    by_task = [probability_of_improvement(mix_scores[:, [0]], single_scores[:, [0]]),
-               probability_of_improvement(mix_scores[:, [1]], single_scores[:2, [1]])]
+    by_task = [
+        probability_of_improvement(mix_scores[:, [0]], single_scores[:, [0]]),
+        probability_of_improvement(mix_scores[:, [1]], single_scores[:2, [1]]),
+    ]
     assert single["improvement"]["point"] == pytest.approx(np.mean(by_task))
     m, o, p = single["mixture_iqm"], single["other_iqm"], single["improvement"]
-    assert (f"| single | dmc:cartpole-balance, dmc:cartpole-swingup | 6 / 5 | {m['iqm']:.3f} [{m['iqm_low']:.3f}, "
-            f"{m['iqm_high']:.3f}] | {o['iqm']:.3f} [{o['iqm_low']:.3f}, {o['iqm_high']:.3f}] | "
-            f"{p['point']:.2f} [{p['low']:.2f}, {p['high']:.2f}] |") in markdown
+    assert (
+        f"| single | dmc:cartpole-balance, dmc:cartpole-swingup | 6 / 5 | {m['iqm']:.3f} [{m['iqm_low']:.3f}, "
+        f"{m['iqm_high']:.3f}] | {o['iqm']:.3f} [{o['iqm_low']:.3f}, {o['iqm_high']:.3f}] | "
+        f"{p['point']:.2f} [{p['low']:.2f}, {p['high']:.2f}] |"
+    ) in markdown
     episode, missing = results["episodes"]
     assert (episode["run"], episode["steps"]) == ("sweep-a/dmc-cartpole-swingup/mix/seed_1", 10)
     assert missing["run"] is None and "hmp-nc" not in markdown
     assert "mix on dmc:cartpole-swingup, seed 0 (later): not finished yet." in markdown
 
     # The record alone (--runs) draws the same study: the same finished runs, comparisons and episode.
-    write_study(tmp_path / "study.toml", tmp_path / "again", runs=tmp_path / "out" / "record.json", reps=300,
-                max_steps=10)
+    write_study(
+        tmp_path / "study.toml", tmp_path / "again", runs=tmp_path / "out" / "record.json", reps=300, max_steps=10
+    )
     again = json.loads((tmp_path / "again" / "study.json").read_text())
-    figure_again, = again["figures"]
+    (figure_again,) = again["figures"]
     assert figure_again["sweeps"][0]["trials_finished"] == 3
     for (task, variant), returns in RETURNS.items():
         entry = figure_again["tasks"][task]["variants"][variant]
         assert entry["seeds_finished"] == len(entry["seeds"])  # the unfinished run is not in the record
-        assert entry["final_mean"] == pytest.approx(returns[[s for s in SEEDS if (task, variant, s) !=
-                                                                 ("dmc:cartpole-balance", "single", 2)], -1].mean())
+        assert entry["final_mean"] == pytest.approx(
+            returns[[s for s in SEEDS if (task, variant, s) != ("dmc:cartpole-balance", "single", 2)], -1].mean()
+        )
     assert [(c["tasks"], c.get("mixture_iqm", {}).get("iqm")) for c in figure_again["comparisons"]] == [
-        (c["tasks"], c.get("mixture_iqm", {}).get("iqm")) for c in figure["comparisons"]]
+        (c["tasks"], c.get("mixture_iqm", {}).get("iqm")) for c in figure["comparisons"]
+    ]
     assert again["episodes"][0]["return"] == episode["return"]
 
     # A sweep that has written its sweep.json but no run yet (stopped by --start-before before its
@@ -526,7 +634,7 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
     assert json.loads((tmp_path / "out" / "record.json").read_text())["binary"] == {}
 
     # Compute: every evaluated run's last env steps; per trial, its slowest seed's wall time.
-    compute, = results["compute"]  # "later" has not started
+    (compute,) = results["compute"]  # "later" has not started
     assert (compute["sweep"], compute["runs"], compute["runs_finished"]) == ("sweep-a", 12, 11)
     assert compute["env_steps"] == 12 * STEPS[-1]
     assert compute["trial_hours"] == pytest.approx(sum(WALL[key].max() * STEPS[-1] for key in WALL) / 3600)
@@ -535,13 +643,16 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
 
 def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
     from hmp.cli import main as hmp
-    cases = {"title = 1\n": "title must be a string",
-             'title = "t"\nruns = "r"\ncommit = "c"\n': "no [[figures]]",
-             'title = "t"\nruns = "r"\ncommit = "c"\ncolour = 1\n': "unknown key 'colour'",
-             'title = "t"\nruns = "r"\ncommit = "c"\n[[figures]]\nname = "a"\n': "each [[figures]] needs exactly",
-             "title = [": "is not a readable study file",
-             'title = "t"\nruns = "nowhere"\ncommit = "c"\n[[figures]]\nname = "a"\ntitle = "A"\nsweeps = ["s"]\n'
-             'mixture = "m"\nagainst = []\n': "its runs folder"}
+
+    cases = {
+        "title = 1\n": "title must be a string",
+        'title = "t"\nruns = "r"\ncommit = "c"\n': "no [[figures]]",
+        'title = "t"\nruns = "r"\ncommit = "c"\ncolour = 1\n': "unknown key 'colour'",
+        'title = "t"\nruns = "r"\ncommit = "c"\n[[figures]]\nname = "a"\n': "each [[figures]] needs exactly",
+        "title = [": "is not a readable study file",
+        'title = "t"\nruns = "nowhere"\ncommit = "c"\n[[figures]]\nname = "a"\ntitle = "A"\nsweeps = ["s"]\n'
+        'mixture = "m"\nagainst = []\n': "its runs folder",
+    }
     for k, (text, message) in enumerate(cases.items()):
         (tmp_path / f"s{k}.toml").write_text(text)
         assert hmp(["report", str(tmp_path / f"s{k}.toml")]) == 2
@@ -564,6 +675,7 @@ def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
     import tomllib
 
     from hmp.experiments import get
+
     results = Path(__file__).resolve().parents[1] / "docs" / "results"
     study = tomllib.loads((results / "paper-figures.toml").read_text())
     queued = {}  # sweep folder -> (experiment, variants)
@@ -586,6 +698,7 @@ def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
 def test_a_record_restores_what_is_missing_and_keeps_what_is_there(tmp_path, capsys):
     from hmp.analysis.record import read_record, restore, write_record
     from hmp.cli import main as hmp
+
     rng = np.random.default_rng()
     source = tmp_path / "runs"
     files = {source / "s" / "sweep.json": '{"steps": 10}'}
@@ -603,19 +716,31 @@ def test_a_record_restores_what_is_missing_and_keeps_what_is_there(tmp_path, cap
     (target / "s" / "sweep.json").write_text("mine too")
     assert restore(tmp_path / "record.json", target) == (1, 1)
     written = {p.relative_to(target).as_posix(): p.read_bytes() for p in target.rglob("*") if p.is_file()}
-    expected = {path.relative_to(source).as_posix(): text.encode() for path, text in files.items()
-                if "seed_1" in str(path)} | {"s/t/v/seed_1/params.msgpack": next(iter(params.values())),
-                                              "s/t/v/seed_0/config.json": b"mine", "s/sweep.json": b"mine too"}
+    expected = {
+        path.relative_to(source).as_posix(): text.encode() for path, text in files.items() if "seed_1" in str(path)
+    } | {
+        "s/t/v/seed_1/params.msgpack": next(iter(params.values())),
+        "s/t/v/seed_0/config.json": b"mine",
+        "s/sweep.json": b"mine too",
+    }
     assert written == expected
     assert restore(tmp_path / "record.json", target) == (0, 2) and written == {
-        p.relative_to(target).as_posix(): p.read_bytes() for p in target.rglob("*") if p.is_file()}
+        p.relative_to(target).as_posix(): p.read_bytes() for p in target.rglob("*") if p.is_file()
+    }
 
     data = json.loads((tmp_path / "record.json").read_text())
-    bad = {"not json": "{", "not a record": json.dumps({"files": {}}),
-           "outside": json.dumps(data | {"files": {"../x": "y"}}),
-           "missing beside": json.dumps(data | {"binary": {"s/p": "gone.msgpack"}})}
-    messages = ["is not a readable record", "is not a study record", "'../x' is not a path inside a runs folder",
-                "gone.msgpack, which it names, is not beside it"]
+    bad = {
+        "not json": "{",
+        "not a record": json.dumps({"files": {}}),
+        "outside": json.dumps(data | {"files": {"../x": "y"}}),
+        "missing beside": json.dumps(data | {"binary": {"s/p": "gone.msgpack"}}),
+    }
+    messages = [
+        "is not a readable record",
+        "is not a study record",
+        "'../x' is not a path inside a runs folder",
+        "gone.msgpack, which it names, is not beside it",
+    ]
     for (name, text), message in zip(bad.items(), messages):
         (tmp_path / f"{name}.json").write_text(text)
         with pytest.raises(ValueError, match=message):

@@ -1,5 +1,6 @@
 """The parsing in benchmarks/learner_profile.py, against hand computations (the benchmarks
 themselves print speeds and are not run here)."""
+
 import sys
 from pathlib import Path
 
@@ -13,8 +14,11 @@ from learner_profile import op_names, thread_occupancy  # noqa: E402
 
 def test_thread_occupancy_against_a_per_microsecond_count():
     rng = np.random.default_rng(0)
-    events = [{"tid": tid, "ts": float(rng.integers(0, 400)), "dur": float(rng.integers(1, 30))}
-              for tid in (7, 7, 7, 9, 9, 9, 9) for _ in range(3)]
+    events = [
+        {"tid": tid, "ts": float(rng.integers(0, 400)), "dur": float(rng.integers(1, 30))}
+        for tid in (7, 7, 7, 9, 9, 9, 9)
+        for _ in range(3)
+    ]
     events.append({"tid": 5, "ts": 0.0, "dur": 1000.0})  # a third, rarer thread: not counted
     result = thread_occupancy(events)
     begin, end = 0.0, 1000.0
@@ -22,10 +26,13 @@ def test_thread_occupancy_against_a_per_microsecond_count():
     busy = {tid: np.zeros(1001, bool) for tid in (7, 9)}
     for e in events:
         if e["tid"] in busy:
-            busy[e["tid"]][int(e["ts"]):int(e["ts"] + e["dur"]) + 1] = True
+            busy[e["tid"]][int(e["ts"]) : int(e["ts"] + e["dur"]) + 1] = True
     count = busy[7].astype(int) + busy[9]
     assert (result["both_us"], result["one_us"], result["none_us"]) == (
-        (count == 2).sum(), (count == 1).sum(), (count == 0).sum())
+        (count == 2).sum(),
+        (count == 1).sum(),
+        (count == 0).sum(),
+    )
 
 
 def test_op_names_map_instructions_to_their_jax_source():
@@ -43,6 +50,7 @@ def test_op_names_map_instructions_to_their_jax_source():
 
 def test_parallel_trials_rate_is_over_the_last_two_evaluations(tmp_path):
     from parallel_trials import _rate
+
     run = tmp_path / "seed_0"
     run.mkdir()
     (run / "metrics.csv").write_text("env_steps,eval_return,wall_time_s\n0,1.0,2.0\n4000,2.0,30.5\n8000,3.0,80.5\n")
@@ -51,6 +59,7 @@ def test_parallel_trials_rate_is_over_the_last_two_evaluations(tmp_path):
 
 def test_part_names_the_network_and_the_pass():
     from learner_profile import part
+
     assert part("jvp(Critic)/MLP_0/Dense_1/dot_general") == "critic, forward"
     assert part("transpose(jvp(Policy))/component_3/MLP_0/Dense_0/dot_general") == "component 3, backward"
     assert part("jvp(Policy)/selector/MLP_0/LayerNorm_0/reduce_sum") == "selector, forward"

@@ -1,6 +1,7 @@
 """A --seeds group's checkpoints are atomic as a group: a kill at any point of the group write
 leaves every seed at the previous group's env step or every seed at the new one, and resuming
 (recover_group) finishes or undoes the write. Small trees stand in for whole checkpoints."""
+
 from __future__ import annotations
 
 import json
@@ -72,16 +73,23 @@ def test_sigkill_in_a_real_process_then_resume_recovers(tmp_path, kill_before):
     """The same with a real kill: os._exit in a subprocess, no clean-up of any kind."""
     group = tmp_path / "group"
     checkpoint.save_all(runs(group), [tree(1000)] * len(SEEDS))
-    script = (f"import os, sys\nsys.path.insert(0, {str(REPO / 'tests')!r})\n"
-              "from test_checkpoint_group import SEEDS, runs, tree\nfrom hmp import checkpoint\n"
-              "from pathlib import Path\nreplace, calls = os.replace, []\n"
-              "def killing(source, target):\n"
-              f"    calls.append(target)\n    if len(calls) == {kill_before}:\n        os._exit(9)\n"
-              "    replace(source, target)\n"
-              "os.replace = killing\n"
-              "checkpoint.save_all(runs(Path(sys.argv[1])), [tree(2000)] * len(SEEDS))\n")
-    done = subprocess.run([sys.executable, "-c", script, str(group)], env=dict(os.environ, PYTHONPATH=str(REPO)),
-                          capture_output=True, text=True, timeout=120)
+    script = (
+        f"import os, sys\nsys.path.insert(0, {str(REPO / 'tests')!r})\n"
+        "from test_checkpoint_group import SEEDS, runs, tree\nfrom hmp import checkpoint\n"
+        "from pathlib import Path\nreplace, calls = os.replace, []\n"
+        "def killing(source, target):\n"
+        f"    calls.append(target)\n    if len(calls) == {kill_before}:\n        os._exit(9)\n"
+        "    replace(source, target)\n"
+        "os.replace = killing\n"
+        "checkpoint.save_all(runs(Path(sys.argv[1])), [tree(2000)] * len(SEEDS))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script, str(group)],
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 9, done.stderr
     assert list(group.glob("seed_*/checkpoint.next-*"))  # the write was cut short
     assert steps_on_disk(group) == ({2000} if kill_before > len(SEEDS) + 1 else {1000})

@@ -5,6 +5,7 @@ and checks each field's dotted path has a row in one of the doc's field tables w
 is the value ``to_dict(RunConfig())`` holds, written as JSON (what ``hmp train --print-config``
 prints). A field added, removed or given a new default without the doc fails here.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -84,8 +85,15 @@ def expected_fields() -> dict[str, str]:
 
     walk(hmp_config.RunConfig, defaults, "")
     # Every config dataclass was reached (a new one hanging off RunConfig is walked too).
-    assert {"RunConfig", "AgentConfig", "HeadConfig", "SelectorConfig", "MPOConfig", "CriticConfig",
-            "LearnerConfig"} <= {c.__name__ for c in seen}
+    assert {
+        "RunConfig",
+        "AgentConfig",
+        "HeadConfig",
+        "SelectorConfig",
+        "MPOConfig",
+        "CriticConfig",
+        "LearnerConfig",
+    } <= {c.__name__ for c in seen}
     return expected
 
 
@@ -99,10 +107,18 @@ def test_walk_covers_every_field():
     assert fields["agent.mpo.epsilon_mean"] == json.dumps(hmp_config.MPOConfig().epsilon_mean)
     assert f"agent.components.{COMPONENT}.sigma_ini" in fields
     assert fields["out"] == "null"
-    total = sum(len(dataclasses.fields(c)) for c in (hmp_config.RunConfig, hmp_config.AgentConfig,
-                                                       hmp_config.HeadConfig, hmp_config.SelectorConfig,
-                                                       hmp_config.MPOConfig, hmp_config.CriticConfig,
-                                                       hmp_config.LearnerConfig))
+    total = sum(
+        len(dataclasses.fields(c))
+        for c in (
+            hmp_config.RunConfig,
+            hmp_config.AgentConfig,
+            hmp_config.HeadConfig,
+            hmp_config.SelectorConfig,
+            hmp_config.MPOConfig,
+            hmp_config.CriticConfig,
+            hmp_config.LearnerConfig,
+        )
+    )
     nested = 5  # RunConfig.agent, AgentConfig.selector / mpo / critic / learner: no row of their own
     assert len(fields) == total - nested
 
@@ -111,8 +127,11 @@ def test_every_field_documented_with_its_default(doc):
     rows = field_rows(doc)
     missing = [path for path in expected_fields() if path not in rows]
     assert not missing, f"fields without a row in docs/CONFIG.md: {missing}"
-    wrong = {path: (_unquote(rows[path][1]), default) for path, default in expected_fields().items()
-             if _unquote(rows[path][1]) != default}
+    wrong = {
+        path: (_unquote(rows[path][1]), default)
+        for path, default in expected_fields().items()
+        if _unquote(rows[path][1]) != default
+    }
     assert not wrong, f"docs/CONFIG.md defaults differ from hmp.config (doc, code): {wrong}"
     empty = [path for path in expected_fields() if not rows[path][2] or not rows[path][3]]
     assert not empty, f"rows without meaning or paper-symbol text: {empty}"
@@ -125,8 +144,15 @@ def test_no_stale_rows(doc):
 
 def test_one_table_per_dataclass(doc):
     headings = [line for line in doc.splitlines() if line.startswith("## ")]
-    for name in ("RunConfig", "AgentConfig", "HeadConfig", "SelectorConfig", "MPOConfig", "CriticConfig",
-                 "LearnerConfig"):
+    for name in (
+        "RunConfig",
+        "AgentConfig",
+        "HeadConfig",
+        "SelectorConfig",
+        "MPOConfig",
+        "CriticConfig",
+        "LearnerConfig",
+    ):
         assert any(h[3:].split()[0] == name for h in headings), f"no '## {name}' section"
 
 
@@ -144,8 +170,19 @@ def test_documented_paths_are_settable():
         if path == "agent.components":
             continue
         value = json.loads(default)
-        text = "none" if value is None else ("true" if value is True else "false" if value is False
-                                             else repr(value) if not isinstance(value, str) else value)
+        text = (
+            "none"
+            if value is None
+            else (
+                "true"
+                if value is True
+                else "false"
+                if value is False
+                else repr(value)
+                if not isinstance(value, str)
+                else value
+            )
+        )
         full = path.replace(COMPONENT, "0")
         for key in (full, full.removeprefix("agent.")):
             assert hmp_overrides.apply_overrides(base, [f"{key}={text}"]) == base, key

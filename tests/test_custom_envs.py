@@ -2,6 +2,7 @@
 hmp.envs.register; actions rescaled, dict observations flattened, scalar info logged at
 evaluation; each kind of bad environment refused with one line and exit status 2; one without a
 time limit evaluated up to eval_max_steps."""
+
 from __future__ import annotations
 
 import csv
@@ -28,8 +29,12 @@ def test_gym_module_entry_point_rescales_actions_and_flattens_dict_observations(
     assert obs.shape == (4,) and obs.dtype == np.float32
     inner = env._env.unwrapped
     np.testing.assert_allclose(obs, np.concatenate([inner.goal, inner.pos]), rtol=1e-6)  # Dict keys in order
-    for action, executed in (([-1, 1], [-2.0, 0.5]), ([1, -1], [2.0, -0.5]), ([0, 0], [0.0, 0.0]),
-                             ([5, -7], [2.0, -0.5])):  # beyond [-1, 1]: clipped first
+    for action, executed in (
+        ([-1, 1], [-2.0, 0.5]),
+        ([1, -1], [2.0, -0.5]),
+        ([0, 0], [0.0, 0.0]),
+        ([5, -7], [2.0, -0.5]),
+    ):  # beyond [-1, 1]: clipped first
         step = env.step(np.array(action, np.float32))
         np.testing.assert_allclose(inner.actions[-1], executed, rtol=1e-6)
     assert set(step.info) == {"distance"}  # numeric scalars only
@@ -56,7 +61,7 @@ def test_dm_env_factory_trains(tmp_path):
     env.reset()
     steps = [env.step(np.ones(1)) for _ in range(20)]  # pushed past |x| = 3: a termination (discount 0)
     ends = [i for i, s in enumerate(steps) if s.terminated]
-    assert ends and not any(s.truncated for s in steps[:ends[0] + 1])
+    assert ends and not any(s.truncated for s in steps[: ends[0] + 1])
     run = tmp_path / "dm"
     assert main(["train", "--env", "dmenv:toy_envs:make_dm_env", "--preset", "mpo", "--out", str(run)] + SHORT) == 0
     assert (run / "params.msgpack").is_file()
@@ -64,6 +69,7 @@ def test_dm_env_factory_trains(tmp_path):
 
 def test_register_from_python(tmp_path):
     import toy_envs
+
     made = []
 
     def factory(seed):
@@ -85,9 +91,22 @@ def test_register_from_python(tmp_path):
 
 def test_an_environment_without_a_time_limit_trains_and_evaluates_up_to_eval_max_steps(tmp_path, capsys):
     import toy_envs
+
     run = tmp_path / "self-ending"  # ends its own episodes after 30 steps: 15 agent steps at action repeat 2
-    args = ["train", "--env", "gym:toy_envs:ToyNoTimeLimit-v0", "--preset", "mpo", "--out", str(run), *SHORT,
-            "--set", "learner.min_replay=1000", "--set", "eval_max_steps=40"]
+    args = [
+        "train",
+        "--env",
+        "gym:toy_envs:ToyNoTimeLimit-v0",
+        "--preset",
+        "mpo",
+        "--out",
+        str(run),
+        *SHORT,
+        "--set",
+        "learner.min_replay=1000",
+        "--set",
+        "eval_max_steps=40",
+    ]
     assert main(args) == 0
     note = "has no time limit; evaluation episodes end after eval_max_steps=40 agent steps"
     assert note in capsys.readouterr().out
@@ -105,19 +124,22 @@ def test_an_environment_without_a_time_limit_trains_and_evaluates_up_to_eval_max
         hmp.envs._REGISTERED.clear()
 
 
-@pytest.mark.parametrize("env, message", [
-    ("gym:toy_envs:ToyDiscrete-v0", "needs a Box action space, got Discrete"),
-    ("gym:CartPole-v1", "needs a Box action space, got Discrete"),
-    ("gym:toy_envs:ToyImage-v0", "image observations"),
-    ("gym:toy_envs:ToyUnbounded-v0", "unbounded"),
-    ("gym:toy_envs:ToyBroken-v0", "making the environment failed: RuntimeError: the simulator licence is missing"),
-    ("gym:no_such_module:Env-v0", "cannot import its module"),
-    ("gym:Pendulumm-v1", "did you mean gym:Pendulum-v1"),
-    ("dmenv:toy_envs:make_broken_dm_env", "the factory failed: OSError: no such robot"),
-    ("dmenv:toy_envs:make_not_an_env", "expected a dm_env.Environment, got str"),
-    ("dmenv:toy_envs:nothing_here", "has no callable nothing_here"),
-    ("dmenv:toy_envs", "expected dmenv:<module>:<factory>"),
-])
+@pytest.mark.parametrize(
+    "env, message",
+    [
+        ("gym:toy_envs:ToyDiscrete-v0", "needs a Box action space, got Discrete"),
+        ("gym:CartPole-v1", "needs a Box action space, got Discrete"),
+        ("gym:toy_envs:ToyImage-v0", "image observations"),
+        ("gym:toy_envs:ToyUnbounded-v0", "unbounded"),
+        ("gym:toy_envs:ToyBroken-v0", "making the environment failed: RuntimeError: the simulator licence is missing"),
+        ("gym:no_such_module:Env-v0", "cannot import its module"),
+        ("gym:Pendulumm-v1", "did you mean gym:Pendulum-v1"),
+        ("dmenv:toy_envs:make_broken_dm_env", "the factory failed: OSError: no such robot"),
+        ("dmenv:toy_envs:make_not_an_env", "expected a dm_env.Environment, got str"),
+        ("dmenv:toy_envs:nothing_here", "has no callable nothing_here"),
+        ("dmenv:toy_envs", "expected dmenv:<module>:<factory>"),
+    ],
+)
 def test_bad_environments_get_one_line_and_exit_2(env, message, tmp_path, capsys):
     run = tmp_path / "bad"
     assert main(["train", "--env", env, "--out", str(run)] + SHORT) == 2
@@ -146,6 +168,7 @@ def test_resume_of_an_environment_without_capturable_state_says_it_is_not_exact(
     import signal
 
     import toy_envs
+
     fired = []
 
     class StopsOnce(toy_envs.ToyDmEnv):

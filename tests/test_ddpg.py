@@ -1,5 +1,6 @@
 """DDPG in the framework: the deterministic head against numpy/scipy, and the learner's DDPG loss
 (critic trained exactly as for MPO, actor pushed up the critic)."""
+
 from __future__ import annotations
 
 import dataclasses

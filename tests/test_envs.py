@@ -1,4 +1,5 @@
 """Environment families: shapes, action range, episode-end semantics, seeding, registry."""
+
 from __future__ import annotations
 
 import os
@@ -38,8 +39,12 @@ def run_until_end(env, action, max_steps):
 def test_shapes_dtypes_and_action_range(name):
     env = make_env(name, seed=0)
     obs_dim, action_dim, episode_steps = EXAMPLES[name]
-    assert (env.spec.name, env.spec.obs_dim, env.spec.action_dim, env.spec.episode_steps) == \
-        (name, obs_dim, action_dim, episode_steps)
+    assert (env.spec.name, env.spec.obs_dim, env.spec.action_dim, env.spec.episode_steps) == (
+        name,
+        obs_dim,
+        action_dim,
+        episode_steps,
+    )
     obs = env.reset()
     assert obs.shape == (obs_dim,) and obs.dtype == np.float32
     rng = np.random.default_rng(0)
@@ -115,9 +120,13 @@ def test_anymal_stands_at_zero_action():
 def quaternion_rotation(q) -> np.ndarray:
     """The rotation matrix of a unit quaternion (w, x, y, z), by hand."""
     w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def test_anymal_observes_the_base_as_it_is_after_the_step():
@@ -200,6 +209,7 @@ def test_anymal_seeds_differ_and_reward_in_unit_interval():
 
 def test_anymal_model_comes_through_mujoco_menagerie(monkeypatch, tmp_path, capsys):
     from hmp.envs.anymal import scene_path
+
     root = Path(os.environ["MENAGERIE_ROOT"]).resolve()
     assert scene_path().resolve() == root / "anybotics_anymal_c" / "scene.xml"
     monkeypatch.setenv("MENAGERIE_ROOT", "/nonexistent")
@@ -229,21 +239,26 @@ def test_registry_lists_every_family():
     assert list_envs("anymal") == ["anymal:walk", "anymal:run"]
 
 
-@pytest.mark.parametrize("typo, suggestion", [
-    ("dmc:cartpole-swingupp", "dmc:cartpole-swingup"),
-    ("gym:Hoper-v5", "gym:Hopper-v5"),
-    ("metaworld:reach-v2", "metaworld:reach-v3"),
-    ("anymal:wlak", "anymal:walk"),
-    ("anymall:walk", "anymal:walk"),
-])
+@pytest.mark.parametrize(
+    "typo, suggestion",
+    [
+        ("dmc:cartpole-swingupp", "dmc:cartpole-swingup"),
+        ("gym:Hoper-v5", "gym:Hopper-v5"),
+        ("metaworld:reach-v2", "metaworld:reach-v3"),
+        ("anymal:wlak", "anymal:walk"),
+        ("anymall:walk", "anymal:walk"),
+    ],
+)
 def test_unknown_names_suggest_close_matches(typo, suggestion):
     with pytest.raises(ValueError, match=suggestion):
         make_env(typo)
 
 
 def test_families_import_lazily():
-    code = ("import sys; from hmp.envs import make_env; make_env('dmc:cartpole-swingup').reset(); "
-            "print(sorted({'gymnasium', 'metaworld'} & set(sys.modules)))")
+    code = (
+        "import sys; from hmp.envs import make_env; make_env('dmc:cartpole-swingup').reset(); "
+        "print(sorted({'gymnasium', 'metaworld'} & set(sys.modules)))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
@@ -252,6 +267,7 @@ def test_evaluation_reports_anymal_forward_velocity():
     """run_episodes' info means: the forward velocity is the mean over steps of what the env
     reports (here at the standing pose, which barely moves)."""
     from hmp.evaluate import run_episodes
+
     zero = lambda params, obs, key, t: (np.zeros(12, np.float32), 0)  # noqa: E731
     result = run_episodes(make_env("anymal:walk", seed=4), zero, None, 1, 1)
     env, velocities, done = make_env("anymal:walk", seed=4), [], False
@@ -285,6 +301,7 @@ def test_evaluation_success_counts_a_flag_set_at_any_step():
     """Meta-World's rule: an episode succeeds if info["success"] was 1 at any step, also when the
     flag is 0 again at the end; the rate is over episodes."""
     from hmp.evaluate import run_episodes
+
     # Episode 1 succeeds at its 3rd step only, episode 2 never.
     flags = Scripted(lambda episode, t: (1.0, False, t == 5, {"success": float(episode == 1 and t == 3)}))
     result = run_episodes(flags, lambda params, obs, key, t: (np.zeros(1), 0), None, 2, 1)
@@ -296,6 +313,7 @@ def test_evaluation_counts_each_episodes_agent_steps():
     first terminates at step 3 and the second is truncated at 7, with the policy's step counter
     running on across them."""
     from hmp.evaluate import run_episodes
+
     falls = Scripted(lambda episode, t: (0.5, episode == 1 and t == 3, t == 7, {}))
     seen = []
     policy = lambda params, obs, key, t: (seen.append(t), (np.zeros(1), 0))[1]  # noqa: E731

@@ -1,4 +1,5 @@
 """Random mixtures (hmp-random) and the named experiments: their variants and trials."""
+
 import json
 import re
 
@@ -15,6 +16,7 @@ from hmp.overrides import apply_overrides
 from hmp.presets import preset
 
 # ----- random mixtures --------------------------------------------------------------------------
+
 
 def test_sampler_is_deterministic_per_seed_and_seeds_differ():
     assert random_mixture.sample_components(7) == random_mixture.sample_components(7)
@@ -53,18 +55,21 @@ def test_random_preset_names():
     assert preset("hmp-random:k=4").components == random_mixture.sample_components(0, 4)
 
 
-@pytest.mark.parametrize("name, message", [
-    ("hmp-random:", "options must be seed=INT,k=INT"),
-    ("hmp-random:seed=3,", "options must be seed=INT,k=INT"),
-    ("hmp-random:seed", "options must be seed=INT,k=INT"),
-    ("hmp-random:bins=3", "options must be seed=INT,k=INT"),
-    ("hmp-random:seed=-1", "options must be seed=INT,k=INT"),
-    ("hmp-random:seed=1.5", "options must be seed=INT,k=INT"),
-    ("hmp-random:seed=1,seed=2", "each at most once"),
-    ("hmp-random:k=0", "k must be an integer >= 1"),
-    ("hmp-randomx", "unknown preset"),
-    ("mpo:seed=1", "unknown preset"),
-])
+@pytest.mark.parametrize(
+    "name, message",
+    [
+        ("hmp-random:", "options must be seed=INT,k=INT"),
+        ("hmp-random:seed=3,", "options must be seed=INT,k=INT"),
+        ("hmp-random:seed", "options must be seed=INT,k=INT"),
+        ("hmp-random:bins=3", "options must be seed=INT,k=INT"),
+        ("hmp-random:seed=-1", "options must be seed=INT,k=INT"),
+        ("hmp-random:seed=1.5", "options must be seed=INT,k=INT"),
+        ("hmp-random:seed=1,seed=2", "each at most once"),
+        ("hmp-random:k=0", "k must be an integer >= 1"),
+        ("hmp-randomx", "unknown preset"),
+        ("mpo:seed=1", "unknown preset"),
+    ],
+)
 def test_malformed_random_preset_names_raise(name, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         preset(name)
@@ -89,8 +94,9 @@ def test_distractors_start_as_documented():
     they are frozen: learning rate 1e-7)."""
     agent = AgentConfig(components=experiments.DISTRACTORS)
     mixture, policy_net, _ = build_networks(agent, 3)
-    params = policy_net.apply(policy_net.init(jax.random.PRNGKey(0), np.zeros((1, 4))),
-                              jax.random.normal(jax.random.PRNGKey(1), (500, 4)))
+    params = policy_net.apply(
+        policy_net.init(jax.random.PRNGKey(0), np.zeros((1, 4))), jax.random.normal(jax.random.PRNGKey(1), (500, 4))
+    )
     keys = jax.random.split(jax.random.PRNGKey(2), 3)
     corners, noise, zero = (np.asarray(h.sample(k, p)) for h, k, p in zip(mixture.heads, keys, params["components"]))
     assert set(np.unique(corners)) == {-1.0, 1.0} and abs(corners.mean()) < 0.1
@@ -100,6 +106,7 @@ def test_distractors_start_as_documented():
 
 
 # ----- experiments ------------------------------------------------------------------------------
+
 
 def _buildable(experiment):
     """All variants but ddpg, whose preset may not exist yet (its builder is lazy for that reason)."""
@@ -111,8 +118,13 @@ def test_every_experiment_expands_into_valid_trials(name):
     experiment = experiments.get(name)
     variants = _buildable(experiment)
     tasks = ["dmc:cartpole-swingup", "gym:HalfCheetah-v5"]
-    trials = experiment.trials(tasks, seeds=[0, 2], steps=1500, variants=variants,
-                               overrides=["critic.learning_rate=1e-4", "agent.selector.epsilon=0.01"])
+    trials = experiment.trials(
+        tasks,
+        seeds=[0, 2],
+        steps=1500,
+        variants=variants,
+        overrides=["critic.learning_rate=1e-4", "agent.selector.epsilon=0.01"],
+    )
     assert len(trials) == len(tasks) * len(variants)
     assert len({t.relative_dir for t in trials}) == len(trials)
     assert [(t.task, t.variant) for t in trials] == [(task, v) for task in tasks for v in variants]
@@ -134,12 +146,15 @@ def test_every_comparison_has_a_mixture_rhpo_and_single_components():
         assert experiments.get(name).agent("rhpo") == preset("rhpo")
 
 
-@pytest.mark.parametrize("name, field, values", [
-    ("sigma", "sigma_ini", (0.3, 1.0, 3.0)),
-    ("layers", "layers", ((20,), (200,), (200, 200))),
-    ("activations", "activation", ("elu", "leaky_relu", "tanh")),
-    ("learning_rates", "learning_rate", (2e-5, 2e-4, 2e-3)),
-])
+@pytest.mark.parametrize(
+    "name, field, values",
+    [
+        ("sigma", "sigma_ini", (0.3, 1.0, 3.0)),
+        ("layers", "layers", ((20,), (200,), (200, 200))),
+        ("activations", "activation", ("elu", "leaky_relu", "tanh")),
+        ("learning_rates", "learning_rate", (2e-5, 2e-4, 2e-3)),
+    ],
+)
 def test_hyperparameter_variations_differ_in_one_field(name, field, values):
     experiment = experiments.get(name)
     mixture = experiment.agent("hmp").components
@@ -148,8 +163,9 @@ def test_hyperparameter_variations_differ_in_one_field(name, field, values):
     assert [c for (c,) in singles] == list(mixture)
     standard = HeadConfig()
     for head in mixture:  # everything else at the MPO standard
-        assert {k: v for k, v in vars(head).items() if k != field} == \
-               {k: v for k, v in vars(standard).items() if k != field}
+        assert {k: v for k, v in vars(head).items() if k != field} == {
+            k: v for k, v in vars(standard).items() if k != field
+        }
 
 
 def test_mixture_experiments_hold_the_papers_components():
@@ -158,8 +174,9 @@ def test_mixture_experiments_hold_the_papers_components():
     assert [(h.kind, h.n_bins) for h in nc.agent("hmp-cc").components] == [("categorical", 9), ("categorical", 2)]
     nkcd = experiments.get("nkcd")
     assert nkcd.agent("hmp-nkcd") == preset("hmp-nkcd")
-    assert [nkcd.agent(h.kind).components for h in preset("hmp-nkcd").components] == \
-           [(h,) for h in preset("hmp-nkcd").components]
+    assert [nkcd.agent(h.kind).components for h in preset("hmp-nkcd").components] == [
+        (h,) for h in preset("hmp-nkcd").components
+    ]
     assert callable(nkcd.variants["ddpg"])  # resolved only when a trial asks for it
     random = experiments.get("random")
     assert [random.agent(f"random-s{s}") for s in range(10)] == [preset(f"hmp-random:seed={s}") for s in range(10)]
@@ -175,19 +192,25 @@ def test_trials_default_to_every_variant():
     assert [t.variant for t in experiment.trials("dmc:cartpole-swingup", [1], 1000)] == list(experiment.variants)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(tasks=[]), "at least one of the tasks"),
-    (dict(seeds=[]), "at least one of the seeds"),
-    (dict(seeds=[0, 0]), "seeds repeat"),
-    (dict(seeds=[-1]), "seeds must be integers >= 0"),
-    (dict(tasks=["dmc:cartpole-swingup", "dmc:cartpole-swingup"]), "tasks repeat"),
-    (dict(variants=["mpo", "nope"]), "unknown variant 'nope'"),
-    (dict(steps=0), "steps"),
-    (dict(steps=1.5), "expected an integer"),
-    (dict(overrides=["seed=3"]), "seed is set by the experiment"),
-    (dict(overrides=["critic.nope=1"]), "unknown config key"),
-    (dict(overrides=["components.0.sigma_ini=0"]), "agent.components.0.sigma_ini must be a finite number > 0, got 0.0"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(tasks=[]), "at least one of the tasks"),
+        (dict(seeds=[]), "at least one of the seeds"),
+        (dict(seeds=[0, 0]), "seeds repeat"),
+        (dict(seeds=[-1]), "seeds must be integers >= 0"),
+        (dict(tasks=["dmc:cartpole-swingup", "dmc:cartpole-swingup"]), "tasks repeat"),
+        (dict(variants=["mpo", "nope"]), "unknown variant 'nope'"),
+        (dict(steps=0), "steps"),
+        (dict(steps=1.5), "expected an integer"),
+        (dict(overrides=["seed=3"]), "seed is set by the experiment"),
+        (dict(overrides=["critic.nope=1"]), "unknown config key"),
+        (
+            dict(overrides=["components.0.sigma_ini=0"]),
+            "agent.components.0.sigma_ini must be a finite number > 0, got 0.0",
+        ),
+    ],
+)
 def test_bad_trial_arguments_raise(kwargs, message):
     arguments = dict(tasks=["dmc:cartpole-swingup"], seeds=[0], steps=1000) | kwargs
     with pytest.raises(ValueError, match=re.escape(message)):
@@ -214,5 +237,6 @@ def test_paper_profile_sets_the_reference_sizes_and_later_overrides_win(capsys):
     later = apply_overrides(RunConfig(agent=preset("hmp-nkcd")), ["profile=paper", "learner.batch_size=64"])
     assert later.agent.learner.batch_size == 64 and later.agent.critic.layers == (512, 512, 256)
     from hmp.cli import main
+
     assert main(["train", "--env", "dmc:cartpole-swingup", "--set", "profile=cpu", "--steps", "10"]) == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == "hmp: error: unknown profile 'cpu'; choose from paper"

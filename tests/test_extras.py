@@ -1,5 +1,6 @@
 """A feature whose optional extra is missing says so in one line, naming the pip install, with exit
 status 2 and nothing written (the import is made to fail as if the package were not installed)."""
+
 from __future__ import annotations
 
 import sys
@@ -9,14 +10,27 @@ import pytest
 from hmp.cli import main
 
 
-@pytest.mark.parametrize("module, argv, message", [
-    ("metaworld", ["train", "--env", "metaworld:reach-v3", "--out", "{tmp}/mw"],
-     'metaworld:<task> needs metaworld: pip install "hmp-jax[metaworld]"'),
-    ("mujoco_menagerie", ["train", "--env", "anymal:walk", "--out", "{tmp}/an"],
-     'anymal:<task> needs mujoco_menagerie: pip install "hmp-jax[anymal]"'),
-    ("pandas", ["report", "{tmp}"], 'the report needs pandas: pip install "hmp-jax[report]"'),
-    ("wandb", ["train", "--log", "wandb", "--out", "{tmp}/wb"], '--log wandb needs wandb: pip install "hmp-jax[wandb]"'),
-])
+@pytest.mark.parametrize(
+    "module, argv, message",
+    [
+        (
+            "metaworld",
+            ["train", "--env", "metaworld:reach-v3", "--out", "{tmp}/mw"],
+            'metaworld:<task> needs metaworld: pip install "hmp-jax[metaworld]"',
+        ),
+        (
+            "mujoco_menagerie",
+            ["train", "--env", "anymal:walk", "--out", "{tmp}/an"],
+            'anymal:<task> needs mujoco_menagerie: pip install "hmp-jax[anymal]"',
+        ),
+        ("pandas", ["report", "{tmp}"], 'the report needs pandas: pip install "hmp-jax[report]"'),
+        (
+            "wandb",
+            ["train", "--log", "wandb", "--out", "{tmp}/wb"],
+            '--log wandb needs wandb: pip install "hmp-jax[wandb]"',
+        ),
+    ],
+)
 def test_missing_extra_is_one_line_naming_the_install(module, argv, message, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, module, None)  # `import module` now raises ImportError
     assert main([a.format(tmp=tmp_path) for a in argv]) == 2

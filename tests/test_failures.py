@@ -4,6 +4,7 @@ config.json, filesystem errors of every command, a sweep's early refusals; and -
 Training runs are short and never reach the learner (min_replay above their agent steps), so they
 cost an actor compilation and a few episodes: mpo, action repeat 8, 125 agent steps per episode.
 """
+
 from __future__ import annotations
 
 import errno
@@ -22,8 +23,13 @@ from hmp import checkpoint, run_dir, sweep
 from hmp.cli import main
 from hmp.presets import parse_mixture
 
-SETTINGS = TINY + ["learner.min_replay=1000", "action_repeat=8", "eval_every=1000", "eval_episodes=1",
-                   "checkpoint_every=1000"]
+SETTINGS = TINY + [
+    "learner.min_replay=1000",
+    "action_repeat=8",
+    "eval_every=1000",
+    "eval_episodes=1",
+    "checkpoint_every=1000",
+]
 
 
 def train_args(out, steps=2000) -> list[str]:
@@ -73,8 +79,10 @@ def test_a_full_disk_while_training_names_the_file_what_is_kept_and_how_to_resum
     monkeypatch.setattr(run_dir, "open", open_on_a_filling_disk, raising=False)
     assert main(train_args(run)) == 2
     err = one_error_line(capsys)
-    assert err == (f"hmp: error: cannot write {run}/checkpoint.msgpack.tmp: No space left on device; the checkpoint "
-                   f"at env step 1000 is kept; continue with: hmp train --resume '{run}'"), err
+    assert err == (
+        f"hmp: error: cannot write {run}/checkpoint.msgpack.tmp: No space left on device; the checkpoint "
+        f"at env step 1000 is kept; continue with: hmp train --resume '{run}'"
+    ), err
     assert checkpoint.load(run).env_steps == 1000 and not list(run.glob("*.tmp"))
     monkeypatch.undo()
     assert main(["train", "--resume", str(run)]) == 0  # room again: the printed command goes on
@@ -91,8 +99,10 @@ def test_a_non_finite_action_stops_the_run_with_exit_3(tmp_path, monkeypatch, ca
     monkeypatch.setattr(hmp.loop.Actor, "make_act", nan_actions)
     run = tmp_path / "run"
     assert main(train_args(run)) == 3
-    assert one_error_line(capsys) == (f"hmp: error: non-finite action from the policy at agent step 0 (env step 0); "
-                                      f"no checkpoint was written yet; metrics so far are in {run}")
+    assert one_error_line(capsys) == (
+        f"hmp: error: non-finite action from the policy at agent step 0 (env step 0); "
+        f"no checkpoint was written yet; metrics so far are in {run}"
+    )
 
 
 def test_sigterm_right_after_config_json_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
@@ -112,11 +122,14 @@ def test_sigterm_right_after_config_json_checkpoints_and_resumes(tmp_path, monke
     assert checkpoint.load(run).finished
 
 
-@pytest.mark.parametrize("args, message", [
-    (lambda tmp: train_args(tmp / "afile" / "sub"), "Not a directory"),
-    (lambda tmp: train_args(tmp / ("x" * 300)), "File name too long"),
-    (lambda tmp: ["report", str(tmp / "report_me"), "--out", str(tmp / "afile" / "sub")], "Not a directory"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (lambda tmp: train_args(tmp / "afile" / "sub"), "Not a directory"),
+        (lambda tmp: train_args(tmp / ("x" * 300)), "File name too long"),
+        (lambda tmp: ["report", str(tmp / "report_me"), "--out", str(tmp / "afile" / "sub")], "Not a directory"),
+    ],
+)
 def test_filesystem_errors_are_one_line_naming_the_file(args, message, tmp_path, capsys):
     (tmp_path / "afile").write_text("")
     if "report" in args(tmp_path):
@@ -133,8 +146,9 @@ def test_filesystem_errors_are_one_line_naming_the_file(args, message, tmp_path,
 def test_a_closed_stdout_is_not_an_error(command):
     """`hmp presets | head -0`: the reader is gone before hmp writes; it exits 0 without a word."""
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    process = subprocess.Popen([sys.executable, "-m", "hmp.cli", *command], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, env=env)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "hmp.cli", *command], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
+    )
     process.stdout.close()  # before the interpreter has even imported hmp
     err = process.stderr.read().decode()
     assert process.wait(timeout=120) == 0 and err == "", err
@@ -173,14 +187,17 @@ def test_a_second_sweep_on_a_folder_is_refused_naming_the_holder(tmp_path, capsy
 
 # ----- --mixture ---------------------------------------------------------------------------------------
 
+
 def test_mixture_lists_and_refused_keys():
-    head, = parse_mixture(["gaussian:layers=200x100,sigma_ini=0.5"])
+    (head,) = parse_mixture(["gaussian:layers=200x100,sigma_ini=0.5"])
     assert head.layers == (200, 100) and head.sigma_ini == 0.5
     assert parse_mixture(["categorical:layers=64"])[0].layers == (64,)
-    for token, message in (("gaussian:kind=categorical", "unknown key 'kind'"),
-                           ("gaussian:sigma=1", "unknown key 'sigma'"),
-                           ("gaussian:sigma_ini=1,sigma_ini=2", "sigma_ini given twice"),
-                           ("gaussian:layers=[200,200]", "(a list: layers=200x200)")):
+    for token, message in (
+        ("gaussian:kind=categorical", "unknown key 'kind'"),
+        ("gaussian:sigma=1", "unknown key 'sigma'"),
+        ("gaussian:sigma_ini=1,sigma_ini=2", "sigma_ini given twice"),
+        ("gaussian:layers=[200,200]", "(a list: layers=200x200)"),
+    ):
         with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
             parse_mixture([token])
 

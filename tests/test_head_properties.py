@@ -1,6 +1,7 @@
 """Property-based checks (hypothesis) of every head on extreme but valid parameters: log-densities
 finite on every action any head can produce, per-dimension KLs finite and non-negative, samples in
 bounds (all but the Gaussian's, which are unbounded), means and modes in bounds."""
+
 import functools
 
 import jax
@@ -25,8 +26,9 @@ HEADS = {
 # Actions every head can meet: exact bounds and bins (bang-bang, categorical), points just inside
 # the bounds (Kumaraswamy samples), the centre, arbitrary values, and points far beyond the bounds
 # (Gaussian samples are unbounded, and every head scores every component's samples).
-EDGE_ACTIONS = np.array([[-1.0, 1.0], [1.0, -1.0], [0.0, 0.5], [-0.999999, 0.999999], [0.1, -0.1],
-                         [-3.7, 2.5], [40.0, -1.05]], np.float32)
+EDGE_ACTIONS = np.array(
+    [[-1.0, 1.0], [1.0, -1.0], [0.0, 0.5], [-0.999999, 0.999999], [0.1, -0.1], [-3.7, 2.5], [40.0, -1.05]], np.float32
+)
 
 
 def raw_strategy(head):
@@ -43,10 +45,17 @@ def checks(name):
     def run(raw_p, raw_q, key):
         p, q = head.params(raw_p), head.params(raw_q)
         samples = head.sample(key, p)  # [B, D]
-        actions = jnp.concatenate([jnp.broadcast_to(EDGE_ACTIONS[:, None], (len(EDGE_ACTIONS), BATCH, DIM)),
-                                   samples[None]])  # [A, B, D]
-        return {"samples": samples, "log_prob": head.log_prob(p, actions), "kl": head.kl(p, q),
-                "kl_self": head.kl(p, p), "mode": head.mode(p), "mean": head.mean(p)}
+        actions = jnp.concatenate(
+            [jnp.broadcast_to(EDGE_ACTIONS[:, None], (len(EDGE_ACTIONS), BATCH, DIM)), samples[None]]
+        )  # [A, B, D]
+        return {
+            "samples": samples,
+            "log_prob": head.log_prob(p, actions),
+            "kl": head.kl(p, q),
+            "kl_self": head.kl(p, p),
+            "mode": head.mode(p),
+            "mean": head.mean(p),
+        }
 
     return run
 

@@ -1,5 +1,6 @@
 """A new head kind needs one class and ``register_head``, nothing in the learner, the losses or the
 mixture: a Laplace head defined here, and only here, trains inside a mixture."""
+
 from __future__ import annotations
 
 import csv
@@ -23,8 +24,10 @@ class LaplaceHead:
 
     action_dim: int
     sigma_ini: float = 1.0
-    groups: ClassVar[dict[str, Constraint]] = {"mean": Constraint("epsilon_mean"),
-                                               "scale": Constraint("epsilon_scale", "init_scale_multiplier")}
+    groups: ClassVar[dict[str, Constraint]] = {
+        "mean": Constraint("epsilon_mean"),
+        "scale": Constraint("epsilon_scale", "init_scale_multiplier"),
+    }
 
     def raw_size(self) -> int:
         return 2 * self.action_dim
@@ -69,9 +72,25 @@ def test_a_head_defined_outside_the_package_trains_in_a_mixture(laplace, tmp_pat
     """Its groups get the bounds and initial multipliers its constraints name; the run learns
     (updates, finite KLs for its groups) and evaluates."""
     run = tmp_path / "run"
-    args = ["train", "--env", "dmc:cartpole-swingup", "--mixture", "gaussian", "laplace:sigma_ini=0.5",
-            "--steps", "1200", "--out", str(run), "--no-progress", "--set", "eval_every=1200",
-            "--set", "eval_episodes=1", "--set", "mpo.init_scale_multiplier=50"]
+    args = [
+        "train",
+        "--env",
+        "dmc:cartpole-swingup",
+        "--mixture",
+        "gaussian",
+        "laplace:sigma_ini=0.5",
+        "--steps",
+        "1200",
+        "--out",
+        str(run),
+        "--no-progress",
+        "--set",
+        "eval_every=1200",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "mpo.init_scale_multiplier=50",
+    ]
     for item in TINY:
         args += ["--set", item]
     assert main(args) == 0

@@ -1,4 +1,5 @@
 """--log tensorboard and --log wandb: what metrics.csv holds, read back from what they wrote."""
+
 from __future__ import annotations
 
 import csv
@@ -10,8 +11,19 @@ import numpy as np
 from conftest import TINY
 from hmp.cli import main
 
-ARGS = ["--env", "dmc:cartpole-swingup", "--preset", "hmp-nc", "--steps", "1200", "--no-progress",
-        "--set", "eval_every=600", "--set", "eval_episodes=1"] + [a for item in TINY for a in ("--set", item)]
+ARGS = [
+    "--env",
+    "dmc:cartpole-swingup",
+    "--preset",
+    "hmp-nc",
+    "--steps",
+    "1200",
+    "--no-progress",
+    "--set",
+    "eval_every=600",
+    "--set",
+    "eval_episodes=1",
+] + [a for item in TINY for a in ("--set", item)]
 
 
 def csv_rows(run):
@@ -20,6 +32,7 @@ def csv_rows(run):
 
 def test_tensorboard_event_files_hold_every_metrics_column(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     run = tmp_path / "tb"
     assert main(["train", "--out", str(run), "--log", "tensorboard"] + ARGS) == 0
     events = EventAccumulator(str(run / "tensorboard"), size_guidance={"scalars": 0, "histograms": 0}).Reload()
@@ -33,8 +46,9 @@ def test_tensorboard_event_files_hold_every_metrics_column(tmp_path):
         np.testing.assert_allclose([logged[s] for s in want], list(want.values()), rtol=1e-6)
     usage = events.Histograms("eval_usage")[-1]
     assert usage.step == 1200
-    np.testing.assert_allclose(usage.histogram_value.bucket, [float(rows[-1][f"eval_usage_{i}"]) for i in range(2)],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        usage.histogram_value.bucket, [float(rows[-1][f"eval_usage_{i}"]) for i in range(2)], rtol=1e-6
+    )
 
 
 def test_wandb_runs_offline_with_the_config(tmp_path, monkeypatch):

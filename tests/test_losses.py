@@ -3,6 +3,7 @@ the out-of-bounds action penalty, against float64 numpy computations on fresh ra
 
 Each group of checks runs through one jitted function at fixed shapes (one compilation each).
 """
+
 from __future__ import annotations
 
 import jax
@@ -32,9 +33,11 @@ def sigmoid(x):
 @jax.jit
 def e_step_eval(q, raw_temperature, epsilon, mask):
     (loss, weights), (g_raw, g_q) = jax.value_and_grad(
-        lambda r, q_: losses.e_step(q_, r, epsilon, mask)[::-1], argnums=(0, 1), has_aux=True)(raw_temperature, q)
+        lambda r, q_: losses.e_step(q_, r, epsilon, mask)[::-1], argnums=(0, 1), has_aux=True
+    )(raw_temperature, q)
     g_weights = jax.grad(lambda r, q_: jnp.sum(losses.e_step(q_, r, epsilon, mask)[0] * q_), argnums=(0, 1))(
-        raw_temperature, q)
+        raw_temperature, q
+    )
     return weights, loss, g_raw, g_q, g_weights
 
 
@@ -157,8 +160,11 @@ def m_step_eval(terms, weights, raw_multipliers, bounds, mask):
         return losses.m_step(t, weights, r, bounds, mask)[1]
 
     out = losses.m_step(terms, weights, raw_multipliers, bounds, mask)
-    return out, jax.grad(policy, argnums=(0, 1))(terms, raw_multipliers), jax.grad(dual, argnums=(0, 1))(
-        terms, raw_multipliers)
+    return (
+        out,
+        jax.grad(policy, argnums=(0, 1))(terms, raw_multipliers),
+        jax.grad(dual, argnums=(0, 1))(terms, raw_multipliers),
+    )
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -176,16 +182,20 @@ def test_m_step_losses_and_dual_gradients(seed):
     mean_kl = {n: np.tensordot(mask, terms[n][1], axes=(0, 0)) / valid for n in NAMES}  # [] or [D]
     # Per group and dimension, the bound below the mean KL (constraint violated) or above it.
     bounds = {n: float(np.mean(mean_kl[n])) * (0.5 if i % 2 == 0 else 2.0) for i, n in enumerate(NAMES)}
+
     def f32(tree):
         return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
 
     (policy_loss, dual_loss, kls), (gp_terms, gp_raw), (gd_terms, gd_raw) = jax.tree.map(
-        lambda x: np.asarray(x, np.float64), m_step_eval(f32(terms), f32(weights), f32(raw_mult), f32(bounds), f32(mask)))
+        lambda x: np.asarray(x, np.float64),
+        m_step_eval(f32(terms), f32(weights), f32(raw_mult), f32(bounds), f32(mask)),
+    )
     mult = {n: softplus(raw_mult[n]) + 1e-8 for n in NAMES}
     nll = {n: -np.sum(np.sum(weights * terms[n][0], 0) * mask) / valid for n in NAMES}
     np.testing.assert_allclose(policy_loss, sum(nll[n] + np.sum(mult[n] * mean_kl[n]) for n in NAMES), rtol=1e-5)
-    np.testing.assert_allclose(dual_loss, sum(np.sum(mult[n] * (bounds[n] - mean_kl[n])) for n in NAMES),
-                               rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(
+        dual_loss, sum(np.sum(mult[n] * (bounds[n] - mean_kl[n])) for n in NAMES), rtol=1e-5, atol=1e-7
+    )
     for n in NAMES:
         assert kls[n].shape == shape[n][1:]
         np.testing.assert_allclose(kls[n], mean_kl[n], rtol=1e-5)
@@ -211,8 +221,10 @@ def test_per_dimension_multipliers_hold_each_dimension_to_its_own_bound():
     dim, n, eps = 3, 64, 2.5e-3
     mixture = Mixture((make_head("gaussian", dim),))
     rng = np.random.default_rng(5)
-    target = {"selector": jnp.zeros((B, 1)), "components": ({"mean": jnp.zeros((B, dim)),
-                                                              "scale": jnp.ones((B, dim))},)}
+    target = {
+        "selector": jnp.zeros((B, 1)),
+        "components": ({"mean": jnp.zeros((B, dim)), "scale": jnp.ones((B, dim))},),
+    }
     actions = jnp.asarray(rng.normal(size=(n, B, dim)), jnp.float32)
     q = 4.0 * actions[..., 0] + actions[..., 1]  # [N, B]
     weights, _ = losses.e_step(q, jnp.float32(0.0), 0.1, jnp.ones(B))
@@ -220,8 +232,10 @@ def test_per_dimension_multipliers_hold_each_dimension_to_its_own_bound():
     mask = jnp.ones(B)
 
     def objective(online_raw, raw_mult):
-        online = {"selector": target["selector"], "components": (
-            {"mean": online_raw["mean"], "scale": jax.nn.softplus(online_raw["scale"]) / jnp.log(2.0)},)}
+        online = {
+            "selector": target["selector"],
+            "components": ({"mean": online_raw["mean"], "scale": jax.nn.softplus(online_raw["scale"]) / jnp.log(2.0)},),
+        }
         terms = losses.decoupled_terms(mixture, online, target, actions)
         return losses.m_step(terms, weights, raw_mult, bounds, mask)
 
@@ -260,10 +274,13 @@ def test_responsibilities_against_numpy(seed):
     mask[-1] = 0.0
     weights = 2.0 * weights  # with the action penalty the weights sum to 2 per state
     target = params_from_raw(*raw_target)
-    got = np.asarray(losses.responsibilities(MIXTURE, target, jnp.asarray(actions), jnp.asarray(weights),
-                                             jnp.asarray(mask)), np.float64)
-    log_probs = np.stack([np.asarray(h.log_prob(p, actions), np.float64)
-                          for h, p in zip(MIXTURE.heads, target["components"])], -1)  # [N, B, M]
+    got = np.asarray(
+        losses.responsibilities(MIXTURE, target, jnp.asarray(actions), jnp.asarray(weights), jnp.asarray(mask)),
+        np.float64,
+    )
+    log_probs = np.stack(
+        [np.asarray(h.log_prob(p, actions), np.float64) for h, p in zip(MIXTURE.heads, target["components"])], -1
+    )  # [N, B, M]
     joint = np.exp(np.asarray(target["selector"], np.float64) + log_probs)
     posterior = joint / joint.sum(-1, keepdims=True)
     w = np.float64(weights) * mask
@@ -273,13 +290,21 @@ def test_responsibilities_against_numpy(seed):
 
 
 # ----- decoupled M-step on a mixture -----------------------------------------------------------------
-MIXTURE = Mixture((make_head("gaussian", D, sigma_ini=0.5), make_head("kumaraswamy", D, c_ini=1.0),
-                   make_head("categorical", D, n_bins=5), make_head("discrete_gaussian", D, n_bins=5, sigma_ini=0.5)))
+MIXTURE = Mixture(
+    (
+        make_head("gaussian", D, sigma_ini=0.5),
+        make_head("kumaraswamy", D, c_ini=1.0),
+        make_head("categorical", D, n_bins=5),
+        make_head("discrete_gaussian", D, n_bins=5, sigma_ini=0.5),
+    )
+)
 
 
 def params_from_raw(raw_selector, raws):
-    return {"selector": jax.nn.log_softmax(raw_selector, axis=-1),
-            "components": tuple(h.params(r) for h, r in zip(MIXTURE.heads, raws))}
+    return {
+        "selector": jax.nn.log_softmax(raw_selector, axis=-1),
+        "components": tuple(h.params(r) for h, r in zip(MIXTURE.heads, raws)),
+    }
 
 
 @jax.jit
@@ -316,13 +341,17 @@ def group_of(path):
 
 def draw_mixture_inputs(seed, same):
     rng = np.random.default_rng(seed)
+
     def raw():
-        return (rng.normal(0, 1, (B, MIXTURE.num_components)).astype(np.float32),
-                tuple(rng.normal(0, 1, (B, h.raw_size())).astype(np.float32) for h in MIXTURE.heads))
+        return (
+            rng.normal(0, 1, (B, MIXTURE.num_components)).astype(np.float32),
+            tuple(rng.normal(0, 1, (B, h.raw_size())).astype(np.float32) for h in MIXTURE.heads),
+        )
 
     raw_target = raw()
-    raw_online = raw_target if same else jax.tree.map(
-        lambda x: (x + rng.normal(0, 0.3, x.shape)).astype(np.float32), raw_target)
+    raw_online = (
+        raw_target if same else jax.tree.map(lambda x: (x + rng.normal(0, 0.3, x.shape)).astype(np.float32), raw_target)
+    )
     bins = np.linspace(-1, 1, 5)
     actions = np.concatenate([rng.uniform(-1, 1, (N - 2, B, D)), rng.choice(bins, (2, B, D))]).astype(np.float32)
     weights = special.softmax(rng.normal(size=(N, B)), axis=0).astype(np.float32)
@@ -332,7 +361,6 @@ def draw_mixture_inputs(seed, same):
 def run_decoupled(seed, same):
     out = decoupled_eval(*draw_mixture_inputs(seed, same))
     return (MIXTURE.group_names(), *jax.tree.map(lambda x: np.asarray(x, np.float64), out))
-
 
 
 @pytest.mark.parametrize("seed", SEEDS[:3])
@@ -368,8 +396,9 @@ def test_decoupled_terms_add_up_to_full_gradient_at_online_equal_target(seed):
     names, terms, jac_online, full, _, _, _, full_log_prob = run_decoupled(seed, same=True)
     G = len(names)
     summed = jax.tree.map(lambda jac: jac[:G].sum(0), jac_online)
-    for (path, got), (_, want) in zip(jax.tree_util.tree_flatten_with_path(summed)[0],
-                                      jax.tree_util.tree_flatten_with_path(full)[0]):
+    for (path, got), (_, want) in zip(
+        jax.tree_util.tree_flatten_with_path(summed)[0], jax.tree_util.tree_flatten_with_path(full)[0]
+    ):
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=group_of(path))
         assert np.abs(want).max() > 1e-6  # every group contributes to the full gradient
     for name in names:
@@ -386,6 +415,7 @@ def test_narrow_gaussian_keeps_its_own_samples_under_eq9_as_printed(dim):
 
     from hmp.networks import build_networks
     from hmp.presets import preset
+
     shares = {}
     for density in ("paper", "ball"):
         mixture, policy_net, _ = build_networks(dataclasses.replace(preset("hmp-nc"), discrete_density=density), dim)
@@ -395,7 +425,8 @@ def test_narrow_gaussian_keeps_its_own_samples_under_eq9_as_printed(dim):
         gaussian = mixture.heads[0]
         keys = jax.random.split(jax.random.PRNGKey(0), 20)
         own = jax.vmap(lambda k: gaussian.sample(k, dist["components"][0]))(keys)  # noqa: B023 (called here)
-        shares[density] = float(losses.responsibilities(mixture, dist, own, jnp.full(own.shape[:2], 0.05),
-                                                        jnp.ones(256))[0])
+        shares[density] = float(
+            losses.responsibilities(mixture, dist, own, jnp.full(own.shape[:2], 0.05), jnp.ones(256))[0]
+        )
     assert shares["paper"] > 0.55, shares
     assert shares["ball"] < (0.3 if dim == 1 else 0.01), shares

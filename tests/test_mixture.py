@@ -10,6 +10,7 @@ Discrete components score by Eq. 9 as printed (the bin's mass, "paper") in the f
 the "ball" normalisation (mass / 2 DELTA per dimension) in the second; Gaussian components sample
 unbounded actions, so mixture samples may lie outside [-1, 1] when a Gaussian component is drawn.
 """
+
 from __future__ import annotations
 
 import functools
@@ -28,10 +29,23 @@ KUMA_EPS = 1e-6
 N, B, REPEAT = 5, 6, 128  # actions per state, states, sample copies per state
 
 MIXTURES = {
-    "gauss-kuma-cat2-dgauss5-D2": ((("gaussian", {"sigma_ini": 0.5}), ("kumaraswamy", {"c_ini": 1.0}),
-                                   ("categorical", {"n_bins": 2}), ("discrete_gaussian", {"n_bins": 5, "sigma_ini": 1.0})), 2),
-    "cat13ball-gauss-kuma-D3": ((("categorical", {"n_bins": 13, "discrete_density": "ball"}),
-                                 ("gaussian", {"sigma_ini": 0.2}), ("kumaraswamy", {"c_ini": 2.0})), 3),
+    "gauss-kuma-cat2-dgauss5-D2": (
+        (
+            ("gaussian", {"sigma_ini": 0.5}),
+            ("kumaraswamy", {"c_ini": 1.0}),
+            ("categorical", {"n_bins": 2}),
+            ("discrete_gaussian", {"n_bins": 5, "sigma_ini": 1.0}),
+        ),
+        2,
+    ),
+    "cat13ball-gauss-kuma-D3": (
+        (
+            ("categorical", {"n_bins": 13, "discrete_density": "ball"}),
+            ("gaussian", {"sigma_ini": 0.2}),
+            ("kumaraswamy", {"c_ini": 2.0}),
+        ),
+        3,
+    ),
 }
 
 
@@ -41,8 +55,10 @@ def build(name):
 
 
 def params_from_raw(mixture, raw_selector, raws):
-    return {"selector": jax.nn.log_softmax(raw_selector, axis=-1),
-            "components": tuple(h.params(r) for h, r in zip(mixture.heads, raws))}
+    return {
+        "selector": jax.nn.log_softmax(raw_selector, axis=-1),
+        "components": tuple(h.params(r) for h, r in zip(mixture.heads, raws)),
+    }
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -50,10 +66,14 @@ def evaluate(mixture, raw_selector, raws, actions):
     """raw_selector [B, M], raws per head [B, R_i], actions [N, B, D] -> values the tests check."""
     params = params_from_raw(mixture, raw_selector, raws)
     mode, mode_component = mixture.mode(params)
-    return {"params": params, "log_prob": mixture.log_prob(params, actions),
-            "components": mixture.component_log_probs(params, actions), "mode": mode,
-            "mode_component": mode_component,
-            "head_modes": tuple(h.mode(p) for h, p in zip(mixture.heads, params["components"]))}
+    return {
+        "params": params,
+        "log_prob": mixture.log_prob(params, actions),
+        "components": mixture.component_log_probs(params, actions),
+        "mode": mode,
+        "mode_component": mode_component,
+        "head_modes": tuple(h.mode(p) for h, p in zip(mixture.heads, params["components"])),
+    }
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -92,6 +112,7 @@ def ref_component_log_prob(kind, kw, raw, action):
     (discrete heads: the nearest bin's log-mass per dimension, less log 2 DELTA for "ball")."""
     raw, action = np.float64(raw), np.float64(action)
     dim = action.shape[-1]
+
     def sp(x):
         return np.logaddexp(0.0, x)
 
@@ -102,8 +123,9 @@ def ref_component_log_prob(kind, kw, raw, action):
         a, b = (sp(raw[:, :dim]) * kw["c_ini"] / LN2 + 1e-2, sp(raw[:, dim:]) * kw["c_ini"] / LN2 + 1e-2)
         # The value the float32 head scores: (a + 1) / 2 clipped to [1e-6, 1 - 1e-6] in float32 (at
         # the clip points float32 and float64 differ by 1% in 1 - x).
-        x32 = np.clip(((np.float32(action) + np.float32(1)) / np.float32(2)), np.float32(KUMA_EPS),
-                      np.float32(1 - KUMA_EPS))
+        x32 = np.clip(
+            ((np.float32(action) + np.float32(1)) / np.float32(2)), np.float32(KUMA_EPS), np.float32(1 - KUMA_EPS)
+        )
         x = np.float64(x32)
         log_density = (np.log(a * b) + (a - 1) * np.log(x) + (b - 1) * np.log1p(-(x**a)) - LN2).sum(-1)
         # Density 0 outside [-1, 1]^D (beyond the 1e-6 tolerance at the ends) in any dimension.
@@ -123,8 +145,16 @@ def ref_component_log_prob(kind, kw, raw, action):
 def test_group_names():
     mixture, _, _ = build("gauss-kuma-cat2-dgauss5-D2")
     assert mixture.num_components == 4
-    assert mixture.group_names() == ["selector", "c0.mean", "c0.scale", "c1.a", "c1.b", "c2.logits",
-                                     "c3.mean", "c3.scale"]
+    assert mixture.group_names() == [
+        "selector",
+        "c0.mean",
+        "c0.scale",
+        "c1.a",
+        "c1.b",
+        "c2.logits",
+        "c3.mean",
+        "c3.scale",
+    ]
 
 
 @pytest.mark.parametrize("name", list(MIXTURES))
@@ -136,8 +166,9 @@ def test_log_prob_is_log_of_weighted_sum_of_component_densities(name):
         # Actions from every source: the mixture's own samples (unbounded where a Gaussian drew
         # them), uniform draws past the bounds, the bounds themselves, and bin values.
         own = draws(mixture, raw_selector, raws, seed)[0][:2]  # [2, B, D]
-        actions = np.concatenate([own, rng.uniform(-2.0, 2.0, (2, B, dim)),
-                                  rng.choice([-1.0, 1.0, 0.0, 0.5], (N - 4, B, dim))]).astype(np.float32)
+        actions = np.concatenate(
+            [own, rng.uniform(-2.0, 2.0, (2, B, dim)), rng.choice([-1.0, 1.0, 0.0, 0.5], (N - 4, B, dim))]
+        ).astype(np.float32)
         out = run(mixture, raw_selector, raws, actions)
         comp = np.stack([ref_component_log_prob(k, kw, r, actions) for (k, kw), r in zip(specs, raws)], -1)
         np.testing.assert_allclose(out["components"], comp, rtol=2e-6, atol=2e-5)
@@ -191,8 +222,11 @@ def test_sample_draws_components_by_selector_weight_and_actions_from_that_compon
             else:
                 c = centres(kw["n_bins"])
                 assert np.all(np.min(np.abs(x[..., None] - c), -1) < 1e-6)
-                log_p = np.float64(mixture.heads[i].bin_log_probs(jax.tree.map(lambda v: v[s], p))  # noqa: B023
-                                   if kind == "discrete_gaussian" else p["logits"][s])
+                log_p = np.float64(
+                    mixture.heads[i].bin_log_probs(jax.tree.map(lambda v: v[s], p))  # noqa: B023
+                    if kind == "discrete_gaussian"
+                    else p["logits"][s]
+                )
                 mean = np.exp(log_p) @ c
             se = np.maximum(x.std(0), 1e-3) / np.sqrt(len(x))
             assert np.all(np.abs(x.mean(0) - mean) < 5 * se), (kind, s, x.mean(0), mean)
@@ -215,7 +249,6 @@ def test_mode_is_mode_of_most_probable_component(name):
     assert len(chosen) == mixture.num_components  # every component was the argmax somewhere
 
 
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_head_and_mixture_means_match_monte_carlo(seed):
     """Every head's closed-form mean equals the average of many samples as the environment executes
@@ -226,13 +259,17 @@ def test_head_and_mixture_means_match_monte_carlo(seed):
 
     from hmp.heads import GaussianHead, make_head
     from hmp.mixture import Mixture
+
     rng = np.random.default_rng(seed)
     dim = 2
-    heads = tuple(make_head(k, dim, sigma_ini=0.7, c_ini=float(rng.uniform(0.5, 3.0)), n_bins=5)
-                  for k in ("gaussian", "kumaraswamy", "categorical", "discrete_gaussian"))
-    params = {"selector": jax.nn.log_softmax(jnp.asarray(rng.normal(size=(3, 4)), jnp.float32)),
-              "components": tuple(h.params(jnp.asarray(rng.normal(0, 1.0, (3, h.raw_size())), jnp.float32))
-                                  for h in heads)}
+    heads = tuple(
+        make_head(k, dim, sigma_ini=0.7, c_ini=float(rng.uniform(0.5, 3.0)), n_bins=5)
+        for k in ("gaussian", "kumaraswamy", "categorical", "discrete_gaussian")
+    )
+    params = {
+        "selector": jax.nn.log_softmax(jnp.asarray(rng.normal(size=(3, 4)), jnp.float32)),
+        "components": tuple(h.params(jnp.asarray(rng.normal(0, 1.0, (3, h.raw_size())), jnp.float32)) for h in heads),
+    }
     keys = jax.random.split(jax.random.PRNGKey(seed), 40_000)
     for head, p in zip(heads, params["components"]):
         raw_samples = np.asarray(jax.vmap(lambda k: head.sample(k, p))(keys))  # noqa: B023 (called here); [S, 3, D]
@@ -246,8 +283,10 @@ def test_head_and_mixture_means_match_monte_carlo(seed):
         else:
             np.testing.assert_array_equal(raw_samples, samples)  # the other heads stay in the box
     mixture = Mixture(heads)
-    expected = sum(np.exp(np.asarray(params["selector"]))[:, i, None] * np.asarray(h.mean(p))
-                   for i, (h, p) in enumerate(zip(heads, params["components"])))
+    expected = sum(
+        np.exp(np.asarray(params["selector"]))[:, i, None] * np.asarray(h.mean(p))
+        for i, (h, p) in enumerate(zip(heads, params["components"]))
+    )
     np.testing.assert_allclose(np.asarray(mixture.mean(params)), expected, rtol=1e-5, atol=1e-6)
     samples = np.clip(np.asarray(jax.vmap(lambda k: mixture.sample(k, params)[0])(keys)), -1.0, 1.0)
     assert np.all(np.abs(expected - samples.mean(0)) < 5 * samples.std(0) / np.sqrt(len(keys)) + 1e-4)

@@ -1,5 +1,6 @@
 """The critic against a numpy forward pass: one Linear on [observation, clipped action], LayerNorm,
 ELU (numpy's expm1), then ELU layers and a linear output; observations broadcast over samples."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,6 +16,7 @@ def numpy_critic(params: dict, obs: np.ndarray, action: np.ndarray) -> np.ndarra
     h = x @ torso["Dense_0"]["kernel"] + torso["Dense_0"]["bias"]
     mean, var = h.mean(-1, keepdims=True), h.var(-1, keepdims=True)
     h = (h - mean) / np.sqrt(var + 1e-6) * torso["LayerNorm_0"]["scale"] + torso["LayerNorm_0"]["bias"]
+
     def act(v):
         return np.where(v > 0, v, np.expm1(np.minimum(v, 0)))
 
@@ -36,8 +38,9 @@ def test_critic_matches_numpy_with_observations_broadcast_over_samples():
         assert got.shape == (7, 3, 4)
         np.testing.assert_allclose(got, numpy_critic(params, obs, actions), rtol=1e-4, atol=1e-4)
         # Same shapes on both inputs: the plain case.
-        np.testing.assert_allclose(critic.apply(params, obs, actions[0]), numpy_critic(params, obs, actions[0]),
-                                   rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(
+            critic.apply(params, obs, actions[0]), numpy_critic(params, obs, actions[0]), rtol=1e-4, atol=1e-4
+        )
 
 
 def test_elu_matches_expm1_form():

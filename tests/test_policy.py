@@ -1,5 +1,6 @@
 """A policy to take away: hmp.load_policy (numpy in, numpy out) and hmp export, run by a script
 that cannot import hmp."""
+
 from __future__ import annotations
 
 import json
@@ -85,9 +86,11 @@ def test_exported_policy_runs_without_hmp(tiny_run, tmp_path, capsys):
     obs = observations(7, seed=2)
     np.save(tmp_path / "obs.npy", obs)
     # The example script, in a process where importing hmp fails.
-    code = (f"import sys; sys.modules['hmp'] = None; "
-            f"sys.argv = ['run', {str(out)!r}, {str(tmp_path / 'obs.npy')!r}, {str(tmp_path / 'act.npy')!r}]; "
-            f"exec(open({str(EXAMPLE)!r}).read())")
+    code = (
+        f"import sys; sys.modules['hmp'] = None; "
+        f"sys.argv = ['run', {str(out)!r}, {str(tmp_path / 'obs.npy')!r}, {str(tmp_path / 'act.npy')!r}]; "
+        f"exec(open({str(EXAMPLE)!r}).read())"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)
     np.testing.assert_allclose(np.load(tmp_path / "act.npy"), hmp.load_policy(run)(obs), atol=1e-6)
     # A changed byte is caught by the checksum.
@@ -100,8 +103,10 @@ def test_exported_policy_runs_without_hmp(tiny_run, tmp_path, capsys):
 
 def run_example(tmp_path, *args) -> subprocess.CompletedProcess:
     """examples/run_exported_policy.py with ``args``, in a process where importing hmp fails."""
-    code = (f"import sys; sys.modules['hmp'] = None; sys.argv = ['run', *{[str(a) for a in args]!r}]; "
-            f"exec(open({str(EXAMPLE)!r}).read())")
+    code = (
+        f"import sys; sys.modules['hmp'] = None; sys.argv = ['run', *{[str(a) for a in args]!r}]; "
+        f"exec(open({str(EXAMPLE)!r}).read())"
+    )
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
 
 
@@ -115,12 +120,18 @@ def test_the_example_takes_one_observation_and_refuses_what_it_cannot_run_in_one
     np.testing.assert_allclose(np.load(tmp_path / "act.npy"), hmp.load_policy(tiny_run)(obs), atol=1e-6)
     np.save(tmp_path / "wide.npy", np.zeros((2, obs.size + 1), np.float32))
     meta = json.loads((tmp_path / "policy.jaxexport.json").read_text())
-    for args, message in (((out, tmp_path / "wide.npy"), f"holds observations of shape (2, {obs.size + 1}); the "
-                                                          f"policy takes ({obs.size},) or (B, {obs.size})"),
-                          ((tmp_path / "none.jaxexport",), "cannot read"),
-                          ((out,), "is not the description of an exported policy (KeyError: 'sha256')")):
+    for args, message in (
+        (
+            (out, tmp_path / "wide.npy"),
+            f"holds observations of shape (2, {obs.size + 1}); the policy takes ({obs.size},) or (B, {obs.size})",
+        ),
+        ((tmp_path / "none.jaxexport",), "cannot read"),
+        ((out,), "is not the description of an exported policy (KeyError: 'sha256')"),
+    ):
         if args == (out,):
-            (tmp_path / "policy.jaxexport.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "sha256"}))
+            (tmp_path / "policy.jaxexport.json").write_text(
+                json.dumps({k: v for k, v in meta.items() if k != "sha256"})
+            )
         failed = run_example(tmp_path, *args)
         err = failed.stderr.strip()
         assert failed.returncode == 2 and len(err.splitlines()) == 1 and message in err, err

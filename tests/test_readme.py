@@ -17,6 +17,7 @@ Python blocks run as they stand, in that folder, with the tests' tiny network si
 templates, not run (a test keeps them few); other programs (pip, python benchmarks/) are not run,
 but examples/run_exported_policy.py is, as the README calls it.
 """
+
 from __future__ import annotations
 
 import re
@@ -40,8 +41,11 @@ EXAMPLE = REPO / "examples" / "run_exported_policy.py"
 
 
 def blocks(language: str) -> list[str]:
-    return [block for document in DOCUMENTS
-            for block in re.findall(rf"^```{language}\n(.*?)^```", document.read_text(), flags=re.S | re.M)]
+    return [
+        block
+        for document in DOCUMENTS
+        for block in re.findall(rf"^```{language}\n(.*?)^```", document.read_text(), flags=re.S | re.M)
+    ]
 
 
 def command_lines() -> list[list[str]]:
@@ -68,8 +72,9 @@ def is_template(words: list[str]) -> bool:
 
 
 # Each distinct command line once: the README's quick start repeats some of docs/USAGE.md's.
-HMP = list({shlex.join(words): words for words in command_lines()
-            if split_environment(list(words))[1][:1] == ["hmp"]}.values())
+HMP = list(
+    {shlex.join(words): words for words in command_lines() if split_environment(list(words))[1][:1] == ["hmp"]}.values()
+)
 RUNNABLE = [words for words in HMP if not is_template(words)]
 
 
@@ -105,6 +110,7 @@ def run_command(words: list[str], monkeypatch) -> int:
 def read_study_only(study_file, out, *, runs=None, **kwargs):
     """write_study up to its figures: the record restored and the study file read against it."""
     from hmp.analysis.record import restore
+
     if runs is not None and Path(runs).is_file():
         restore(runs, Path("restored"))
         runs = Path("restored")

@@ -4,6 +4,7 @@ never across the write cursor; time-major shapes; checkpoint round trip.
 Every stored transition i carries its insertion index in every field, so a sampled sequence can be
 checked against the insertion order directly.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,14 +16,27 @@ OBS, ACT, SEQ = 3, 2, 4
 
 
 def transition(i):
-    return {"obs": np.full(OBS, i) + np.arange(OBS) * 0.25, "action": -np.full(ACT, i) - np.arange(ACT) * 0.5,
-            "reward": i, "discount": float(i % 3 != 0), "end": float(i % 5 == 4),
-            "next_obs": np.full(OBS, i + 1) + np.arange(OBS) * 0.25, "behaviour_log_prob": -0.5 * i}
+    return {
+        "obs": np.full(OBS, i) + np.arange(OBS) * 0.25,
+        "action": -np.full(ACT, i) - np.arange(ACT) * 0.5,
+        "reward": i,
+        "discount": float(i % 3 != 0),
+        "end": float(i % 5 == 4),
+        "next_obs": np.full(OBS, i + 1) + np.arange(OBS) * 0.25,
+        "behaviour_log_prob": -0.5 * i,
+    }
 
 
 # The first coordinate of every field as a (vectorised) function of the insertion index.
-FIRST = {"obs": lambda i: i, "action": lambda i: -i, "reward": lambda i: i, "discount": lambda i: (i % 3 != 0) * 1.0,
-         "end": lambda i: (i % 5 == 4) * 1.0, "next_obs": lambda i: i + 1, "behaviour_log_prob": lambda i: -0.5 * i}
+FIRST = {
+    "obs": lambda i: i,
+    "action": lambda i: -i,
+    "reward": lambda i: i,
+    "discount": lambda i: (i % 3 != 0) * 1.0,
+    "end": lambda i: (i % 5 == 4) * 1.0,
+    "next_obs": lambda i: i + 1,
+    "behaviour_log_prob": lambda i: -0.5 * i,
+}
 
 
 def test_first_coordinates_describe_the_transitions():

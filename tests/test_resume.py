@@ -5,6 +5,7 @@ The training runs are tiny (TINY, the mpo preset, action repeat 8: 125 agent ste
 checkpoints at env steps 1000 and 2000, 3000 steps in all) and share the suite's JAX compilation
 cache (conftest.compile_cache), so that only the first run pays for compiling.
 """
+
 from __future__ import annotations
 
 import csv
@@ -35,8 +36,14 @@ from hmp.presets import preset
 from hmp.replay import FIELDS, SequenceReplay
 
 REPO = Path(__file__).resolve().parents[1]
-SETTINGS = TINY + ["eval_every=1500", "eval_episodes=1", "action_repeat=8", "learner.min_replay=50",
-                   "checkpoint_every=1000", "learner.target_update_period=5"]  # targets (and so the actor) change often
+SETTINGS = TINY + [
+    "eval_every=1500",
+    "eval_episodes=1",
+    "action_repeat=8",
+    "learner.min_replay=50",
+    "checkpoint_every=1000",
+    "learner.target_update_period=5",
+]  # targets (and so the actor) change often
 ARGS = ["--env", "dmc:cartpole-swingup", "--preset", "mpo", "--steps", "3000", "--no-progress"]
 for _item in SETTINGS:
     ARGS += ["--set", _item]
@@ -136,13 +143,16 @@ def wrap_training_env(monkeypatch, wrap):
 
 # ----- bit-exact resume ---------------------------------------------------------------------------
 
+
 def test_sigterm_checkpoints_at_episode_end_and_resume_is_bit_exact(reference, tmp_path, monkeypatch, capsys):
     run = tmp_path / "B"
     wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))  # env step 1200
     assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGTERM
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == f"hmp: stopped by SIGTERM at env step 2000, checkpoint written; " \
-                      f"continue with: hmp train --resume {run}"
+    assert (
+        err[-1] == f"hmp: stopped by SIGTERM at env step 2000, checkpoint written; "
+        f"continue with: hmp train --resume {run}"
+    )
     saved = checkpoint.load(run)
     assert saved.env_steps == 2000 and not saved.finished and not (run / "params.msgpack").exists()
     monkeypatch.undo()
@@ -160,12 +170,19 @@ def test_sigkill_midway_then_resume_is_bit_exact(reference, tmp_path):
     and writes again."""
     run = tmp_path / "C"
     with open(tmp_path / "stderr", "wb") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "hmp.cli", "train", "--out", str(run)] + ARGS,
-                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=err)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "hmp.cli", "train", "--out", str(run)] + ARGS,
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
         deadline = time.time() + 100
         while time.time() < deadline and proc.poll() is None:
-            if (run / "checkpoint.msgpack").exists() and (run / "metrics.csv").exists() and \
-                    len((run / "metrics.csv").read_text().splitlines()) >= 3:  # header + rows at 0, 1500
+            if (
+                (run / "checkpoint.msgpack").exists()
+                and (run / "metrics.csv").exists()
+                and len((run / "metrics.csv").read_text().splitlines()) >= 3
+            ):  # header + rows at 0, 1500
                 break
             time.sleep(0.02)
         proc.kill()
@@ -185,8 +202,10 @@ def test_second_signal_stops_at_once_keeping_the_last_checkpoint(reference, tmp_
     wrap_training_env(monkeypatch, lambda env: SendSignals(env, {140: signal.SIGINT, 141: signal.SIGINT}))
     assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGINT
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == f"hmp: stopped by a second SIGINT before the next checkpoint; the checkpoint at env step " \
-                      f"1000 is kept: hmp train --resume {run}"
+    assert (
+        err[-1] == f"hmp: stopped by a second SIGINT before the next checkpoint; the checkpoint at env step "
+        f"1000 is kept: hmp train --resume {run}"
+    )
     assert checkpoint.load(run).env_steps == 1000
 
 
@@ -205,8 +224,9 @@ def test_a_signal_while_starting_up_checkpoints_as_the_loop_starts(reference, tm
     assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGINT
     err = capfd.readouterr().err  # the handler writes to file descriptor 2 itself
     assert "hmp: SIGINT while starting up" in err
-    assert err.strip().splitlines()[-1] == (f"hmp: stopped by SIGINT at env step 0, checkpoint written; "
-                                            f"continue with: hmp train --resume {run}")
+    assert err.strip().splitlines()[-1] == (
+        f"hmp: stopped by SIGINT at env step 0, checkpoint written; continue with: hmp train --resume {run}"
+    )
     assert checkpoint.load(run).env_steps == 0
     assert signal.getsignal(signal.SIGINT) is before  # the handlers put back
     monkeypatch.undo()
@@ -222,6 +242,7 @@ def test_resuming_a_finished_run_says_so(reference, capsys):
 
 
 # ----- refused input ------------------------------------------------------------------------------
+
 
 def _damage(run: Path, how: str) -> None:
     file = run / "checkpoint.msgpack"
@@ -249,18 +270,24 @@ def _damage(run: Path, how: str) -> None:
         (run / "config.json").write_text(json.dumps(cfg))
 
 
-@pytest.mark.parametrize("how, message", [
-    ("no-folder", "no run folder at"),
-    ("missing", "has no checkpoint (checkpoint.msgpack); nothing to resume"),
-    ("truncated", "is truncated or padded"),
-    ("flipped", "is corrupt (checksum mismatch); refusing to load it"),
-    ("other-format", f"has format version {checkpoint.FORMAT_VERSION + 1}; this hmp reads versions 3, "
-                     f"{checkpoint.FORMAT_VERSION}"),
-    ("incomplete", "lacks parts of a checkpoint"),
-    ("wrong-observation", "its observation has shape [3], expected [5]"),
-    ("other-config", "was written with another config"),
-    ("conflicting-flags", "--resume continues a run with its saved config; drop --steps, --set"),
-])
+@pytest.mark.parametrize(
+    "how, message",
+    [
+        ("no-folder", "no run folder at"),
+        ("missing", "has no checkpoint (checkpoint.msgpack); nothing to resume"),
+        ("truncated", "is truncated or padded"),
+        ("flipped", "is corrupt (checksum mismatch); refusing to load it"),
+        (
+            "other-format",
+            f"has format version {checkpoint.FORMAT_VERSION + 1}; this hmp reads versions 3, "
+            f"{checkpoint.FORMAT_VERSION}",
+        ),
+        ("incomplete", "lacks parts of a checkpoint"),
+        ("wrong-observation", "its observation has shape [3], expected [5]"),
+        ("other-config", "was written with another config"),
+        ("conflicting-flags", "--resume continues a run with its saved config; drop --steps, --set"),
+    ],
+)
 def test_resume_refuses_bad_input_with_one_line_and_exit_2(reference, tmp_path, how, message, capsys):
     run = tmp_path / "copy"
     if how != "no-folder":
@@ -296,11 +323,14 @@ def test_out_folder_holding_a_run_is_refused(reference, capsys):
     assert main(["train", "--out", str(reference)] + ARGS) == 2
     err = capsys.readouterr().err.strip()
     # A finished run: nothing to resume, so the line offers --overwrite alone.
-    assert "already holds a run" in err and "--resume" not in err and "--overwrite" in err and len(err.splitlines()) == 1
+    assert (
+        "already holds a run" in err and "--resume" not in err and "--overwrite" in err and len(err.splitlines()) == 1
+    )
     assert contents(reference) == before
 
 
 # ----- the non-finite guard -----------------------------------------------------------------------
+
 
 class NaNReward(WrappedEnv):
     """The training environment with a NaN reward on one env.step call."""
@@ -312,8 +342,11 @@ class NaNReward(WrappedEnv):
     def step(self, action):
         self.calls += 1
         step = self.env.step(action)
-        return step if self.calls != self.at else type(step)(step.obs, float("nan"), step.terminated,
-                                                            step.truncated, step.info)
+        return (
+            step
+            if self.calls != self.at
+            else type(step)(step.obs, float("nan"), step.terminated, step.truncated, step.info)
+        )
 
 
 def test_nan_reward_stops_with_exit_3_keeping_the_last_checkpoint(reference, tmp_path, monkeypatch, capsys):
@@ -321,8 +354,10 @@ def test_nan_reward_stops_with_exit_3_keeping_the_last_checkpoint(reference, tmp
     wrap_training_env(monkeypatch, lambda env: NaNReward(env, 140))  # reward of the step from env step 1112
     assert main(["train", "--out", str(run)] + ARGS) == 3
     err = capsys.readouterr().err.strip()
-    assert err == f"hmp: error: non-finite reward from the environment (env step 1112); " \
-                  f"the last good checkpoint (env step 1000) is kept in {run}"
+    assert (
+        err == f"hmp: error: non-finite reward from the environment (env step 1112); "
+        f"the last good checkpoint (env step 1000) is kept in {run}"
+    )
     saved = checkpoint.load(run)
     assert saved.env_steps == 1000 and np.isfinite(saved.replay["reward"]).all()
     assert [r["env_steps"] for r in csv.DictReader(open(run / "metrics.csv"))] == ["0"]
@@ -334,6 +369,7 @@ def test_non_finite_learner_state_is_never_captured(reference, tmp_path, monkeyp
     config = checkpoint.load(reference).config
     from hmp.learner import Learner
     from hmp.networks import build_networks
+
     env = make_env(config.env, 0, config.action_repeat)
     learner = Learner(config.agent, *build_networks(config.agent, env.spec.action_dim))
     state = learner.init(jax.random.PRNGKey(0), env.spec.obs_dim)
@@ -341,8 +377,15 @@ def test_non_finite_learner_state_is_never_captured(reference, tmp_path, monkeyp
     assert checkpoint.non_finite_leaf(state) is None
     assert checkpoint.non_finite_leaf(bad) == "['duals']['temperature']"
     replay = SequenceReplay(10, env.spec.obs_dim, env.spec.action_dim, 3)
-    args = (jax.random.PRNGKey(1), replay, np.random.default_rng(0), env, env, checkpoint.Counters(),
-            checkpoint.Progress())
+    args = (
+        jax.random.PRNGKey(1),
+        replay,
+        np.random.default_rng(0),
+        env,
+        env,
+        checkpoint.Counters(),
+        checkpoint.Progress(),
+    )
     checkpoint.encode(checkpoint.capture(config, state, *args))  # a good state is captured
 
     real, checked = checkpoint.non_finite_leaf, []
@@ -362,6 +405,7 @@ def test_non_finite_learner_state_is_never_captured(reference, tmp_path, monkeyp
 
 # ----- atomic writes ------------------------------------------------------------------------------
 
+
 def test_failed_write_keeps_the_old_file_and_leaves_no_partial_file(tmp_path, monkeypatch):
     target = tmp_path / "checkpoint.msgpack"
     run_dir.atomic_write(target, b"old")
@@ -377,11 +421,13 @@ def test_failed_write_keeps_the_old_file_and_leaves_no_partial_file(tmp_path, mo
 
 def test_kill_during_a_checkpoint_write_leaves_the_previous_checkpoint(tmp_path):
     """A process killed by SIGKILL after writing the new checkpoint's bytes, before the rename."""
-    code = ("import os, signal, sys, numpy as np\n"
-            "from hmp import checkpoint\n"
-            "checkpoint.save(sys.argv[1], {'meta': 'first', 'x': np.arange(10)})\n"
-            "os.fsync = lambda fd: os.kill(os.getpid(), signal.SIGKILL)\n"
-            "checkpoint.save(sys.argv[1], {'meta': 'second', 'x': np.zeros(10**6)})\n")
+    code = (
+        "import os, signal, sys, numpy as np\n"
+        "from hmp import checkpoint\n"
+        "checkpoint.save(sys.argv[1], {'meta': 'first', 'x': np.arange(10)})\n"
+        "os.fsync = lambda fd: os.kill(os.getpid(), signal.SIGKILL)\n"
+        "checkpoint.save(sys.argv[1], {'meta': 'second', 'x': np.zeros(10**6)})\n"
+    )
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=REPO, capture_output=True)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()
     tree = checkpoint.decode((tmp_path / "checkpoint.msgpack").read_bytes())
@@ -389,6 +435,7 @@ def test_kill_during_a_checkpoint_write_leaves_the_previous_checkpoint(tmp_path)
 
 
 # ----- environments: the random state between episodes is all there is -------------------------
+
 
 def _episode(env, actions) -> np.ndarray:
     out = [env.reset()]
@@ -485,7 +532,7 @@ def test_any_flipped_byte_or_truncation_is_refused(data):
         damaged = blob[:cut]
     else:
         at, bit = data.draw(st.integers(0, len(blob) - 1)), data.draw(st.integers(0, 7))
-        damaged = blob[:at] + bytes([blob[at] ^ (1 << bit)]) + blob[at + 1:]
+        damaged = blob[:at] + bytes([blob[at] ^ (1 << bit)]) + blob[at + 1 :]
     with pytest.raises(checkpoint.CheckpointError) as error:
         checkpoint.decode(damaged, "ckpt")
     assert "\n" not in str(error.value)
@@ -497,8 +544,15 @@ def test_replay_state_round_trip(capacity, adds, seed):
     rng = np.random.default_rng(seed)
     replay = SequenceReplay(capacity, 3, 2, 3)
     for _ in range(adds):
-        replay.add(obs=rng.normal(size=3), action=rng.uniform(-1, 1, 2), reward=rng.normal(), discount=1.0,
-                   end=float(rng.uniform() < 0.2), next_obs=rng.normal(size=3), behaviour_log_prob=rng.normal())
+        replay.add(
+            obs=rng.normal(size=3),
+            action=rng.uniform(-1, 1, 2),
+            reward=rng.normal(),
+            discount=1.0,
+            end=float(rng.uniform() < 0.2),
+            next_obs=rng.normal(size=3),
+            behaviour_log_prob=rng.normal(),
+        )
     copy = SequenceReplay(capacity, 3, 2, 3)
     copy.restore(checkpoint.decode(checkpoint.encode({"replay": replay.state()}))["replay"])
     assert (copy.size, copy.cursor) == (replay.size, replay.cursor)
@@ -509,12 +563,21 @@ def test_replay_state_round_trip(capacity, adds, seed):
         assert all(a[f].tobytes() == b[f].tobytes() for f in FIELDS)
 
 
-_overrides = st.fixed_dictionaries({}, optional={
-    "seed": st.integers(0, 2**31), "steps": st.integers(1, 10**7), "checkpoint_every": st.integers(1, 10**6),
-    "critic.learning_rate": st.floats(1e-8, 1.0), "mpo.epsilon": st.floats(1e-6, 1.0),
-    "selector.conditional": st.booleans(), "learner.batch_size": st.integers(1, 512),
-    "critic.layers": st.lists(st.integers(1, 1024), min_size=1, max_size=4),
-    "components.0.sigma_ini": st.floats(1e-4, 10.0), "out": st.none() | st.text("abc/_-", min_size=1, max_size=8)})
+_overrides = st.fixed_dictionaries(
+    {},
+    optional={
+        "seed": st.integers(0, 2**31),
+        "steps": st.integers(1, 10**7),
+        "checkpoint_every": st.integers(1, 10**6),
+        "critic.learning_rate": st.floats(1e-8, 1.0),
+        "mpo.epsilon": st.floats(1e-6, 1.0),
+        "selector.conditional": st.booleans(),
+        "learner.batch_size": st.integers(1, 512),
+        "critic.layers": st.lists(st.integers(1, 1024), min_size=1, max_size=4),
+        "components.0.sigma_ini": st.floats(1e-4, 10.0),
+        "out": st.none() | st.text("abc/_-", min_size=1, max_size=8),
+    },
+)
 
 
 @settings(max_examples=60, deadline=None)

@@ -4,6 +4,7 @@ Definition (hmp/retrace.py docstring), per sequence of T transitions:
     G_t     = r_t + gamma d_t [ V(s'_t) + (1 - end_t) c_{t+1} (G_{t+1} - Q'(s_{t+1}, a_{t+1})) ]
     G_{T-1} = r_{T-1} + gamma d_{T-1} V(s'_{T-1}),      c_t = lambda min(1, exp(log_rho_t)).
 """
+
 from __future__ import annotations
 
 import jax
@@ -25,19 +26,27 @@ def targets(reward, discount, end, next_value, target_q, log_rho, gamma, lam):
 @jax.jit
 def reward_gradient(reward, discount, end, next_value, target_q, log_rho, gamma, lam):
     return jax.grad(lambda *x: jnp.sum(retrace_targets(*x, gamma, lam)), argnums=(0, 3, 4, 5))(
-        reward, discount, end, next_value, target_q, log_rho)
+        reward, discount, end, next_value, target_q, log_rho
+    )
 
 
 def call(fn, inputs, gamma, lam):
-    out = fn(*(jnp.asarray(inputs[k], jnp.float32) for k in ("reward", "discount", "end", "next_value",
-                                                              "target_q", "log_rho")), gamma, lam)
+    out = fn(
+        *(
+            jnp.asarray(inputs[k], jnp.float32)
+            for k in ("reward", "discount", "end", "next_value", "target_q", "log_rho")
+        ),
+        gamma,
+        lam,
+    )
     return jax.tree.map(lambda x: np.asarray(x, np.float64), out)
 
 
 def reference(inputs, gamma, lam):
     """The definition, written out as a loop over t from the back (float64)."""
-    r, d, e, v, q, log_rho = (np.float64(np.float32(inputs[k])) for k in
-                              ("reward", "discount", "end", "next_value", "target_q", "log_rho"))
+    r, d, e, v, q, log_rho = (
+        np.float64(np.float32(inputs[k])) for k in ("reward", "discount", "end", "next_value", "target_q", "log_rho")
+    )
     c = lam * np.minimum(1.0, np.exp(log_rho))
     g = np.zeros((T, B))
     for b in range(B):
@@ -50,9 +59,14 @@ def reference(inputs, gamma, lam):
 
 
 def random_inputs(rng, ends=True):
-    inputs = {"reward": rng.normal(0.0, 1.0, (T, B)), "next_value": rng.normal(0.0, 5.0, (T, B)),
-              "target_q": rng.normal(0.0, 5.0, (T, B)), "log_rho": rng.normal(0.0, 1.0, (T, B)),
-              "discount": np.ones((T, B)), "end": np.zeros((T, B))}
+    inputs = {
+        "reward": rng.normal(0.0, 1.0, (T, B)),
+        "next_value": rng.normal(0.0, 5.0, (T, B)),
+        "target_q": rng.normal(0.0, 5.0, (T, B)),
+        "log_rho": rng.normal(0.0, 1.0, (T, B)),
+        "discount": np.ones((T, B)),
+        "end": np.zeros((T, B)),
+    }
     if ends:
         # Terminations (discount 0, end 1) and truncations (discount 1, end 1) inside the sequences,
         # some columns with two ends, one column without any.
@@ -82,8 +96,9 @@ def test_retrace_targets_match_backward_recursion(seed):
     np.testing.assert_allclose(got[term], r32[term], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(got[trunc], r32[trunc] + gamma * np.float64(v32[trunc]), rtol=1e-6, atol=1e-5)
     # The last step only bootstraps.
-    np.testing.assert_allclose(got[-1], r32[-1] + gamma * np.float32(inputs["discount"][-1]) * v32[-1],
-                               rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(
+        got[-1], r32[-1] + gamma * np.float32(inputs["discount"][-1]) * v32[-1], rtol=1e-6, atol=1e-5
+    )
 
 
 @pytest.mark.parametrize("seed", SEEDS[:3])

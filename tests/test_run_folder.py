@@ -6,6 +6,7 @@ One short hmp-nc run (action repeat 8: 125 agent steps per episode, 1000 env ste
 its learning never starts (min_replay 1000), so it has no learner columns, like the probe's
 `hmp train --steps 1000`. Tests that damage it work on copies.
 """
+
 from __future__ import annotations
 
 import json
@@ -57,6 +58,7 @@ def one_error_line(capsys) -> str:
 
 # ----- one writer ------------------------------------------------------------------------------------
 
+
 def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "hmp.cli", *args]
 
@@ -75,17 +77,22 @@ def test_config_records_the_code_that_ran(short_run, tmp_path):
         assert code["modified"] == bool(changes.strip())
     package = tmp_path / "copy" / "hmp"  # the same module, copied out of the checkout
     shutil.copytree(REPO / "hmp", package, ignore=shutil.ignore_patterns("__pycache__"))
-    out = subprocess.run([sys.executable, "-c", "from hmp import run_dir; import json; print(json.dumps(run_dir.code_version()))"],
-                         capture_output=True, text=True, cwd=tmp_path, env=dict(os.environ, PYTHONPATH=str(package.parent),
-                                                                             GIT_CEILING_DIRECTORIES=str(tmp_path)))
+    out = subprocess.run(
+        [sys.executable, "-c", "from hmp import run_dir; import json; print(json.dumps(run_dir.code_version()))"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(package.parent), GIT_CEILING_DIRECTORIES=str(tmp_path)),
+    )
     assert json.loads(out.stdout) == {"hmp": code["hmp"], "commit": None, "modified": None}, out.stderr
 
 
 def test_a_second_process_on_a_run_folder_is_refused_naming_the_holder(tmp_path):
     run = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    first = subprocess.Popen(cli(*train_args(run, steps=1_000_000)), env=env, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
+    first = subprocess.Popen(
+        cli(*train_args(run, steps=1_000_000)), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     try:
         deadline = time.time() + 120
         while not (run / run_dir.LOCK).is_file() or (run / run_dir.LOCK).read_text().strip() != str(first.pid):
@@ -95,8 +102,10 @@ def test_a_second_process_on_a_run_folder_is_refused_naming_the_holder(tmp_path)
             second = subprocess.run(cli(*args), env=env, capture_output=True, text=True, timeout=120)
             err = second.stderr.strip()
             assert second.returncode == 2 and len(err.splitlines()) == 1, err
-            assert err == (f"hmp: error: {run} is in use by process {first.pid} (one writer per run folder); "
-                           "wait for it to end or stop it"), err
+            assert err == (
+                f"hmp: error: {run} is in use by process {first.pid} (one writer per run folder); "
+                "wait for it to end or stop it"
+            ), err
         assert first.poll() is None  # untouched by the refused ones
     finally:
         first.send_signal(signal.SIGKILL)
@@ -117,12 +126,16 @@ def test_report_warns_about_a_folder_that_is_being_trained(copy, capsys):
 
 # ----- checksummed parameters ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize("where, message", [
-    (0, "is not an hmp parameters file"),  # the magic
-    (8, "has format version"),
-    (-100, "is corrupt (checksum mismatch)"),  # the payload: the probe's flipped byte
-    ("truncate", "is truncated or padded"),
-])
+
+@pytest.mark.parametrize(
+    "where, message",
+    [
+        (0, "is not an hmp parameters file"),  # the magic
+        (8, "has format version"),
+        (-100, "is corrupt (checksum mismatch)"),  # the payload: the probe's flipped byte
+        ("truncate", "is truncated or padded"),
+    ],
+)
 def test_a_damaged_params_file_is_refused_with_one_line_naming_it(copy, where, message, capsys):
     file = copy / run_dir.PARAMS
     data = bytearray(file.read_bytes())
@@ -155,6 +168,7 @@ def test_unframed_params_from_older_runs_load_with_a_warning(copy, capsys):
 
 # ----- hmp report ----------------------------------------------------------------------------------------
 
+
 def test_report_on_a_short_mixture_run_without_learner_columns(copy, capsys):
     assert main(["report", str(copy), "--no-tsne"]) == 0
     results = json.loads((copy / "report" / "results.json").read_text())
@@ -170,7 +184,8 @@ def test_report_leaves_out_a_cut_off_last_row_and_says_so(copy, capsys):
     previous = int(lines[-2].split(b",")[0])
     assert main(["report", str(copy), "--no-tsne"]) == 0
     assert f"hmp: warning: the last row of {metrics} is incomplete (cut off mid-write); left out" in (
-        capsys.readouterr().err)
+        capsys.readouterr().err
+    )
     results = json.loads((copy / "report" / "results.json").read_text())
     assert results["incomplete_last_rows"] == [str(metrics)]
     assert results["tasks"]["dmc:cartpole-swingup"]["variants"]["hmp-nc"]["env_steps"] == [previous]
@@ -181,12 +196,17 @@ def _cut_first_row(lines: list[bytes]) -> list[bytes]:
     return [lines[0], b",".join(lines[1].split(b",")[:5]) + b"\n", *lines[2:]]
 
 
-@pytest.mark.parametrize("damage, message", [
-    (lambda lines: [lines[0], b"abc" + lines[1][lines[1].index(b","):], *lines[2:]],
-     "line 2: env_steps is 'abc', not a number; refusing to report it"),
-    (lambda lines: [b"\xff\xfe\x00\x17garbage\n"], "is not a metrics CSV (byte 0 is not text)"),
-    (_cut_first_row, "line 2: 5 cells where the header has"),
-])
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (
+            lambda lines: [lines[0], b"abc" + lines[1][lines[1].index(b",") :], *lines[2:]],
+            "line 2: env_steps is 'abc', not a number; refusing to report it",
+        ),
+        (lambda lines: [b"\xff\xfe\x00\x17garbage\n"], "is not a metrics CSV (byte 0 is not text)"),
+        (_cut_first_row, "line 2: 5 cells where the header has"),
+    ],
+)
 def test_a_damaged_metrics_file_is_one_line_naming_it(copy, damage, message, capsys):
     metrics = copy / run_dir.METRICS
     metrics.write_bytes(b"".join(damage(metrics.read_bytes().splitlines(keepends=True))))

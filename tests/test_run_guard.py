@@ -5,6 +5,7 @@ saying what they did, signals in the last episode and the advice printed after a
 Training runs are short and never reach the learner (min_replay above their agent steps) unless
 a test says so: mpo, action repeat 8, 125 agent steps per episode.
 """
+
 from __future__ import annotations
 
 import os
@@ -19,8 +20,13 @@ from hmp import checkpoint, run_dir
 from hmp.analysis.runs import find_runs
 from hmp.cli import main
 
-SETTINGS = TINY + ["learner.min_replay=1000", "action_repeat=8", "eval_every=1000", "eval_episodes=1",
-                   "checkpoint_every=1000"]
+SETTINGS = TINY + [
+    "learner.min_replay=1000",
+    "action_repeat=8",
+    "eval_every=1000",
+    "eval_episodes=1",
+    "checkpoint_every=1000",
+]
 
 
 def train_args(out, steps=1000, seeds: str | None = None, settings=SETTINGS) -> list[str]:
@@ -45,6 +51,7 @@ def stopped_at_start(monkeypatch, signals=1):
 
 
 # ----- one folder, one run or one group ---------------------------------------------------------------
+
 
 def test_a_single_run_into_a_seeds_folder_is_refused(tmp_path, capsys):
     group = tmp_path / "r5"
@@ -83,6 +90,7 @@ def test_a_run_into_a_trial_being_trained_is_refused(tmp_path, capsys):
 
 
 # ----- resuming a group ----------------------------------------------------------------------------------
+
 
 def test_a_deleted_seed_folder_is_noticed_on_resume(tmp_path, monkeypatch, capsys):
     group = tmp_path / "g"
@@ -124,6 +132,7 @@ def test_a_run_stopped_before_its_first_checkpoint_is_not_offered_a_resume(tmp_p
 
 # ----- the end of a run ----------------------------------------------------------------------------------
 
+
 def test_the_final_policy_is_evaluated_when_steps_is_not_a_multiple_of_eval_every(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(train_args(run, steps=1200)) == 0
@@ -134,8 +143,9 @@ def test_the_final_policy_is_evaluated_when_steps_is_not_a_multiple_of_eval_ever
 def test_a_run_too_short_to_learn_says_so(tmp_path, capsys):
     assert main(train_args(tmp_path / "run")) == 0
     out = capsys.readouterr().out
-    assert ("the learner never runs: 125 agent steps (steps / action_repeat) do not reach learner.min_replay 1000"
-            in out), out
+    assert (
+        "the learner never runs: 125 agent steps (steps / action_repeat) do not reach learner.min_replay 1000" in out
+    ), out
     assert "0 learner updates" in out, out
 
 
@@ -156,6 +166,7 @@ def test_sigterm_in_the_last_episode_finishes_the_run(tmp_path, monkeypatch, cap
 
 
 # ----- hmp export ----------------------------------------------------------------------------------------
+
 
 @pytest.fixture
 def run_copy(tiny_run, tmp_path):

@@ -4,6 +4,7 @@ The runs are tiny (TINY, action repeat 8: 125 agent steps per cartpole episode, 
 Episodes of every seed end together on the Control Suite, so checkpoints come at every episode end;
 on ANYmal, whose episodes end at a fall, checkpoints capture the episodes under way.
 """
+
 from __future__ import annotations
 
 import csv
@@ -25,8 +26,13 @@ from hmp.envs.base import ActionRepeat
 from hmp.overrides import apply_overrides
 from hmp.presets import preset
 
-SETTINGS = TINY + ["eval_every=1000", "eval_episodes=1", "action_repeat=8", "learner.min_replay=50",
-                   "checkpoint_every=1000"]
+SETTINGS = TINY + [
+    "eval_every=1000",
+    "eval_episodes=1",
+    "action_repeat=8",
+    "learner.min_replay=50",
+    "checkpoint_every=1000",
+]
 ARGS = ["--env", "dmc:cartpole-swingup", "--preset", "hmp-nc", "--steps", "2000", "--no-progress"]
 for _item in SETTINGS:
     ARGS += ["--set", _item]
@@ -86,6 +92,7 @@ def test_cli_seeds_writes_one_folder_per_seed_and_resumes_after_sigterm(separate
                 if calls["n"] == 100:
                     os.kill(os.getpid(), signal.SIGTERM)
                 return step(action)
+
             env.step = step_and_signal
         return env
 
@@ -118,18 +125,22 @@ def test_config_file_round_trip(tmp_path, capsys):
     assert data["agent"]["components"][1]["kind"] == "categorical"
 
 
-@pytest.mark.parametrize("spec, seeds", [("0-4", [0, 1, 2, 3, 4]), ("0,3,7", [0, 3, 7]), ("0-2,9", [0, 1, 2, 9]),
-                                         ("5", [5])])
+@pytest.mark.parametrize(
+    "spec, seeds", [("0-4", [0, 1, 2, 3, 4]), ("0,3,7", [0, 3, 7]), ("0-2,9", [0, 1, 2, 9]), ("5", [5])]
+)
 def test_parse_seeds(spec, seeds):
     assert parse_seeds(spec) == seeds
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--seeds", "0-"], "expected ranges and numbers"),
-    (["--seeds", "1,1"], "distinct"),
-    (["--seeds", "0-2", "--seed", "1"], "not both"),
-    (["--config", "/nonexistent.json"], "--config /nonexistent.json"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--seeds", "0-"], "expected ranges and numbers"),
+        (["--seeds", "1,1"], "distinct"),
+        (["--seeds", "0-2", "--seed", "1"], "not both"),
+        (["--config", "/nonexistent.json"], "--config /nonexistent.json"),
+    ],
+)
 def test_bad_seed_and_config_flags(args, message, capsys):
     assert main(["train"] + args) == 2
     err = capsys.readouterr().err.strip()
@@ -141,8 +152,14 @@ def test_seeds_must_share_their_config():
         hmp.loop.check_group([config(0), apply_overrides(config(1), ["critic.learning_rate=1e-3"])])
 
 
-ANYMAL_SETTINGS = TINY + ["eval_every=800", "eval_episodes=1", "checkpoint_every=400", "learner.min_replay=50",
-                          "learner.steps_per_update=8", "critic.retrace_steps=4"]  # few, short updates
+ANYMAL_SETTINGS = TINY + [
+    "eval_every=800",
+    "eval_episodes=1",
+    "checkpoint_every=400",
+    "learner.min_replay=50",
+    "learner.steps_per_update=8",
+    "critic.retrace_steps=4",
+]  # few, short updates
 ANYMAL = ["--env", "anymal:walk", "--preset", "hmp-nc", "--steps", "800", "--no-progress"]
 for _item in ANYMAL_SETTINGS:
     ANYMAL += ["--set", _item]
@@ -164,8 +181,10 @@ def short_anymal(signal_seed=None, signal_at=None):
                 if calls[0] == signal_at:
                     os.kill(os.getpid(), signal.SIGTERM)
                 return step(action)
+
             env.step = step_and_signal
         return env
+
     return make
 
 
@@ -183,8 +202,12 @@ def test_anymal_seeds_checkpoint_mid_episode_and_resume_exactly(tmp_path, monkey
     signal_at = int(np.random.default_rng().choice([k for k in range(210, 390) if min(e[k - 1] for e in ends) == 0]))
     monkeypatch.setattr(hmp.loop, "make_env", short_anymal(3, signal_at))
     assert main(["train", "--seeds", "3,5", "--out", str(group)] + ANYMAL) == 128 + signal.SIGTERM
-    assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"hmp: stopped by SIGTERM at env step "
-                                                                       f"{2 * signal_at},")
+    assert (
+        capsys.readouterr()
+        .err.strip()
+        .splitlines()[-1]
+        .startswith(f"hmp: stopped by SIGTERM at env step {2 * signal_at},")
+    )
     saved = [checkpoint.load(group / f"seed_{seed}") for seed in (3, 5)]
     assert [c.env_steps for c in saved] == [2 * signal_at] * 2  # the step it was asked for
     # The episode under way is saved with its observation; a seed whose episode ended there has none.

@@ -6,6 +6,7 @@ The real trainings are the ``smoke`` experiment (tiny networks) on cartpole with
 at every episode end; they share one JAX compilation cache. The other runner tests use stand-in
 commands (``sweep.train_command`` replaced), which cost no training.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -72,18 +73,22 @@ def env_steps(run: Path) -> list[int]:
 
 # ----- input --------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("experiment, extra, message", [
-    ("smoke", ["--seeds", "0-a"], "--seeds '0-a'"),
-    ("smoke", ["--seeds", "1,1"], "distinct"),
-    ("nope", [], "unknown experiment 'nope'"),
-    ("smoke", ["--tasks", "dmc:nope"], "unknown environment 'dmc:nope'"),
-    ("smoke", ["--steps", "0"], "--steps must be >= 1"),
-    ("smoke", ["--parallel", "0"], "--parallel must be >= 1"),
-    ("smoke", ["--cpus-per-trial", "2"], "--cpus-per-trial needs --ray-address"),
-    ("smoke", ["--set", "seed=3"], "seed is set by the experiment"),
-    ("smoke", ["--set", "critic.nope=3"], "unknown config key critic.nope"),
-    ("smoke", ["--variants", "mpo", "nope"], "unknown variant 'nope'"),
-])
+
+@pytest.mark.parametrize(
+    "experiment, extra, message",
+    [
+        ("smoke", ["--seeds", "0-a"], "--seeds '0-a'"),
+        ("smoke", ["--seeds", "1,1"], "distinct"),
+        ("nope", [], "unknown experiment 'nope'"),
+        ("smoke", ["--tasks", "dmc:nope"], "unknown environment 'dmc:nope'"),
+        ("smoke", ["--steps", "0"], "--steps must be >= 1"),
+        ("smoke", ["--parallel", "0"], "--parallel must be >= 1"),
+        ("smoke", ["--cpus-per-trial", "2"], "--cpus-per-trial needs --ray-address"),
+        ("smoke", ["--set", "seed=3"], "seed is set by the experiment"),
+        ("smoke", ["--set", "critic.nope=3"], "unknown config key critic.nope"),
+        ("smoke", ["--variants", "mpo", "nope"], "unknown variant 'nope'"),
+    ],
+)
 def test_bad_input_is_refused_before_anything_is_written(experiment, extra, message, tmp_path):
     argv = [experiment, "--tasks", TASK, "--seeds", "0-1", "--steps", "1000", "--out", str(tmp_path / "s")] + extra
     with pytest.raises(ValueError, match=message):
@@ -95,11 +100,21 @@ def test_sweep_file_is_written_once_and_another_command_is_refused(tmp_path):
     spec = sweep.Spec("smoke", (TASK,), (0, 1), 2000, ("eval_every=1000",))
     sweep.check_sweep_file(tmp_path, spec)
     assert json.loads((tmp_path / "sweep.json").read_text()) == {
-        "experiment": "smoke", "tasks": [TASK], "seeds": [0, 1], "steps": 2000, "overrides": ["eval_every=1000"],
-        "variants": []}
+        "experiment": "smoke",
+        "tasks": [TASK],
+        "seeds": [0, 1],
+        "steps": 2000,
+        "overrides": ["eval_every=1000"],
+        "variants": [],
+    }
     sweep.check_sweep_file(tmp_path, spec)  # the same command: resumed
-    changes = [("seeds", (0, 1, 2)), ("steps", 3000), ("overrides", ()), ("tasks", (TASK, "dmc:cheetah-run")),
-               ("variants", ("mpo",))]
+    changes = [
+        ("seeds", (0, 1, 2)),
+        ("steps", 3000),
+        ("overrides", ()),
+        ("tasks", (TASK, "dmc:cheetah-run")),
+        ("variants", ("mpo",)),
+    ]
     for field, value in changes:
         with pytest.raises(ValueError, match=rf"holds another sweep \({field}: .* there, .* given\)"):
             sweep.check_sweep_file(tmp_path, sweep.Spec(**{**vars(spec), field: value}))
@@ -113,10 +128,18 @@ def test_resume_command_repeats_the_sweep(tmp_path):
     spec = sweep.Spec("smoke", (TASK, "dmc:cheetah-run"), (0, 3), 2000, ("eval_every=1000",))
     args = parse(shlex.split(spec.command(tmp_path / "a b", ("--parallel", "3")))[2:])
     assert (args.experiment, args.tasks, args.seeds, args.steps, args.out, args.overrides, args.parallel) == (
-        "smoke", [TASK, "dmc:cheetah-run"], "0,3", 2000, str(tmp_path / "a b"), ["eval_every=1000"], 3)
+        "smoke",
+        [TASK, "dmc:cheetah-run"],
+        "0,3",
+        2000,
+        str(tmp_path / "a b"),
+        ["eval_every=1000"],
+        3,
+    )
 
 
 # ----- trial states and commands ------------------------------------------------------------------
+
 
 def test_trial_state_comes_from_every_seeds_checkpoint(tmp_path):
     trial = smoke_trials()[0]
@@ -151,8 +174,15 @@ def test_commands_for_new_and_resumable_trials(tmp_path):
     assert trial.relative_dir == "dmc-cartpole-swingup/hmp-nc"
     train = [sys.executable, "-m", "hmp.cli", "train"]
     assert sweep.Job(trial, folder, sweep.NEW).command == train + [
-        "--config", str(folder / "trial_config.json"), "--seeds", "0,1", "--out", str(folder), "--overwrite",
-        "--no-progress"]
+        "--config",
+        str(folder / "trial_config.json"),
+        "--seeds",
+        "0,1",
+        "--out",
+        str(folder),
+        "--overwrite",
+        "--no-progress",
+    ]
     assert sweep.Job(trial, folder, sweep.RESUME).command == train + ["--resume", str(folder), "--no-progress"]
 
 
@@ -168,8 +198,10 @@ def test_plan_reads_each_trials_state_from_the_sweep_folder(tmp_path):
     for seed in (0, 1):
         fake_checkpoint(tmp_path / "dmc-cartpole-swingup/mpo" / f"seed_{seed}", finished=True)
     jobs = sweep.plan(spec, tmp_path)
-    assert [(job.name, job.state) for job in jobs] == [("dmc-cartpole-swingup/mpo", sweep.FINISHED),
-                                                        ("dmc-cartpole-swingup/hmp-nc", sweep.NEW)]
+    assert [(job.name, job.state) for job in jobs] == [
+        ("dmc-cartpole-swingup/mpo", sweep.FINISHED),
+        ("dmc-cartpole-swingup/hmp-nc", sweep.NEW),
+    ]
     assert all(job.folder == tmp_path.resolve() / job.name for job in jobs)
     subset = sweep.plan(dataclasses.replace(spec, variants=("hmp-nc",)), tmp_path)
     assert [job.name for job in subset] == ["dmc-cartpole-swingup/hmp-nc"]
@@ -177,11 +209,14 @@ def test_plan_reads_each_trials_state_from_the_sweep_folder(tmp_path):
 
 # ----- local runs -----------------------------------------------------------------------------------
 
+
 def stand_in(trial, folder, state):
     """Instead of `hmp train`: log its start and end times and its BLAS thread limit; hmp-nc fails."""
     fails = trial.variant == "hmp-nc"
-    script = ("import os, sys, time; print('began', time.time(), os.environ['OMP_NUM_THREADS']); time.sleep(0.5); "
-              f"print('ended', time.time()); sys.exit('boom' if {fails} else 0)")
+    script = (
+        "import os, sys, time; print('began', time.time(), os.environ['OMP_NUM_THREADS']); time.sleep(0.5); "
+        f"print('ended', time.time()); sys.exit('boom' if {fails} else 0)"
+    )
     return [sys.executable, "-c", script]
 
 
@@ -197,8 +232,10 @@ def test_local_trials_run_in_slots_and_failures_are_listed_with_their_logs(tmp_p
     for trial in smoke_trials():  # a header line: the time and the command
         header = logs[trial.variant].read_text().splitlines()[0]
         assert header.startswith("=== ") and header.endswith(shlex.join(stand_in(trial, None, sweep.NEW)))
-    lines = {name: {line.split()[0]: line.split()[1:] for line in log.read_text().splitlines()[1:]}
-             for name, log in logs.items()}
+    lines = {
+        name: {line.split()[0]: line.split()[1:] for line in log.read_text().splitlines()[1:]}
+        for name, log in logs.items()
+    }
     assert float(lines["mpo"]["ended"][0]) < float(lines["hmp-nc"]["began"][0])  # --parallel 1: one at a time
     assert lines["mpo"]["began"][1] == str(os.cpu_count())  # one slot: all the cores for its BLAS threads
     assert "boom" in lines["hmp-nc"] and "boom" not in lines["mpo"]  # each process's output in its own log
@@ -208,8 +245,10 @@ def test_no_trial_starts_after_the_start_before_time(tmp_path, monkeypatch, caps
     """The trial under way at the time finishes, the next is left unstarted; through the command
     line, a time already passed starts nothing: exit 75 with the command that continues (without
     the time)."""
+
     def lasting(trial, folder, state):  # three seconds, then success
         return [sys.executable, "-c", "import time; time.sleep(3.0)"]
+
     monkeypatch.setattr(sweep, "train_command", lasting)
     spec = sweep.Spec("smoke", (TASK,), (0, 1), 2000, tuple(SETS))
     jobs = sweep.plan(spec, tmp_path / "s")
@@ -220,17 +259,24 @@ def test_no_trial_starts_after_the_start_before_time(tmp_path, monkeypatch, caps
     out = tmp_path / "past"
     assert sweep.main(parse(BASE + ["--out", str(out), "--parallel", "1", "--start-before", "2000-01-01T00:00Z"])) == 75
     printed = capsys.readouterr().out
-    assert (f"2 of 2 trials not started: the --start-before time has passed; continue with: hmp sweep smoke --tasks "
-            f"{TASK} --seeds 0,1 --steps 2000 --out {out}") in printed
+    assert (
+        f"2 of 2 trials not started: the --start-before time has passed; continue with: hmp sweep smoke --tasks "
+        f"{TASK} --seeds 0,1 --steps 2000 --out {out}"
+    ) in printed
     assert printed.rstrip().endswith("--parallel 1") and "start " not in printed
     assert not (out / "dmc-cartpole-swingup").exists()
 
 
-@pytest.mark.parametrize("extra, message", [(["--start-before", "soon"], "not an ISO 8601 time: 'soon'"),
-                                            (["--start-before", "2030-01-01T00:00", "--ray-address", "local"],
-                                             "--start-before applies to local runs")])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--start-before", "soon"], "not an ISO 8601 time: 'soon'"),
+        (["--start-before", "2030-01-01T00:00", "--ray-address", "local"], "--start-before applies to local runs"),
+    ],
+)
 def test_bad_start_before_is_one_line(extra, message, tmp_path, capsys):
     from hmp.cli import main
+
     assert main(["sweep"] + BASE + ["--out", str(tmp_path / "s")] + extra) == 2
     error = capsys.readouterr().err
     assert message in error and not (tmp_path / "s").exists()
@@ -245,7 +291,9 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, cap
     out = tmp_path / "s"
     first, second = (out / "dmc-cartpole-swingup" / name for name in ("mpo", "hmp-nc"))
     with open(tmp_path / "sweep.out", "w+") as log, contextlib.ExitStack() as stack:
-        process = stack.enter_context(sweep_process(SWEEP + base + ["--out", str(out), "--parallel", "1"], log, tmp_path))
+        process = stack.enter_context(
+            sweep_process(SWEEP + base + ["--out", str(out), "--parallel", "1"], log, tmp_path)
+        )
         deadline = time.monotonic() + 300
         while not all(checkpoint.path(first / f"seed_{s}").is_file() for s in (0, 1)):
             assert process.poll() is None and time.monotonic() < deadline, (tmp_path / "sweep.out").read_text()
@@ -279,8 +327,11 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, cap
     # sweep, is enough for the sweep to skip both trials.
     from hmp.analysis.record import restore
     from hmp.analysis.study import write_study
-    (tmp_path / "study.toml").write_text('title = "t"\nruns = "."\ncommit = "c"\n[[figures]]\nname = "f"\n'
-                                         'title = "F"\nsweeps = ["s"]\nmixture = "hmp-nc"\nagainst = ["mpo"]\n')
+
+    (tmp_path / "study.toml").write_text(
+        'title = "t"\nruns = "."\ncommit = "c"\n[[figures]]\nname = "f"\n'
+        'title = "F"\nsweeps = ["s"]\nmixture = "hmp-nc"\nagainst = ["mpo"]\n'
+    )
     write_study(tmp_path / "study.toml", tmp_path / "report", reps=10)
     elsewhere = tmp_path / "elsewhere"
     assert restore(tmp_path / "report" / "record.json", elsewhere) == (4, 0)
@@ -291,6 +342,7 @@ def test_interrupted_sweep_resumes_and_then_is_skipped_as_finished(tmp_path, cap
 
 
 # ----- Ray Tune -------------------------------------------------------------------------------------
+
 
 def test_ray_mode_without_ray_says_how_to_install_it(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
@@ -311,14 +363,18 @@ signal.signal(signal.SIGTERM, stop)
 print("began", flush=True)
 time.sleep(120)
 """
-STOPPABLE_SWEEP = [sys.executable, "-c", f"""
+STOPPABLE_SWEEP = [
+    sys.executable,
+    "-c",
+    f"""
 import argparse, sys
 from hmp import sweep
 sweep.train_command = lambda trial, folder, state: [sys.executable, "-c", {STOPPABLE_TRIAL!r}]
 parser = argparse.ArgumentParser()
 sweep.add_arguments(parser)
 sys.exit(sweep.main(parser.parse_args()))
-"""]
+""",
+]
 
 
 def test_ray_mode_runs_tune_trials_that_checkpoint_when_the_sweep_is_interrupted(tmp_path):

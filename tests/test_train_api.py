@@ -28,8 +28,17 @@ def _forget_registered_envs():
 
 def test_a_registered_id_trains_and_returns_its_folder_rows_and_policy(tmp_path, capsys):
     out = tmp_path / "run"
-    run = hmp.train("dmc:cartpole-swingup", preset="mpo", steps=1200, out=out, seed=3, sets=TINY, progress=False,
-                    critic={"learning_rate": 1e-3}, **FAST)
+    run = hmp.train(
+        "dmc:cartpole-swingup",
+        preset="mpo",
+        steps=1200,
+        out=out,
+        seed=3,
+        sets=TINY,
+        progress=False,
+        critic={"learning_rate": 1e-3},
+        **FAST,
+    )
     assert run.folder == out and run.config.seed == 3 and run.config.agent.critic.learning_rate == 1e-3
     assert [row["env_steps"] for row in run.rows] == [0, 600, 1200] and run_dir.finished(out)
     action = run.policy(hmp.envs.make_env("dmc:cartpole-swingup").reset())
@@ -54,8 +63,9 @@ def test_a_factory_trains_seeds_together(tmp_path):
         made.append(seed)
         return gymnasium.wrappers.TimeLimit(toy_envs.ToyReach(), max_episode_steps=50)
 
-    runs = hmp.train(make_reach, preset="mpo", steps=1200, out=tmp_path / "two", seeds=[3, 5], sets=TINY,
-                     progress=False, **FAST)
+    runs = hmp.train(
+        make_reach, preset="mpo", steps=1200, out=tmp_path / "two", seeds=[3, 5], sets=TINY, progress=False, **FAST
+    )
     assert [run.folder for run in runs] == [tmp_path / "two" / "seed_3", tmp_path / "two" / "seed_5"]
     assert [run.config.seed for run in runs] == [3, 5] and {run.config.env for run in runs} == {"python:make_reach"}
     assert all(run.rows[-1]["env_steps"] == 1200 for run in runs) and {3, 5} <= set(made)
@@ -70,32 +80,45 @@ def test_a_factory_without_arguments_is_called_without_the_seed():
 
 
 def test_overrides_by_path_nested_keyword_text_and_profile():
-    config = training.resolve("dmc:cartpole-swingup", preset="hmp-nc", steps=5000, sets=["learner.batch_size=16"],
-                              critic={"learning_rate": 1e-4, "layers": (64, 64)}, selector={"conditional": False},
-                              **{"components.0.sigma_ini": 0.5, "eval_every": 1000})
+    config = training.resolve(
+        "dmc:cartpole-swingup",
+        preset="hmp-nc",
+        steps=5000,
+        sets=["learner.batch_size=16"],
+        critic={"learning_rate": 1e-4, "layers": (64, 64)},
+        selector={"conditional": False},
+        **{"components.0.sigma_ini": 0.5, "eval_every": 1000},
+    )
     agent = config.agent
     assert (config.steps, config.eval_every, config.preset) == (5000, 1000, "hmp-nc")
     assert agent.critic.learning_rate == 1e-4 and agent.critic.layers == (64, 64) and not agent.selector.conditional
     assert agent.components[0].sigma_ini == 0.5 and agent.learner.batch_size == 16
     paper = training.resolve(profile="paper", **{"learner.batch_size": 64})  # later items win
     assert paper.agent.critic.layers == (512, 512, 256) and paper.agent.learner.batch_size == 64
-    assert training.resolve(mixture=["gaussian:sigma_ini=0.3", hmp.config.HeadConfig("categorical", n_bins=2)]
-                            ).agent.components[1].kind == "categorical"
+    assert (
+        training.resolve(mixture=["gaussian:sigma_ini=0.3", hmp.config.HeadConfig("categorical", n_bins=2)])
+        .agent.components[1]
+        .kind
+        == "categorical"
+    )
 
 
-@pytest.mark.parametrize("arguments, message", [
-    ({"critic.learnin_rate": 1e-4}, "unknown config key critic.learnin_rate"),
-    ({"critic": {"learning_rate": "fast"}}, "RunConfig.agent.critic.learning_rate: expected a number, got 'fast'"),
-    ({"learning_rate": 1e-4}, "unknown config key learning_rate"),
-    ({"critic.learning_rate": -1.0}, "agent.critic.learning_rate must be a finite number > 0, got -1.0"),
-    ({"steps": "1000"}, "RunConfig.steps: expected an integer, got '1000'"),
-    ({"profile": "gpu"}, "unknown profile 'gpu'"),
-    ({"seed": 1, "seeds": [2, 3]}, "give seed or seeds, not both"),
-    ({"seeds": [1, 1]}, "seeds: expected distinct integers"),
-    ({"seeds": range(100)}, "seeds: 100 seeds, at most 32 train in one process"),
-    ({"env": "dmc:cartpole-swingupp"}, "unknown environment 'dmc:cartpole-swingupp'"),
-    ({"resume": "somewhere", "steps": 10}, "resume continues a run with its saved config; drop steps"),
-])
+@pytest.mark.parametrize(
+    "arguments, message",
+    [
+        ({"critic.learnin_rate": 1e-4}, "unknown config key critic.learnin_rate"),
+        ({"critic": {"learning_rate": "fast"}}, "RunConfig.agent.critic.learning_rate: expected a number, got 'fast'"),
+        ({"learning_rate": 1e-4}, "unknown config key learning_rate"),
+        ({"critic.learning_rate": -1.0}, "agent.critic.learning_rate must be a finite number > 0, got -1.0"),
+        ({"steps": "1000"}, "RunConfig.steps: expected an integer, got '1000'"),
+        ({"profile": "gpu"}, "unknown profile 'gpu'"),
+        ({"seed": 1, "seeds": [2, 3]}, "give seed or seeds, not both"),
+        ({"seeds": [1, 1]}, "seeds: expected distinct integers"),
+        ({"seeds": range(100)}, "seeds: 100 seeds, at most 32 train in one process"),
+        ({"env": "dmc:cartpole-swingupp"}, "unknown environment 'dmc:cartpole-swingupp'"),
+        ({"resume": "somewhere", "steps": 10}, "resume continues a run with its saved config; drop steps"),
+    ],
+)
 def test_bad_input_is_one_value_error_before_anything_is_written(arguments, message, tmp_path):
     with pytest.raises(ValueError) as raised:
         hmp.train(out=tmp_path / "run", progress=False, **arguments)
@@ -125,10 +148,40 @@ def test_one_writer_per_folder_and_no_second_run_in_it(tmp_path):
 def test_the_command_line_trains_through_hmp_train(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(training, "train", lambda **arguments: calls.append(arguments) or [])
-    assert main(["train", "--env", "dmc:cheetah-run", "--seeds", "0-2", "--steps", "5000", "--set", "eval_every=500",
-                 "--out", str(tmp_path / "x"), "--no-progress"]) == 0
-    assert calls == [{"env": "dmc:cheetah-run", "preset": None, "mixture": None, "config": None, "seed": None,
-                      "seeds": [0, 1, 2], "steps": 5000, "out": str(tmp_path / "x"), "log": None,
-                      "sets": ["eval_every=500"], "overwrite": False, "progress": False}]
+    assert (
+        main(
+            [
+                "train",
+                "--env",
+                "dmc:cheetah-run",
+                "--seeds",
+                "0-2",
+                "--steps",
+                "5000",
+                "--set",
+                "eval_every=500",
+                "--out",
+                str(tmp_path / "x"),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert calls == [
+        {
+            "env": "dmc:cheetah-run",
+            "preset": None,
+            "mixture": None,
+            "config": None,
+            "seed": None,
+            "seeds": [0, 1, 2],
+            "steps": 5000,
+            "out": str(tmp_path / "x"),
+            "log": None,
+            "sets": ["eval_every=500"],
+            "overwrite": False,
+            "progress": False,
+        }
+    ]
     assert main(["train", "--resume", str(tmp_path / "x")]) == 0
     assert calls[-1] == {"resume": str(tmp_path / "x"), "progress": True}

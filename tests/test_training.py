@@ -1,4 +1,5 @@
 """End to end: a short training run, the learner fitting its critic, the run folder, `hmp eval`."""
+
 import csv
 import json
 
@@ -48,7 +49,8 @@ def test_actor_policy_is_the_target_a_call_began_with_or_ended_with(lag):
     """learner.actor_lag: after a call the actor's parameters are the target policy at the call's
     start (1) or its end (0); with the target copied every update the two differ."""
     cfg, learner, state, replay, rng = learner_on_random_data(
-        "hmp-nkcd", ["learner.target_update_period=1", f"learner.actor_lag={lag}"], 1, 300)
+        "hmp-nkcd", ["learner.target_update_period=1", f"learner.actor_lag={lag}"], 1, 300
+    )
     step_fn = learner.make_step()
     for _ in range(2):
         start = jax.tree.map(np.asarray, state.target_policy)
@@ -61,8 +63,22 @@ def test_actor_policy_is_the_target_a_call_began_with_or_ended_with(lag):
 
 def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
     run = tmp_path / "run"
-    args = ["train", "--env", "dmc:cartpole-swingup", "--preset", "hmp-nkcd", "--steps", "3000", "--out", str(run),
-            "--no-progress", "--set", "eval_every=1500", "--set", "eval_episodes=1"]
+    args = [
+        "train",
+        "--env",
+        "dmc:cartpole-swingup",
+        "--preset",
+        "hmp-nkcd",
+        "--steps",
+        "3000",
+        "--out",
+        str(run),
+        "--no-progress",
+        "--set",
+        "eval_every=1500",
+        "--set",
+        "eval_episodes=1",
+    ]
     for item in TINY:
         args += ["--set", item]
     assert main(args) == 0
@@ -72,9 +88,19 @@ def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
     assert [int(r["env_steps"]) for r in rows] == [0, 1500, 3000]
     assert json.loads((run / "finished.json").read_text()) == {"env_steps": 3000}
     last = rows[-1]
-    for column in ("eval_return", "eval_return_sample", "critic_loss", "policy_loss", "temperature",
-                   "multiplier/selector", "multiplier/c0.mean", "kl/c1.a", "train_usage_3", "train_resp_3",
-                   "eval_usage_0"):
+    for column in (
+        "eval_return",
+        "eval_return_sample",
+        "critic_loss",
+        "policy_loss",
+        "temperature",
+        "multiplier/selector",
+        "multiplier/c0.mean",
+        "kl/c1.a",
+        "train_usage_3",
+        "train_resp_3",
+        "eval_usage_0",
+    ):
         assert np.isfinite(float(last[column])), column
     assert int(last["updates"]) > 0
     # cartpole-swingup never terminates: 1000 env steps at action repeat 2 under both rules.
@@ -82,9 +108,11 @@ def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
     assert abs(sum(float(last[f"eval_usage_{i}"]) for i in range(4)) - 1.0) < 1e-6
     assert abs(sum(float(last[f"train_resp_{i}"]) for i in range(4)) - 1.0) < 1e-5
 
-    for rule, words in ((None, "action rule mode: the mode of the most probable component"),
-                        ("mean", "action rule mean: the mixture's expected action"),
-                        ("sample", "action rule sample: a component drawn")):
+    for rule, words in (
+        (None, "action rule mode: the mode of the most probable component"),
+        ("mean", "action rule mean: the mixture's expected action"),
+        ("sample", "action rule sample: a component drawn"),
+    ):
         capsys.readouterr()
         assert main(["eval", str(run), "--episodes", "2"] + (["--action", rule] if rule else [])) == 0
         out = capsys.readouterr().out
@@ -92,19 +120,22 @@ def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
         assert "episode lengths 500 500 (agent steps)" in out, out
 
 
-@pytest.mark.parametrize("args, message", [
-    (["train", "--env", "dmc:cartpole-swingupp"], "did you mean dmc:cartpole-swingup"),
-    (["train", "--env", "nosuch:thing"], "unknown environment"),
-    (["train", "--preset", "nope"], "unknown preset"),
-    (["train", "--set", "critic.no_such_field=1"], "unknown config key"),
-    (["train", "--set", "seed=abc"], "expected an integer"),
-    (["train", "--mixture", "categorical:n_bins=1"], "n_bins must be an integer >= 2"),
-    (["train", "--mixture", "gaussian:sigma_ini=0"], "sigma_ini must be > 0"),
-    (["train", "--mixture", "kumaraswamy:c_ini=-1"], "c_ini must be > 0"),
-    (["train", "--mixture", "laplace"], "unknown head kind"),
-    (["train", "--set", "components=[]"], "mixture is empty"),
-    (["eval", "/nonexistent/run"], "not a run folder"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["train", "--env", "dmc:cartpole-swingupp"], "did you mean dmc:cartpole-swingup"),
+        (["train", "--env", "nosuch:thing"], "unknown environment"),
+        (["train", "--preset", "nope"], "unknown preset"),
+        (["train", "--set", "critic.no_such_field=1"], "unknown config key"),
+        (["train", "--set", "seed=abc"], "expected an integer"),
+        (["train", "--mixture", "categorical:n_bins=1"], "n_bins must be an integer >= 2"),
+        (["train", "--mixture", "gaussian:sigma_ini=0"], "sigma_ini must be > 0"),
+        (["train", "--mixture", "kumaraswamy:c_ini=-1"], "c_ini must be > 0"),
+        (["train", "--mixture", "laplace"], "unknown head kind"),
+        (["train", "--set", "components=[]"], "mixture is empty"),
+        (["eval", "/nonexistent/run"], "not a run folder"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_2(args, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(args + (["--out", str(tmp_path / "run")] if args[0] == "train" else [])) == 2
@@ -127,10 +158,15 @@ def test_unconditional_selector_ignores_the_state_and_still_learns_its_logits():
 
     rng = np.random.default_rng(0)
     T, B = cfg.critic.retrace_steps, cfg.learner.batch_size
-    batch = {"obs": rng.normal(size=(1, T, B, 3)), "next_obs": rng.normal(size=(1, T, B, 3)),
-             "action": rng.uniform(-1, 1, (1, T, B, 1)), "reward": rng.uniform(size=(1, T, B)),
-             "discount": np.ones((1, T, B)), "end": np.zeros((1, T, B)),
-             "behaviour_log_prob": np.zeros((1, T, B))}
+    batch = {
+        "obs": rng.normal(size=(1, T, B, 3)),
+        "next_obs": rng.normal(size=(1, T, B, 3)),
+        "action": rng.uniform(-1, 1, (1, T, B, 1)),
+        "reward": rng.uniform(size=(1, T, B)),
+        "discount": np.ones((1, T, B)),
+        "end": np.zeros((1, T, B)),
+        "behaviour_log_prob": np.zeros((1, T, B)),
+    }
     batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), batch)
     step_fn = learner.make_step()
     before = np.asarray(state.policy["params"]["selector"]["logits"]).copy()
@@ -145,6 +181,7 @@ def test_evaluation_seeds_come_from_their_own_stream():
     training seed; it is fixed per run seed and differs between run seeds."""
     from hmp.config import MAX_SEED
     from hmp.loop import evaluation_seed
+
     seeds = [0, 1, 2, 3, 10_000, 12345, MAX_SEED]
     drawn = [evaluation_seed(s) for s in seeds]
     assert all(MAX_SEED < d < 2**32 for d in drawn)
@@ -156,8 +193,11 @@ def test_phase_timer_accounts_for_the_training_loop(tmp_path):
     import time
 
     from hmp.loop import PhaseTimer, train_seed
-    config = apply_overrides(RunConfig(env="dmc:cartpole-swingup", preset="mpo", steps=1200, agent=preset("mpo")),
-                             TINY + ["eval_every=600", "eval_episodes=1"])
+
+    config = apply_overrides(
+        RunConfig(env="dmc:cartpole-swingup", preset="mpo", steps=1200, agent=preset("mpo")),
+        TINY + ["eval_every=600", "eval_episodes=1"],
+    )
     timer = PhaseTimer()
     begin = time.perf_counter()
     train_seed(config, tmp_path / "run", progress=False, timer=timer)
@@ -175,18 +215,38 @@ def test_actor_on_its_own_host_device_or_on_the_learners_gives_the_same_run(tmp_
     import sys
     from pathlib import Path
 
-    args = ["train", "--env", "dmc:cartpole-swingup", "--preset", "hmp-nc", "--steps", "1600", "--no-progress",
-            "--set", "eval_every=800", "--set", "eval_episodes=1", "--set", "learner.target_update_period=2"]
+    args = [
+        "train",
+        "--env",
+        "dmc:cartpole-swingup",
+        "--preset",
+        "hmp-nc",
+        "--steps",
+        "1600",
+        "--no-progress",
+        "--set",
+        "eval_every=800",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "learner.target_update_period=2",
+    ]
     args += [a for item in TINY for a in ("--set", item)]
     rows = {}
     for devices in ("1", "2"):
         run = tmp_path / f"devices-{devices}"
         env = dict(os.environ, HMP_HOST_DEVICES=devices)
         env.pop("XLA_FLAGS", None)
-        code = ("import sys, jax, hmp.cli; n = len(jax.devices('cpu')); "
-                f"assert n == {devices}, n; sys.exit(hmp.cli.main(sys.argv[1:]))")
-        subprocess.run([sys.executable, "-c", code, *args, "--out", str(run)], check=True, env=env,
-                       cwd=Path(__file__).resolve().parents[1])
+        code = (
+            "import sys, jax, hmp.cli; n = len(jax.devices('cpu')); "
+            f"assert n == {devices}, n; sys.exit(hmp.cli.main(sys.argv[1:]))"
+        )
+        subprocess.run(
+            [sys.executable, "-c", code, *args, "--out", str(run)],
+            check=True,
+            env=env,
+            cwd=Path(__file__).resolve().parents[1],
+        )
         with open(run / "metrics.csv") as f:
             rows[devices] = [{k: v for k, v in row.items() if k != "wall_time_s"} for row in csv.DictReader(f)]
     assert len(rows["1"]) == 3 and rows["1"] == rows["2"]
@@ -200,8 +260,10 @@ def test_looped_under_vmap_gives_vmaps_values_one_call_per_seed():
 
     rng = np.random.default_rng(0)
     S, R, I, O = 3, 7, 4, 5
-    params = {"w": jnp.asarray(rng.normal(size=(S, I, O)), jnp.float32),
-              "b": jnp.asarray(rng.normal(size=O), jnp.float32)}
+    params = {
+        "w": jnp.asarray(rng.normal(size=(S, I, O)), jnp.float32),
+        "b": jnp.asarray(rng.normal(size=O), jnp.float32),
+    }
     x = jnp.asarray(rng.normal(size=(S, R, I)), jnp.float32)
     in_axes = ({"w": 0, "b": None}, 0)  # b is shared: not batched
     looped = jax.vmap(looped_under_vmap(fn), in_axes=in_axes)
@@ -213,9 +275,11 @@ def test_looped_under_vmap_gives_vmaps_values_one_call_per_seed():
     assert "scan" not in plain and "([0], [0]))" in plain
 
 
-@pytest.mark.parametrize("name, credit", [(name, "component") for name in
-                                          ("mpo", "rhpo", "hmp-nc", "hmp-nkcd", "ddpg", "hmp-random:seed=1,k=5")]
-                         + [("hmp-nkcd", "mixture")])
+@pytest.mark.parametrize(
+    "name, credit",
+    [(name, "component") for name in ("mpo", "rhpo", "hmp-nc", "hmp-nkcd", "ddpg", "hmp-random:seed=1,k=5")]
+    + [("hmp-nkcd", "mixture")],
+)
 def test_every_preset_trains(name, credit):
     """A few learner calls of every preset (and of hmp-nkcd under Eq. 8's mixture credit): finite
     losses and state, every component's parameters (and a mixture's selector's) moved,
@@ -230,8 +294,10 @@ def test_every_preset_trains(name, credit):
     for part, params in state.policy["params"].items():
         if part == "selector" and len(cfg.components) == 1:  # one component: log piH = 0 whatever the logit
             continue
-        moved = max(float(np.abs(np.asarray(a) - b).max()) for a, b in
-                    zip(jax.tree.leaves(params), jax.tree.leaves(before["params"][part])))
+        moved = max(
+            float(np.abs(np.asarray(a) - b).max())
+            for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(before["params"][part]))
+        )
         assert moved > 0.0, part
     responsibility = np.asarray(metrics.responsibility)
     assert responsibility.shape == (len(cfg.components),) and abs(responsibility.sum() - 1.0) < 1e-5

@@ -1,6 +1,7 @@
 """hmp eval --video: frames rendered offscreen (MUJOCO_GL, egl here and in CI), labelled with the
 acting component, encoded to H.264 and read back; a rendering set-up that fails, an unknown
 MUJOCO_GL and a path that cannot be written are one line each, before any episode runs."""
+
 from __future__ import annotations
 
 import warnings
@@ -25,6 +26,7 @@ def test_label_frame_draws_the_acting_components_colour():
 
 def test_eval_writes_a_video_of_the_episodes(tiny_run, tmp_path, capsys):
     import imageio.v3 as iio
+
     out = tmp_path / "episode.mp4"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -34,15 +36,16 @@ def test_eval_writes_a_video_of_the_episodes(tiny_run, tmp_path, capsys):
     frames = iio.imread(out)
     assert frames.shape == (12, 240, 320, 3)
     # The border survives compression as one of the component colours; the scene is not blank.
-    border = frames[:, 1:BORDER - 1, 40:280].reshape(12, -1, 3).mean(axis=1)
+    border = frames[:, 1 : BORDER - 1, 40:280].reshape(12, -1, 3).mean(axis=1)
     distance = np.abs(border[:, None, :] - COLORS[None, :4].astype(float)).max(-1)  # [frames, components]
     assert (distance.min(-1) < 40).all(), distance.min(-1)
-    assert frames[:, BORDER + 10:-BORDER - 20, BORDER + 10:-BORDER - 10].std() > 5
+    assert frames[:, BORDER + 10 : -BORDER - 20, BORDER + 10 : -BORDER - 10].std() > 5
 
 
 @pytest.fixture
 def no_episodes(monkeypatch):
     """Fail the test if an evaluation episode starts."""
+
     def run_episodes(*args, **kwargs):
         raise AssertionError("an episode ran")
 
@@ -51,8 +54,10 @@ def no_episodes(monkeypatch):
 
 def test_a_failing_renderer_is_one_line_saying_how_to_set_it_up(tiny_run, tmp_path, monkeypatch, capsys):
     def missing_library(self, height, width):  # what PyOpenGL raises where libOSMesa is not installed
-        raise RuntimeError("Attempt to call an undefined function OSMesaCreateContextExt: the library it belongs "
-                           "to was not found on this machine.\nCheck bool(OSMesaCreateContextExt) before calling.")
+        raise RuntimeError(
+            "Attempt to call an undefined function OSMesaCreateContextExt: the library it belongs "
+            "to was not found on this machine.\nCheck bool(OSMesaCreateContextExt) before calling."
+        )
 
     monkeypatch.setattr(hmp.envs.base.ActionRepeat, "render", missing_library)
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
@@ -64,8 +69,9 @@ def test_a_failing_renderer_is_one_line_saying_how_to_set_it_up(tiny_run, tmp_pa
 
 
 @pytest.mark.parametrize("where, message", [("no/such/folder/v.mp4", "there is no folder"), (".", "is a folder")])
-def test_a_video_path_that_cannot_be_written_is_refused_first(where, message, tiny_run, tmp_path, monkeypatch,
-                                                              no_episodes, capsys):
+def test_a_video_path_that_cannot_be_written_is_refused_first(
+    where, message, tiny_run, tmp_path, monkeypatch, no_episodes, capsys
+):
     monkeypatch.chdir(tmp_path)
     assert main(["eval", str(tiny_run), "--episodes", "1", "--video", where]) == 2
     assert message in one_error_line(capsys)
@@ -74,5 +80,6 @@ def test_a_video_path_that_cannot_be_written_is_refused_first(where, message, ti
 def test_an_unknown_mujoco_gl_is_one_line(tiny_run, monkeypatch, capsys):
     monkeypatch.setenv("MUJOCO_GL", "bogus")
     assert main(["eval", str(tiny_run), "--episodes", "1"]) == 2
-    assert one_error_line(capsys) == ("hmp: error: MUJOCO_GL=bogus is not a MuJoCo renderer; use egl (the default) "
-                                      "or osmesa, or leave it unset")
+    assert one_error_line(capsys) == (
+        "hmp: error: MUJOCO_GL=bogus is not a MuJoCo renderer; use egl (the default) or osmesa, or leave it unset"
+    )

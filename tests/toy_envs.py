@@ -2,6 +2,7 @@
 module registers Gymnasium ids (``gym:toy_envs:ToyReach-v0`` makes Gymnasium import it), and
 ``make_dm_env`` is a dm_env factory (``dmenv:toy_envs:make_dm_env``). The others are bad on
 purpose, one way each."""
+
 from __future__ import annotations
 
 import dm_env

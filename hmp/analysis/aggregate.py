@@ -22,6 +22,7 @@ variant (or pair) draws from its own generator, seeded by ``seed`` and its name,
 sorted within each task: an interval depends only on that variant's scores, not on the other
 variants in a report, the order its runs were found, or what ran before in the process.
 """
+
 from __future__ import annotations
 
 import zlib
@@ -60,15 +61,20 @@ def aggregate(scores: pd.DataFrame, reps: int = 10_000, confidence: float = 0.95
     Returns one row per variant: tasks, runs, and for each statistic its point estimate and the
     ``confidence`` interval, e.g. iqm, iqm_low, iqm_high.
     """
-    by_variant = {variant: [task["score"].to_numpy(np.float64) for _, task in rows.groupby("task")]
-                  for variant, rows in scores.groupby("variant")}
+    by_variant = {
+        variant: [task["score"].to_numpy(np.float64) for _, task in rows.groupby("task")]
+        for variant, rows in scores.groupby("variant")
+    }
     points, intervals = _interval_estimates(by_variant, _statistics, reps, confidence, seed)
     table = []
     for variant, tasks in by_variant.items():
         row = {"variant": variant, "tasks": len(tasks), "runs": sum(len(t) for t in tasks)}
         for k, name in enumerate(STATISTICS):
-            row |= {name: points[variant][k], f"{name}_low": intervals[variant][0, k],
-                    f"{name}_high": intervals[variant][1, k]}
+            row |= {
+                name: points[variant][k],
+                f"{name}_low": intervals[variant][0, k],
+                f"{name}_high": intervals[variant][1, k],
+            }
         table.append(row)
     return pd.DataFrame(table).set_index("variant")
 
@@ -77,19 +83,25 @@ def _improvement(*tasks: np.ndarray) -> float:
     """Score arrays, the first half x's tasks and the second half y's in the same order ->
     P(X > Y) averaged over tasks (the Mann-Whitney U statistic over the pairs, ties half)."""
     half = len(tasks) // 2
-    probabilities = [np.mean((x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :]))
-                     for x, y in zip(tasks[:half], tasks[half:])]
+    probabilities = [
+        np.mean((x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :]))
+        for x, y in zip(tasks[:half], tasks[half:])
+    ]
     return float(np.mean(probabilities))
 
 
-def improvement(scores: pd.DataFrame, x: str, y: str, reps: int = 10_000, confidence: float = 0.95,
-                seed: int = 0) -> dict:
+def improvement(
+    scores: pd.DataFrame, x: str, y: str, reps: int = 10_000, confidence: float = 0.95, seed: int = 0
+) -> dict:
     """P(variant ``x`` > variant ``y``) on the tasks both have rows for: point, low, high."""
     tasks = sorted(set(scores.loc[scores["variant"] == x, "task"]) & set(scores.loc[scores["variant"] == y, "task"]))
     if not tasks:
         raise ValueError(f"{x} and {y} share no task")
-    arrays = [scores.loc[(scores["variant"] == v) & (scores["task"] == t), "score"].to_numpy(np.float64)
-              for v in (x, y) for t in tasks]
+    arrays = [
+        scores.loc[(scores["variant"] == v) & (scores["task"] == t), "score"].to_numpy(np.float64)
+        for v in (x, y)
+        for t in tasks
+    ]
     points, intervals = _interval_estimates({"pair": arrays}, _improvement, reps, confidence, seed)
     low, high = np.ravel(intervals["pair"])  # [2, 1]: the interval of the one statistic
     return {"point": float(points["pair"]), "low": float(low), "high": float(high), "tasks": len(tasks)}

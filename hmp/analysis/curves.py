@@ -3,6 +3,7 @@
 The std is numpy's default (ddof=0, the population std), as ``hmp eval`` reports it. Seeds that
 stopped early leave the later points to the seeds that went on: ``seeds`` counts them.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,8 +17,7 @@ from hmp.run_dir import slug
 def curve_stats(metrics: pd.DataFrame) -> pd.DataFrame:
     """One row per task, variant and env_steps: mean, std and seeds of eval_return."""
     grouped = metrics.groupby(["task", "variant", "env_steps"], sort=True)["eval_return"]
-    return pd.DataFrame({"mean": grouped.mean(), "std": grouped.std(ddof=0),
-                         "seeds": grouped.count()}).reset_index()
+    return pd.DataFrame({"mean": grouped.mean(), "std": grouped.std(ddof=0), "seeds": grouped.count()}).reset_index()
 
 
 def draw_curves(ax, rows: pd.DataFrame, title: str, colors: dict | None = None) -> None:
@@ -28,10 +28,16 @@ def draw_curves(ax, rows: pd.DataFrame, title: str, colors: dict | None = None) 
     groups = dict(list(rows.groupby("variant")))
     for variant in [v for v in colors if v in groups] + [v for v in groups if v not in colors]:
         curve = groups[variant]
-        line, = ax.plot(curve["env_steps"], curve["mean"], label=f"{variant} (n={curve['seeds'].max()})",
-                        color=colors.get(variant))
-        ax.fill_between(curve["env_steps"], curve["mean"] - curve["std"], curve["mean"] + curve["std"],
-                        color=line.get_color(), alpha=0.2)
+        (line,) = ax.plot(
+            curve["env_steps"], curve["mean"], label=f"{variant} (n={curve['seeds'].max()})", color=colors.get(variant)
+        )
+        ax.fill_between(
+            curve["env_steps"],
+            curve["mean"] - curve["std"],
+            curve["mean"] + curve["std"],
+            color=line.get_color(),
+            alpha=0.2,
+        )
     ax.set(xlabel="environment steps", ylabel="evaluation return", title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

@@ -4,6 +4,7 @@ specialisation that is consistent across states shows as single-coloured cluster
 Observations are standardised per dimension first (t-SNE distances would otherwise follow the
 dimensions with the largest scale).
 """
+
 from __future__ import annotations
 
 from pathlib import Path

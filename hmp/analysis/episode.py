@@ -8,6 +8,7 @@ executed action is coloured by the most probable component.
 
 Shape legend: T agent steps, M components, D action dims, O observation dims.
 """
+
 from __future__ import annotations
 
 import dataclasses

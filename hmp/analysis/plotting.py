@@ -1,4 +1,5 @@
 """Matplotlib on the Agg backend (files only, no display), and one colour per component."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -18,6 +18,7 @@ each lies beside the record, named by its path with dots for slashes, and ``bina
 sweeps, which then skip the trials it holds, and ``hmp report STUDY.toml --runs record.json`` reads
 a study from a record restored into a temporary folder.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,6 +30,7 @@ FORMAT = "hmp-record/1"
 def write_record(source: Path, files: dict, binary: dict, out: Path) -> None:
     """Write to ``out`` the record of ``files`` (path under ``source`` -> its text) and ``binary``
     (path -> its bytes, written beside the record)."""
+
     def key(path: Path) -> str:
         return Path(path).relative_to(source).as_posix()
 
@@ -47,7 +49,7 @@ def read_record(path: Path) -> dict:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"{path} is not a readable record ({error})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a study record (no \"format\": \"{FORMAT}\")")
+        raise ValueError(f'{path} is not a study record (no "format": "{FORMAT}")')
     for field in ("files", "binary"):
         if not isinstance(data.get(field), dict) or not all(isinstance(v, str) for v in data[field].values()):
             raise ValueError(f"{path}: {field} must map paths to strings")
@@ -67,6 +69,7 @@ def restore(path: Path, folder: Path) -> tuple[int, int]:
     copy, which may be further on, wins); a sweep's or trial's file already there is kept. Each
     run's config.json is written last, so that a restore cut short leaves no run that looks whole."""
     from hmp import run_dir
+
     path, folder = Path(path), Path(folder)
     data = read_record(path)
     contents = {name: text.encode() for name, text in data["files"].items()}

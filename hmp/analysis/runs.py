@@ -5,6 +5,7 @@ seed. Also accepted: a single run folder, or any folder holding run folders at a
 task and seed come from its config.json; its variant is the name of the folder above
 ``seed_<s>``, or the config's preset where the run folder is not named ``seed_<s>``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -59,8 +60,18 @@ def find_runs(folder) -> list[Run]:
         config = recorded.config
         seeded = run_dir.is_seed_run(path.parent)
         variant = path.parent.parent.name if seeded else config.preset
-        runs.append(Run(path.parent, config.env, variant, config.seed, config, recorded.env_spec, recorded.code,
-                        recorded.resumed))
+        runs.append(
+            Run(
+                path.parent,
+                config.env,
+                variant,
+                config.seed,
+                config,
+                recorded.env_spec,
+                recorded.code,
+                recorded.resumed,
+            )
+        )
     runs.sort(key=lambda r: (r.task, r.variant, r.seed))
     for a, b in zip(runs, runs[1:]):
         if (a.task, a.variant) != (b.task, b.variant):
@@ -68,8 +79,9 @@ def find_runs(folder) -> list[Run]:
         if a.seed == b.seed:
             raise ValueError(f"{a.path} and {b.path} are both seed {a.seed} of {a.variant} on {a.task}")
         if a.config.agent != b.config.agent:
-            raise ValueError(f"{a.path} and {b.path} are both variant {a.variant} on {a.task} "
-                             "but have different agent configs")
+            raise ValueError(
+                f"{a.path} and {b.path} are both variant {a.variant} on {a.task} but have different agent configs"
+            )
     return runs
 
 
@@ -97,7 +109,7 @@ def read_metrics(runs: list[Run]) -> pd.DataFrame:
             raise ValueError(f"{path} is not a metrics CSV (byte {error.start} is not text)") from None
         if text and not text.endswith("\n"):  # MetricsWriter ends every row with one
             incomplete.append(str(path))
-            text = text[:text.rfind("\n") + 1]
+            text = text[: text.rfind("\n") + 1]
         _check_row_lengths(path, text)
         try:
             rows = pd.read_csv(io.StringIO(text))
@@ -120,8 +132,10 @@ def _check_row_lengths(path: Path, text: str) -> None:
     header = next(lines, [])
     for number, row in enumerate(lines, start=2):
         if len(row) != len(header):
-            raise ValueError(f"{path}, line {number}: {len(row)} cells where the header has {len(header)} "
-                             "(a damaged row); refusing to report it")
+            raise ValueError(
+                f"{path}, line {number}: {len(row)} cells where the header has {len(header)} "
+                "(a damaged row); refusing to report it"
+            )
 
 
 def _check_numbers(path: Path, rows: pd.DataFrame) -> None:
@@ -131,5 +145,6 @@ def _check_numbers(path: Path, rows: pd.DataFrame) -> None:
         bad = rows[column].notna() & numeric.isna()
         if bad.any():
             index = bad.idxmax()
-            raise ValueError(f"{path}, line {index + 2}: {column} is {rows[column][index]!r}, not a number; "
-                             "refusing to report it")
+            raise ValueError(
+                f"{path}, line {index + 2}: {column} is {rows[column][index]!r}, not a number; refusing to report it"
+            )

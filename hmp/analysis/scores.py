@@ -12,6 +12,7 @@ Normalisation, per task, for the aggregates over tasks (the curves and tables ne
   compared), where that return is > 0. Where it is not (Pendulum's returns are all negative) the
   task has no score (NaN) and stays out of the aggregates until a normalisation is given.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,18 +30,20 @@ def final_returns(metrics: pd.DataFrame, last_k: int = 1, column: str = "eval_re
         raise ValueError(f"last_k must be >= 1, got {last_k}")
     last = metrics.sort_values(KEYS + ["env_steps"]).groupby(KEYS, sort=True).tail(last_k)
     grouped = last.groupby(KEYS, sort=True)
-    return pd.DataFrame({"final_return": grouped[column].mean(),
-                         "env_steps": grouped["env_steps"].max()}).reset_index()
+    return pd.DataFrame({"final_return": grouped[column].mean(), "env_steps": grouped["env_steps"].max()}).reset_index()
 
 
 def known_maxima(runs: list[Run]) -> dict[str, float | None]:
     """task -> its maximum return where the family's reward is in [0, 1] per step, else None."""
-    return {r.task: float(r.env_spec["episode_steps"]) if r.task.partition(":")[0] in UNIT_REWARD_FAMILIES
-            else None for r in runs}
+    return {
+        r.task: float(r.env_spec["episode_steps"]) if r.task.partition(":")[0] in UNIT_REWARD_FAMILIES else None
+        for r in runs
+    }
 
 
-def normalize(final: pd.DataFrame, maxima: dict[str, float | None],
-              given: dict[str, tuple[float, float]] | None = None) -> tuple[pd.DataFrame, dict[str, str]]:
+def normalize(
+    final: pd.DataFrame, maxima: dict[str, float | None], given: dict[str, tuple[float, float]] | None = None
+) -> tuple[pd.DataFrame, dict[str, str]]:
     """Add a ``score`` column to ``final_returns``' frame (see the module docstring); ``given``:
     task -> (low, high) from ``--normalise``.
 
@@ -59,8 +62,13 @@ def normalize(final: pd.DataFrame, maxima: dict[str, float | None],
         elif means.max() > 0:
             divisors[task], basis[task] = float(means.max()), f"best variant {means.idxmax()} ({means.max():.1f})"
         else:
-            divisors[task], basis[task] = np.nan, (f"none (no known maximum, and the best mean final return is "
-                                                   f"{means.max():g} <= 0; give --normalise {task}=LOW,HIGH)")
+            divisors[task], basis[task] = (
+                np.nan,
+                (
+                    f"none (no known maximum, and the best mean final return is "
+                    f"{means.max():g} <= 0; give --normalise {task}=LOW,HIGH)"
+                ),
+            )
     low = final["task"].map(lambda task: lows.get(task, 0.0)).astype(np.float64)
     scores = final.assign(score=(final["final_return"] - low) / final["task"].map(divisors).astype(np.float64))
     return scores, basis

@@ -8,6 +8,7 @@ credited with (drawn as lines: the shares do not add up). A variant gets one pan
 its rows have: the learner columns are absent or empty before learning starts (a short run may
 have none), and runs older than the responsibilities have no ``train_resp`` columns.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,9 +19,12 @@ from hmp.analysis.plotting import component_colors, plt, save
 from hmp.analysis.runs import Run, by_variant
 from hmp.run_dir import slug
 
-MEASURES = {"eval_usage": "most probable in evaluation", "train_usage": "mean selector probability (training)",
-            "train_resp": "responsibility: share of the M-step's weight (training)",
-            "train_self": "own-sample share: credit for its own samples (training)"}
+MEASURES = {
+    "eval_usage": "most probable in evaluation",
+    "train_usage": "mean selector probability (training)",
+    "train_resp": "responsibility: share of the M-step's weight (training)",
+    "train_self": "own-sample share: credit for its own samples (training)",
+}
 STACKED = ("eval_usage", "train_usage", "train_resp")  # shares that add up to 1 over components
 
 

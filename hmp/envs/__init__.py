@@ -6,6 +6,7 @@ space; ``hmp envs gym`` lists the MuJoCo v5 ones), ``metaworld`` (Meta-World MT1
 dm_env factory). ``register`` adds a name of your own from Python. Each family's module and
 simulator package are imported only when that family is listed or made.
 """
+
 from __future__ import annotations
 
 import difflib
@@ -36,8 +37,10 @@ def register(name: str, factory: Callable[[int], object]) -> None:
     if not isinstance(name, str) or not name.strip() or any(c.isspace() for c in name):
         raise ValueError(f"environment names are non-empty strings without spaces, got {name!r}")
     if family in FAMILIES + OPEN_FAMILIES:
-        raise ValueError(f"{name!r}: the family {family!r} is hmp's own; register under another prefix, "
-                         f"e.g. 'my:{name.partition(':')[2] or name}'")
+        raise ValueError(
+            f"{name!r}: the family {family!r} is hmp's own; register under another prefix, "
+            f"e.g. 'my:{name.partition(':')[2] or name}'"
+        )
     if not callable(factory):
         raise ValueError(f"register({name!r}, ...): the factory must be callable, got {type(factory).__name__}")
     _REGISTERED[name] = factory
@@ -46,17 +49,23 @@ def register(name: str, factory: Callable[[int], object]) -> None:
 def _adapt(made, name: str, seed: int) -> Env:
     """A registered factory's product as an hmp Env."""
     import gymnasium
+
     if isinstance(made, gymnasium.Env):
         from hmp.envs.gym import GymEnv
+
         return GymEnv.wrap(made, name, seed)
     import dm_env  # a dependency of dm-control, in the core
+
     if isinstance(made, dm_env.Environment):
         from hmp.envs.dmenv import DMEnv
+
         return DMEnv(made, name)
     if all(hasattr(made, attr) for attr in ("spec", "reset", "step", "get_state", "set_state", "close")):
         return made
-    raise ValueError(f"{name}: the registered factory returned a {type(made).__name__}; expected a "
-                     "gymnasium.Env, a dm_env.Environment or an hmp Env")
+    raise ValueError(
+        f"{name}: the registered factory returned a {type(made).__name__}; expected a "
+        "gymnasium.Env, a dm_env.Environment or an hmp Env"
+    )
 
 
 def _module(family: str):
@@ -88,16 +97,31 @@ def _unknown(name: str) -> ValueError:
 
 
 # The values of MUJOCO_GL that dm_control accepts (it refuses any other when imported).
-MUJOCO_GL_VALUES = ("", "0", "1", "disable", "disabled", "egl", "enable", "enabled", "false", "glfw", "off", "on",
-                    "osmesa", "true")
+MUJOCO_GL_VALUES = (
+    "",
+    "0",
+    "1",
+    "disable",
+    "disabled",
+    "egl",
+    "enable",
+    "enabled",
+    "false",
+    "glfw",
+    "off",
+    "on",
+    "osmesa",
+    "true",
+)
 
 
 def check_mujoco_gl() -> None:
     """ValueError (one line) for a MUJOCO_GL that MuJoCo's renderers do not know."""
     value = os.environ.get("MUJOCO_GL", "")
     if value.lower() not in MUJOCO_GL_VALUES:
-        raise ValueError(f"MUJOCO_GL={value} is not a MuJoCo renderer; use egl (the default) or osmesa, or leave it "
-                         "unset")
+        raise ValueError(
+            f"MUJOCO_GL={value} is not a MuJoCo renderer; use egl (the default) or osmesa, or leave it unset"
+        )
 
 
 def make_env(name: str, seed: int = 0, action_repeat: int = 1) -> Env:
@@ -111,9 +135,11 @@ def make_env(name: str, seed: int = 0, action_repeat: int = 1) -> Env:
         env = _adapt(made, name, seed)
     elif family == "dmenv":
         from hmp.envs.dmenv import make
+
         env = make(task, seed)
     elif family == "gym":
         from hmp.envs.gym import GymEnv
+
         env = GymEnv(task, seed)
     elif family in FAMILIES and task in _module(family).task_names():
         env = getattr(_module(family), _ENV_CLASS[family])(task, seed)
@@ -123,4 +149,15 @@ def make_env(name: str, seed: int = 0, action_repeat: int = 1) -> Env:
     return ActionRepeat(env, action_repeat) if action_repeat > 1 else env
 
 
-__all__ = ["ActionRepeat", "Env", "EnvFault", "EnvSpec", "FAMILIES", "OPEN_FAMILIES", "Step", "list_envs", "make_env", "register"]
+__all__ = [
+    "ActionRepeat",
+    "Env",
+    "EnvFault",
+    "EnvSpec",
+    "FAMILIES",
+    "OPEN_FAMILIES",
+    "Step",
+    "list_envs",
+    "make_env",
+    "register",
+]

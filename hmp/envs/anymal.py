@@ -35,6 +35,7 @@ is *truncated* after 1000 environment steps (20 s; 500 decisions at the action r
 Checkpoints may be taken during an episode (``resumes_mid_episode``): ``get_state`` holds the
 simulation's integration state, the previous action and the step count besides the generator.
 """
+
 from __future__ import annotations
 
 import os
@@ -76,9 +77,11 @@ def scene_path() -> Path:
     if problem:
         source = os.environ.get("MENAGERIE_ROOT")
         source = f"MENAGERIE_ROOT={source!r}" if source else "the mujoco-menagerie download"
-        raise FileNotFoundError(f"anymal environments need MuJoCo Menagerie's {ROBOT}; {source}: {problem} "
-                                "(the anymal extra's mujoco-menagerie downloads it on first use, which needs the "
-                                "network; offline, set MENAGERIE_ROOT to a local copy of MuJoCo Menagerie)")
+        raise FileNotFoundError(
+            f"anymal environments need MuJoCo Menagerie's {ROBOT}; {source}: {problem} "
+            "(the anymal extra's mujoco-menagerie downloads it on first use, which needs the "
+            "network; offline, set MENAGERIE_ROOT to a local copy of MuJoCo Menagerie)"
+        )
     return path
 
 
@@ -127,8 +130,9 @@ class AnymalEnv:
 
     def _observe(self) -> np.ndarray:
         lin, ang, gravity = self._base_frame()
-        return np.concatenate([lin * 2.0, ang * 0.25, gravity, self._data.qpos[7:] - STAND,
-                               self._data.qvel[6:] * 0.05, self._last_action]).astype(np.float32)
+        return np.concatenate(
+            [lin * 2.0, ang * 0.25, gravity, self._data.qpos[7:] - STAND, self._data.qvel[6:] * 0.05, self._last_action]
+        ).astype(np.float32)
 
     def step(self, action: np.ndarray) -> Step:
         action = np.clip(action, -1.0, 1.0)
@@ -139,10 +143,12 @@ class AnymalEnv:
 
         lin, ang, gravity = self._base_frame()
         upright = -gravity[2]  # cos of the tilt
-        move = tolerance(lin[0], bounds=(self._target, self._target), margin=self._target,
-                         sigmoid="gaussian", value_at_margin=0.1)
-        steady = tolerance(np.hypot(lin[1], ang[2]), bounds=(0.0, 0.0), margin=1.0,
-                           sigmoid="gaussian", value_at_margin=0.5)
+        move = tolerance(
+            lin[0], bounds=(self._target, self._target), margin=self._target, sigmoid="gaussian", value_at_margin=0.1
+        )
+        steady = tolerance(
+            np.hypot(lin[1], ang[2]), bounds=(0.0, 0.0), margin=1.0, sigmoid="gaussian", value_at_margin=0.5
+        )
         effort = 1.0 - 0.1 * np.mean((self._data.actuator_force / self._torque_limit) ** 2)
         joints = self._data.qpos[7:]
         limits = 1.0 - 0.1 * np.mean((joints < self._soft_low) | (joints > self._soft_high))
@@ -157,8 +163,12 @@ class AnymalEnv:
         """The joint-noise generator, and the episode under way: the simulation, the previous
         action (observed) and the step count (the time limit). Between episodes ``reset``
         rebuilds the latter from the generator."""
-        return {"rng": self._rng.bit_generator.state, "physics": mujoco_state(self._model, self._data),
-                "last_action": self._last_action.tolist(), "t": self._t}
+        return {
+            "rng": self._rng.bit_generator.state,
+            "physics": mujoco_state(self._model, self._data),
+            "last_action": self._last_action.tolist(),
+            "t": self._t,
+        }
 
     def set_state(self, state: dict) -> None:
         self._rng.bit_generator.state = state["rng"]

@@ -11,6 +11,7 @@ whose ``get_state`` also captures an episode under way (``resumes_mid_episode``,
 MuJoCo integration state, ``mujoco_state``) is checkpointed at any step instead, which matters
 where several seeds train together and their episodes end early at different steps.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -92,8 +93,9 @@ class Checked:
         self._t += 1
         step = self._call("step()", self.env.step, action)
         if not isinstance(step.reward, numbers.Real):
-            raise self.fault(f"step() returned a reward of type {type(step.reward).__name__}"
-                             f"{_shape(step.reward)}; expected a number")
+            raise self.fault(
+                f"step() returned a reward of type {type(step.reward).__name__}{_shape(step.reward)}; expected a number"
+            )
         self._obs(step.obs, "step()")
         return step
 
@@ -127,6 +129,7 @@ def mujoco_state(model, data) -> list[float]:
     forces, mocap, plugin state): everything ``mj_step`` reads, so that restoring it continues
     the simulation bit for bit. A list of floats, as JSON keeps them exactly."""
     import mujoco
+
     what = mujoco.mjtState.mjSTATE_INTEGRATION
     state = np.empty(mujoco.mj_stateSize(model, what))
     mujoco.mj_getState(model, data, state, what)
@@ -138,6 +141,7 @@ def set_mujoco_state(model, data, state: list[float]) -> None:
     stay stale until the next ``mj_step`` computes them: ``mj_forward`` here would also overwrite
     the solver's warm start (MuJoCo 3.3), and the continuation would no longer be bit for bit."""
     import mujoco
+
     what = mujoco.mjtState.mjSTATE_INTEGRATION
     values, size = np.asarray(state, np.float64), mujoco.mj_stateSize(model, what)
     if values.shape != (size,):
@@ -151,8 +155,10 @@ def check_action_bounds(name: str, low: np.ndarray, high: np.ndarray) -> None:
     if low.ndim != 1:
         raise ValueError(f"{name}: hmp needs a vector of continuous actions, got action shape {low.shape}")
     if not (np.isfinite(low).all() and np.isfinite(high).all()):
-        raise ValueError(f"{name}: its actions are unbounded (low {low.min()}, high {high.max()}); hmp rescales "
-                         "actions from [-1, 1] to finite bounds: wrap the environment to give it some")
+        raise ValueError(
+            f"{name}: its actions are unbounded (low {low.min()}, high {high.max()}); hmp rescales "
+            "actions from [-1, 1] to finite bounds: wrap the environment to give it some"
+        )
     if not (high > low).all():
         raise ValueError(f"{name}: every action bound needs low < high, got low {low.tolist()}, high {high.tolist()}")
 
@@ -164,9 +170,12 @@ def rescale(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray
 
 def scalar_info(info: dict) -> dict:
     """The numeric scalar entries of an ``info`` dict, as floats (evaluation logs them)."""
-    return {k: float(v) for k, v in info.items()
-            if isinstance(v, (bool, int, float, np.number, np.bool_)) or (isinstance(v, np.ndarray) and v.ndim == 0
-                                                                           and v.dtype.kind in "biuf")}
+    return {
+        k: float(v)
+        for k, v in info.items()
+        if isinstance(v, (bool, int, float, np.number, np.bool_))
+        or (isinstance(v, np.ndarray) and v.ndim == 0 and v.dtype.kind in "biuf")
+    }
 
 
 def render_gymnasium(env, name: str, height: int, width: int) -> np.ndarray:

@@ -1,4 +1,5 @@
 """DeepMind Control Suite tasks as ``dmc:<domain>-<task>`` (e.g. dmc:cartpole-swingup)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -8,6 +9,7 @@ from hmp.envs.dmenv import DMEnv
 
 def task_names() -> list[str]:
     from dm_control import suite
+
     return [f"{domain}-{task}" for domain, task in suite.ALL_TASKS]
 
 
@@ -20,6 +22,7 @@ class DMCEnv(DMEnv):
 
     def __init__(self, task: str, seed: int):
         from dm_control import suite
+
         domain, name = task.split("-", 1)
         super().__init__(suite.load(domain, name, task_kwargs={"random": seed}), f"dmc:{task}")
 
@@ -32,4 +35,3 @@ class DMCEnv(DMEnv):
     def set_state(self, state: dict) -> None:
         name, keys, pos, has_gauss, cached_gaussian = state["random"]
         self._env.task.random.set_state((name, np.asarray(keys, np.uint32), pos, has_gauss, cached_gaussian))
-

@@ -9,6 +9,7 @@ refused. A last time step with discount 0 is a termination (no bootstrap), any o
 truncation. A generic dm_env has no way to capture its random state, so its runs resume, but not
 bit-for-bit (``exact_resume`` is False; the Control Suite family captures its task's generator).
 """
+
 from __future__ import annotations
 
 import importlib
@@ -38,21 +39,26 @@ class DMEnv:
 
     def __init__(self, env, name: str):
         import dm_env
+
         if not isinstance(env, dm_env.Environment):
             raise ValueError(f"{name}: expected a dm_env.Environment, got {type(env).__name__}")
         self._env = env
         action_spec = env.action_spec()
         if not hasattr(action_spec, "minimum"):
-            raise ValueError(f"{name}: hmp trains continuous control and needs a bounded action spec "
-                             f"(dm_env.specs.BoundedArray), got {action_spec}")
+            raise ValueError(
+                f"{name}: hmp trains continuous control and needs a bounded action spec "
+                f"(dm_env.specs.BoundedArray), got {action_spec}"
+            )
         shape = tuple(action_spec.shape)
         self._low = np.broadcast_to(np.asarray(action_spec.minimum, np.float64), shape)
         self._high = np.broadcast_to(np.asarray(action_spec.maximum, np.float64), shape)
         check_action_bounds(name, self._low, self._high)
         for spec in _arrays(env.observation_spec()):
             if len(spec.shape) >= 3 or (np.dtype(spec.dtype) == np.uint8 and len(spec.shape) >= 2):
-                raise ValueError(f"{name}: image observations ({spec.name or 'an array'} of shape {spec.shape}, "
-                                 f"{np.dtype(spec.dtype)}) are not supported; hmp's networks are MLPs on vectors")
+                raise ValueError(
+                    f"{name}: image observations ({spec.name or 'an array'} of shape {spec.shape}, "
+                    f"{np.dtype(spec.dtype)}) are not supported; hmp's networks are MLPs on vectors"
+                )
         obs_dim = sum(int(np.prod(spec.shape)) for spec in _arrays(env.observation_spec()))
         steps = int(getattr(env, "_step_limit", 0) or 0)  # the Control Suite's time limit; 0: not known
         self.spec = EnvSpec(name, obs_dim, shape[0], steps)

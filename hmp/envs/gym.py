@@ -20,6 +20,7 @@ observation with reward 0, so the pair (last obs, reset obs) is not a transition
 enter replay. Here the trainer sees the episode end and calls ``reset`` itself, so no such
 pseudo-transition exists.
 """
+
 from __future__ import annotations
 
 import difflib
@@ -28,8 +29,10 @@ import numpy as np
 
 from hmp.envs.base import EnvFault, EnvSpec, Step, check_action_bounds, render_gymnasium, rescale, scalar_info
 
-_STEP_API = ("step() returned {}; Gymnasium's API (which hmp needs) returns (obs, reward, terminated, truncated, "
-             "info), the old Gym API 4 values")
+_STEP_API = (
+    "step() returned {}; Gymnasium's API (which hmp needs) returns (obs, reward, terminated, truncated, "
+    "info), the old Gym API 4 values"
+)
 
 
 def _what(result) -> str:
@@ -40,18 +43,25 @@ def _what(result) -> str:
 def task_names() -> list[str]:
     """The MuJoCo v5 ids in the Gymnasium registry (what `hmp envs gym` lists; any id works)."""
     import gymnasium
-    return [env_id for env_id, spec in gymnasium.registry.items()
-            if env_id.endswith("-v5") and str(spec.entry_point).startswith("gymnasium.envs.mujoco")]
+
+    return [
+        env_id
+        for env_id, spec in gymnasium.registry.items()
+        if env_id.endswith("-v5") and str(spec.entry_point).startswith("gymnasium.envs.mujoco")
+    ]
 
 
 def _make(env_id: str, max_episode_steps: int | None):
     """gymnasium.make, with every way it can fail as one ValueError line."""
     import gymnasium
+
     try:
         return gymnasium.make(env_id, max_episode_steps=max_episode_steps)
     except gymnasium.error.Error:  # unknown id, namespace or version
         close = difflib.get_close_matches(env_id, list(gymnasium.registry), n=3, cutoff=0.6)
-        hint = f"did you mean {', '.join('gym:' + c for c in close)}?" if close else "`hmp envs gym` lists the MuJoCo ones"
+        hint = (
+            f"did you mean {', '.join('gym:' + c for c in close)}?" if close else "`hmp envs gym` lists the MuJoCo ones"
+        )
         raise ValueError(f"unknown environment 'gym:{env_id}' (not in Gymnasium's registry); {hint}") from None
     except ImportError as error:
         raise ValueError(f"gym:{env_id}: cannot import its module ({error})") from None
@@ -62,6 +72,7 @@ def _make(env_id: str, max_episode_steps: int | None):
 def _leaves(space):
     """The non-composite subspaces of a (possibly nested) Dict / Tuple space."""
     from gymnasium import spaces
+
     if isinstance(space, (spaces.Dict, spaces.Tuple)):
         children = space.spaces.values() if isinstance(space, spaces.Dict) else space.spaces
         for child in children:
@@ -73,10 +84,13 @@ def _leaves(space):
 def _check_observations(name: str, space) -> None:
     """Vector observations only: an image (a Box of rank 3, or of uint8 and rank 2) is refused."""
     from gymnasium import spaces
+
     for leaf in _leaves(space):
         if isinstance(leaf, spaces.Box) and (len(leaf.shape) >= 3 or (leaf.dtype == np.uint8 and len(leaf.shape) >= 2)):
-            raise ValueError(f"{name}: image observations (shape {leaf.shape}, {leaf.dtype}) are not supported; "
-                             "hmp's networks are MLPs on vector observations")
+            raise ValueError(
+                f"{name}: image observations (shape {leaf.shape}, {leaf.dtype}) are not supported; "
+                "hmp's networks are MLPs on vector observations"
+            )
     try:
         spaces.flatdim(space)
     except (NotImplementedError, ValueError) as error:
@@ -100,11 +114,14 @@ class GymEnv:
 
     def _setup(self, env, name: str, seed: int) -> None:
         from gymnasium import spaces
+
         self._env = env
         space = env.action_space
         if not isinstance(space, spaces.Box):
-            raise ValueError(f"{name}: hmp trains continuous control and needs a Box action space, got "
-                             f"{type(space).__name__} ({space})")
+            raise ValueError(
+                f"{name}: hmp trains continuous control and needs a Box action space, got "
+                f"{type(space).__name__} ({space})"
+            )
         check_action_bounds(name, space.low, space.high)
         _check_observations(name, env.observation_space)
         self._low, self._high, self._dtype = space.low, space.high, space.dtype
@@ -116,18 +133,19 @@ class GymEnv:
         except AttributeError:
             pass
         # No time limit: its episodes end when it says so, and evaluations cut them (RunConfig.eval_max_steps).
-        self.spec = EnvSpec(name, int(spaces.flatdim(self._obs_space)), int(space.shape[0]),
-                            int(limit) if limit else None)
+        self.spec = EnvSpec(
+            name, int(spaces.flatdim(self._obs_space)), int(space.shape[0]), int(limit) if limit else None
+        )
 
     def _flatten(self, obs) -> np.ndarray:
         from gymnasium import spaces
+
         return np.asarray(spaces.flatten(self._obs_space, obs), np.float32).ravel()
 
     def reset(self) -> np.ndarray:
         result = self._env.reset(seed=self._seed)
         if not (isinstance(result, tuple) and len(result) == 2):
-            raise EnvFault(f"reset() returned {_what(result)}; Gymnasium's API (which "
-                           "hmp needs) returns (obs, info)")
+            raise EnvFault(f"reset() returned {_what(result)}; Gymnasium's API (which hmp needs) returns (obs, info)")
         self._seed = None  # later resets continue the seeded stream
         return self._flatten(result[0])
 
@@ -142,8 +160,7 @@ class GymEnv:
             raise EnvFault(_STEP_API.format(_what(result)))
         obs, reward, terminated, truncated, info = result
         if np.ndim(reward) != 0:
-            raise EnvFault(f"step() returned a reward of shape {np.shape(reward)}; "
-                           "expected a number")
+            raise EnvFault(f"step() returned a reward of shape {np.shape(reward)}; expected a number")
         return Step(self._flatten(obs), float(reward), bool(terminated), bool(truncated), scalar_info(info))
 
     def render(self, height: int, width: int) -> np.ndarray:

@@ -7,6 +7,7 @@ never terminate (success does not end them in MT1 training); the 500-step limit 
 truncation, so bootstrap through it. ``info["success"]`` (0 or 1) is passed on as
 ``Step.info["success"]``. Only ``-v3`` task names exist in Meta-World 3.x.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,22 +26,34 @@ class MetaworldEnv:
 
     def __init__(self, task: str, seed: int):
         import gymnasium
+
         require("metaworld", "metaworld", "metaworld:<task>")  # registers the Meta-World/* ids
         # The checker only warns that Meta-World's observations leave their declared Box.
         self._env = gymnasium.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True)
         space = self._env.action_space
         self._low, self._high = space.low, space.high
-        self.spec = EnvSpec(f"metaworld:{task}", int(self._env.observation_space.shape[0]),
-                            int(space.shape[0]), int(self._env.unwrapped.max_path_length))
+        self.spec = EnvSpec(
+            f"metaworld:{task}",
+            int(self._env.observation_space.shape[0]),
+            int(space.shape[0]),
+            int(self._env.unwrapped.max_path_length),
+        )
 
     def reset(self) -> np.ndarray:
         obs, _ = self._env.reset()
         return np.asarray(obs, np.float32)
 
     def step(self, action: np.ndarray) -> Step:
-        obs, reward, terminated, truncated, info = self._env.step(rescale(action, self._low, self._high).astype(np.float32))
-        return Step(np.asarray(obs, np.float32), float(reward), bool(terminated), bool(truncated),
-                    {"success": float(info["success"])})
+        obs, reward, terminated, truncated, info = self._env.step(
+            rescale(action, self._low, self._high).astype(np.float32)
+        )
+        return Step(
+            np.asarray(obs, np.float32),
+            float(reward),
+            bool(terminated),
+            bool(truncated),
+            {"success": float(info["success"])},
+        )
 
     def render(self, height: int, width: int) -> np.ndarray:
         return render_gymnasium(self._env, self.spec.name, height, width)

@@ -18,6 +18,7 @@ substep early; this script needs the later environment (it reports the reward fa
 observes the state after the step, so its episodes differ a little from those the runs'
 evaluation saw.
 """
+
 from __future__ import annotations
 
 import sys
@@ -57,15 +58,25 @@ for variant in sorted(p.name for p in folder.iterdir() if p.is_dir()):
         recorded, saturated, states = recording(actor.make_policy("mode"))
 
         mode = run_episodes(env, recorded, saved.params, 5, mixture.num_components)
-        sampled = run_episodes(env, actor.make_policy("sample"), saved.params, 5, mixture.num_components,
-                               jax.random.PRNGKey(seed))
+        sampled = run_episodes(
+            env, actor.make_policy("sample"), saved.params, 5, mixture.num_components, jax.random.PRNGKey(seed)
+        )
         factors = " ".join(f"{mode.info['reward_' + name]:.3f}" for name in FACTORS)
-        print(f"{variant} seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
-              f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}")
-        print(f"  deterministic: factors {factors}; at +-1 {np.mean(saturated):.2f}; "
-              f"forward velocity {mode.info['forward_velocity']:.2f} m/s")
+        print(
+            f"{variant} seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
+            f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}"
+        )
+        print(
+            f"  deterministic: factors {factors}; at +-1 {np.mean(saturated):.2f}; "
+            f"forward velocity {mode.info['forward_velocity']:.2f} m/s"
+        )
         components = saved.policy_net.apply(saved.params, jnp.asarray(np.stack(states)))["components"]  # [S, 12] each
-        print("  at those states: " + "; ".join(
-            f"{head.kind} {i} (sigma_ini {head.sigma_ini}) median scale {np.median(c['scale']):.3f}, "
-            f"mean beyond +-1 {np.mean(np.abs(np.asarray(c['mean'])) > 1):.2f}"
-            for i, (head, c) in enumerate(zip(saved.config.agent.components, components))), flush=True)
+        print(
+            "  at those states: "
+            + "; ".join(
+                f"{head.kind} {i} (sigma_ini {head.sigma_ini}) median scale {np.median(c['scale']):.3f}, "
+                f"mean beyond +-1 {np.mean(np.abs(np.asarray(c['mean'])) > 1):.2f}"
+                for i, (head, c) in enumerate(zip(saved.config.agent.components, components))
+            ),
+            flush=True,
+        )

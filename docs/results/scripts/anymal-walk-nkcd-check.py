@@ -16,6 +16,7 @@ Since 27f04d7 the environment observes the base's orientation one physics subste
 its quaternion), so on later code the episodes, which the policy was trained on the old
 observation for, come out differently; the shapes at the standing states do not.
 """
+
 from __future__ import annotations
 
 import sys
@@ -33,8 +34,14 @@ folder = Path(sys.argv[1]) / "hmp-nkcd"
 for seed in range(3):
     run = folder / f"seed_{seed}"
     saved = load_saved(run, 0)
-    config, env, mixture, policy_net, params, actor = (saved.config, saved.env, saved.mixture, saved.policy_net,
-                                                        saved.params, saved.actor)
+    config, env, mixture, policy_net, params, actor = (
+        saved.config,
+        saved.env,
+        saved.mixture,
+        saved.policy_net,
+        saved.params,
+        saved.actor,
+    )
     mode = run_episodes(env, actor.make_policy("mode"), params, 3, mixture.num_components)
     sampled = run_episodes(env, actor.make_policy("sample"), params, 3, mixture.num_components, jax.random.PRNGKey(1))
     observations = [env.reset()]
@@ -43,8 +50,10 @@ for seed in range(3):
     k = next(i for i, head in enumerate(config.agent.components) if head.kind == "kumaraswamy")
     kumaraswamy = policy_net.apply(params, jnp.asarray(np.stack(observations)))["components"][k]  # [201, 12] each
     a, b = np.asarray(kumaraswamy["a"]), np.asarray(kumaraswamy["b"])
-    print(f"seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
-          f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}")
+    print(
+        f"seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
+        f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}"
+    )
     for name, shape in (("a", a), ("b", b)):
         print(f"  Kumaraswamy median {name} per joint: {' '.join(f'{x:.2f}' for x in np.median(shape, 0))}")
     print(f"  share of (state, joint) pairs with a < 1 or b < 1: {np.mean((a < 1) | (b < 1)):.2f}")
