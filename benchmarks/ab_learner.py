@@ -11,6 +11,7 @@ processes (SIGSTOP) for the measurement and resumes them after, so that trials u
 share the cores with it. Prints and writes per version and round the ms per update, and the
 after / before ratio of each figure's median over rounds.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,6 +30,7 @@ HERE = Path(__file__).resolve().parent
 def measure(presets: list[str], env: str, seeds: int, calls: int) -> dict:
     """In this process: {"preset/seeds": ms per update} for 1 and ``seeds`` seeds."""
     from learner_speed import learner_speed  # imports hmp from the folder first on PYTHONPATH
+
     out = {}
     for preset in presets:
         for count in (None, seeds):
@@ -38,8 +40,19 @@ def measure(presets: list[str], env: str, seeds: int, calls: int) -> dict:
 
 def run_version(folder: str, args) -> dict:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([folder, str(HERE)]))
-    command = [sys.executable, __file__, "--measure", "--env", args.env, "--seeds", str(args.seeds),
-               "--calls", str(args.calls), "--presets", *args.presets]
+    command = [
+        sys.executable,
+        __file__,
+        "--measure",
+        "--env",
+        args.env,
+        "--seeds",
+        str(args.seeds),
+        "--calls",
+        str(args.calls),
+        "--presets",
+        *args.presets,
+    ]
     result = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
     return json.loads(result.stdout.strip().splitlines()[-1])
 
@@ -80,8 +93,10 @@ def main() -> None:
 
     pids = pause_trials() if args.pause else []
     try:
-        rounds = [{name: run_version(folder, args) for name, folder in (("before", args.before), ("after", args.after))}
-                  for _ in range(args.rounds)]
+        rounds = [
+            {name: run_version(folder, args) for name, folder in (("before", args.before), ("after", args.after))}
+            for _ in range(args.rounds)
+        ]
     finally:
         for pid in pids:
             try:
@@ -89,16 +104,29 @@ def main() -> None:
             except ProcessLookupError:  # it ended meanwhile
                 pass
     keys = list(rounds[0]["before"])
+
     # The median over rounds: on a shared virtual machine one process in several runs far slower.
-    median = lambda name, k: statistics.median(r[name][k] for r in rounds)
+    def median(name, k):
+        return statistics.median(r[name][k] for r in rounds)
+
     ratios = {k: median("after", k) / median("before", k) for k in keys}
-    print(f"{args.env} on {platform.node() or 'this machine'} ({os.cpu_count()} cpus); ms per update, rounds in order;"
-          " the ratio of medians")
+    print(
+        f"{args.env} on {platform.node() or 'this machine'} ({os.cpu_count()} cpus); ms per update, rounds in order;"
+        " the ratio of medians"
+    )
     for k in keys:
         cells = "  ".join(f"{r['before'][k]:7.1f} -> {r['after'][k]:7.1f}" for r in rounds)
         print(f"{k:16s} {cells}   after/before {ratios[k]:.2f}")
-    result = {"env": args.env, "before": commit_of(args.before), "after": commit_of(args.after), "paused": pids,
-              "machine": platform.machine(), "cpus": os.cpu_count(), "rounds": rounds, "after_over_before": ratios}
+    result = {
+        "env": args.env,
+        "before": commit_of(args.before),
+        "after": commit_of(args.after),
+        "paused": pids,
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "rounds": rounds,
+        "after_over_before": ratios,
+    }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(result, indent=1))
 

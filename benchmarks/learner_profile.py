@@ -17,6 +17,7 @@ calls with XLA's per-operation trace events on and prints, per update:
 The trace slows the run a little: the figures are shares, not speeds (learner_speed.py measures
 those). Writes the same as JSON.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,7 +34,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-
 from learner_speed import update_inputs  # benchmarks/ is on the path when this runs as a script
 
 # Trace events that are not XLA operations: the executor, Python, the thread pool and its
@@ -76,7 +76,7 @@ def trace_operations(step, state, batches, calls: int) -> list[dict]:
             state, metrics = step(state, batches)
         jax.block_until_ready(metrics)
         jax.profiler.stop_trace()
-        path, = glob.glob(f"{folder}/**/*.trace.json.gz", recursive=True)
+        (path,) = glob.glob(f"{folder}/**/*.trace.json.gz", recursive=True)
         events = json.load(gzip.open(path))
     events = events["traceEvents"] if isinstance(events, dict) else events
     return [e for e in events if e.get("ph") == "X" and not e["name"].startswith(_NOT_OPERATIONS)]
@@ -90,10 +90,14 @@ def thread_occupancy(events: list[dict]) -> dict:
     busy = np.zeros((len(threads), int(end - begin) + 1), bool)  # [threads, us]
     for e in events:
         if e["tid"] in threads:
-            busy[threads.index(e["tid"]), int(e["ts"] - begin):int(e["ts"] + e["dur"] - begin) + 1] = True
+            busy[threads.index(e["tid"]), int(e["ts"] - begin) : int(e["ts"] + e["dur"] - begin) + 1] = True
     count = busy.sum(axis=0)
-    return {"wall_us": float(end - begin), "both_us": float((count == 2).sum()), "one_us": float((count == 1).sum()),
-            "none_us": float((count == 0).sum())}
+    return {
+        "wall_us": float(end - begin),
+        "both_us": float((count == 2).sum()),
+        "one_us": float((count == 1).sum()),
+        "none_us": float((count == 0).sum()),
+    }
 
 
 def main() -> None:
@@ -127,41 +131,66 @@ def main() -> None:
         launches[e["name"]] += 1 / updates
     occupancy = {k: v / updates / 1e3 for k, v in thread_occupancy(events).items()}  # ms per update
     short = sum(e["dur"] for e in events if e["dur"] < SHORT_US) / updates / 1e3
-    top = [{"operation": name, "ms": us / 1e3, "per_update": launches[name], "source": names.get(name, "?")}
-           for name, us in per_op.most_common(args.top)]
+    top = [
+        {"operation": name, "ms": us / 1e3, "per_update": launches[name], "source": names.get(name, "?")}
+        for name, us in per_op.most_common(args.top)
+    ]
     by_source, source_launches = collections.Counter(), collections.Counter()
     for name, us in per_op.items():
         by_source[names.get(name, "?")] += us / 1e3
         source_launches[names.get(name, "?")] += launches[name]
-    sources = [{"source": source, "ms": ms, "operations": source_launches[source]}
-               for source, ms in by_source.most_common(args.top)]
+    sources = [
+        {"source": source, "ms": ms, "operations": source_launches[source]}
+        for source, ms in by_source.most_common(args.top)
+    ]
     by_part, part_launches = collections.Counter(), collections.Counter()
     for name, us in per_op.items():
         by_part[part(names.get(name, ""))] += us / 1e3
         part_launches[part(names.get(name, ""))] += launches[name]
-    result = {"preset": args.preset, "env": args.env, "seeds": args.seeds, "machine": platform.node(),
-              "devices": [str(d) for d in jax.devices()], "batch": agent.learner.batch_size,
-              "sequence": agent.critic.retrace_steps, "samples": agent.mpo.num_samples,
-              "ms_per_update": ms_per_update, "traced_ms_per_update": occupancy["wall_us"],
-              "operations_per_update": len(events) / updates,
-              "operation_ms_per_update": sum(per_op.values()) / 1e3, "short_operation_ms_per_update": short,
-              "threads_ms_per_update": {"both": occupancy["both_us"], "one": occupancy["one_us"],
-                                        "none": occupancy["none_us"]},
-              "top": top, "sources": sources, "parts": {p: {"ms": ms, "operations": part_launches[p]} for p, ms in by_part.most_common()}}
+    result = {
+        "preset": args.preset,
+        "env": args.env,
+        "seeds": args.seeds,
+        "machine": platform.node(),
+        "devices": [str(d) for d in jax.devices()],
+        "batch": agent.learner.batch_size,
+        "sequence": agent.critic.retrace_steps,
+        "samples": agent.mpo.num_samples,
+        "ms_per_update": ms_per_update,
+        "traced_ms_per_update": occupancy["wall_us"],
+        "operations_per_update": len(events) / updates,
+        "operation_ms_per_update": sum(per_op.values()) / 1e3,
+        "short_operation_ms_per_update": short,
+        "threads_ms_per_update": {
+            "both": occupancy["both_us"],
+            "one": occupancy["one_us"],
+            "none": occupancy["none_us"],
+        },
+        "top": top,
+        "sources": sources,
+        "parts": {p: {"ms": ms, "operations": part_launches[p]} for p, ms in by_part.most_common()},
+    }
 
-    print(f"{args.preset}{f' x {args.seeds} seeds' if args.seeds else ''} on {args.env} ({platform.node()}, {jax.device_count()} x {jax.devices()[0].device_kind}): "
-          f"{ms_per_update:.1f} ms per update untraced, {occupancy['wall_us']:.1f} traced; "
-          f"{result['operations_per_update']:.0f} operations per update")
-    print(f"operation time {result['operation_ms_per_update']:.1f} ms per update (two threads), "
-          f"{short:.1f} ms of it in operations under {SHORT_US:g} us; both threads busy "
-          f"{occupancy['both_us']:.1f} ms, one {occupancy['one_us']:.1f}, none {occupancy['none_us']:.1f}")
+    print(
+        f"{args.preset}{f' x {args.seeds} seeds' if args.seeds else ''} on {args.env} "
+        f"({platform.node()}, {jax.device_count()} x {jax.devices()[0].device_kind}): "
+        f"{ms_per_update:.1f} ms per update untraced, {occupancy['wall_us']:.1f} traced; "
+        f"{result['operations_per_update']:.0f} operations per update"
+    )
+    print(
+        f"operation time {result['operation_ms_per_update']:.1f} ms per update (two threads), "
+        f"{short:.1f} ms of it in operations under {SHORT_US:g} us; both threads busy "
+        f"{occupancy['both_us']:.1f} ms, one {occupancy['one_us']:.1f}, none {occupancy['none_us']:.1f}"
+    )
     print(f"\n{'ms/update':>9} {'operations':>10}  part of the update (operation time, both threads)")
     for name, ms in by_part.most_common():
         print(f"{ms:9.3f} {part_launches[name]:10.0f}  {name}")
     print(f"\n{'ms/update':>9} {'share':>6} {'launches':>8}  operation  <- source")
     for row in top:
-        print(f"{row['ms']:9.3f} {100 * row['ms'] / occupancy['wall_us']:5.1f}% {row['per_update']:8.1f}  "
-              f"{row['operation']}  <- {row['source'][:90]}")
+        print(
+            f"{row['ms']:9.3f} {100 * row['ms'] / occupancy['wall_us']:5.1f}% {row['per_update']:8.1f}  "
+            f"{row['operation']}  <- {row['source'][:90]}"
+        )
     if args.sources:
         print(f"\n{'ms/update':>9} {'operations':>10}  jax source line (all its operations)")
         for row in sources:

@@ -11,6 +11,7 @@ checkpoints; train.PhaseTimer). Then the cost of S seeds vectorised in one proce
 (hmp train --seeds) against one seed: the vmapped learner call and end-to-end training, each as
 time for S seeds / time for one.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,10 +30,10 @@ from jax.experimental.compilation_cache import compilation_cache
 from hmp.config import RunConfig, apply_overrides
 from hmp.envs import make_env
 from hmp.learner import Learner
+from hmp.loop import PhaseTimer, stack_seeds, train_seeds
 from hmp.networks import build_networks
 from hmp.presets import PRESETS, preset
 from hmp.replay import SequenceReplay
-from hmp.train import PhaseTimer, stack_seeds, train_seeds
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 20) -> float:
@@ -58,16 +59,23 @@ def update_inputs(name: str, env_name: str, seeds: int | None = None, overrides:
     replay = SequenceReplay(5000, spec.obs_dim, spec.action_dim, T)
     rng = np.random.default_rng(0)
     for _ in range(5000):
-        replay.add(obs=rng.normal(size=spec.obs_dim), action=rng.uniform(-1, 1, spec.action_dim),
-                   reward=rng.uniform(), discount=1.0, end=float(rng.uniform() < 0.01),
-                   next_obs=rng.normal(size=spec.obs_dim), behaviour_log_prob=0.0)
+        replay.add(
+            obs=rng.normal(size=spec.obs_dim),
+            action=rng.uniform(-1, 1, spec.action_dim),
+            reward=rng.uniform(),
+            discount=1.0,
+            end=float(rng.uniform() < 0.01),
+            next_obs=rng.normal(size=spec.obs_dim),
+            behaviour_log_prob=0.0,
+        )
     if seeds is None:
         state = learner.init(jax.random.PRNGKey(0), spec.obs_dim)
         batches = jax.tree.map(jnp.asarray, replay.sample(rng, lp.batch_size, lp.updates_per_call))
     else:
         state = stack_seeds([learner.init(jax.random.PRNGKey(s), spec.obs_dim) for s in range(seeds)], jnp)
-        batches = jax.tree.map(jnp.asarray, stack_seeds(
-            [replay.sample(rng, lp.batch_size, lp.updates_per_call) for _ in range(seeds)]))
+        batches = jax.tree.map(
+            jnp.asarray, stack_seeds([replay.sample(rng, lp.batch_size, lp.updates_per_call) for _ in range(seeds)])
+        )
     return learner.make_step(vectorised=seeds is not None), state, batches, agent
 
 
@@ -85,27 +93,39 @@ def learner_speed(name: str, env_name: str, calls: int, seeds: int | None = None
         state, metrics = step(state, batches)
     jax.block_until_ready(metrics)
     seconds = (time.perf_counter() - start) / (calls * lp.updates_per_call)
-    return {"preset": name, "seeds": seeds, "updates_per_s": 1 / seconds, "ms_per_update": 1e3 * seconds,
-            "gflop_per_update": flops / 1e9, "gflops": flops / seconds / 1e9,
-            "batch": lp.batch_size, "sequence": T, "samples": agent.mpo.num_samples}
+    return {
+        "preset": name,
+        "seeds": seeds,
+        "updates_per_s": 1 / seconds,
+        "ms_per_update": 1e3 * seconds,
+        "gflop_per_update": flops / 1e9,
+        "gflops": flops / seconds / 1e9,
+        "batch": lp.batch_size,
+        "sequence": T,
+        "samples": agent.mpo.num_samples,
+    }
 
 
-def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdown: dict | None = None,
-                   overrides: tuple = ()) -> float:
+def training_speed(
+    name: str, env_name: str, steps: int, seeds: int = 1, breakdown: dict | None = None, overrides: tuple = ()
+) -> float:
     """End-to-end env steps/s of each seed, ``seeds`` of them trained together (train_seeds).
 
     Compilation is left out: a short run first fills a persistent compilation cache, from which the
     measured run loads its programs. ``breakdown``: filled with the share of the measured time (after
     the step-0 evaluation) spent in each phase of the loop (train.PhaseTimer), "other" the rest."""
+
     def run(steps: int, timer: PhaseTimer) -> float:
-        base = apply_overrides(RunConfig(env=env_name, preset=name, steps=steps, eval_every=10 * steps,
-                                         eval_episodes=1, agent=preset(name)),
-                               ["learner.min_replay=500", *overrides])
+        base = apply_overrides(
+            RunConfig(
+                env=env_name, preset=name, steps=steps, eval_every=10 * steps, eval_episodes=1, agent=preset(name)
+            ),
+            ["learner.min_replay=500", *overrides],
+        )
         configs = [dataclasses.replace(base, seed=s) for s in range(seeds)]
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
-            results = train_seeds(configs, [Path(tmp) / f"seed_{s}" for s in range(seeds)], progress=False,
-                                  timer=timer)
+            results = train_seeds(configs, [Path(tmp) / f"seed_{s}" for s in range(seeds)], progress=False, timer=timer)
             total = time.perf_counter() - start
         return total - results[0][0]["wall_time_s"]  # less the step-0 evaluations (and what came before)
 
@@ -125,20 +145,21 @@ def training_speed(name: str, env_name: str, steps: int, seeds: int = 1, breakdo
     return steps / measured
 
 
-def seeds_cost(name: str, env_name: str, calls: int, counts: list[int], train_steps: int,
-               overrides: tuple = ()) -> list[dict]:
+def seeds_cost(
+    name: str, env_name: str, calls: int, counts: list[int], train_steps: int, overrides: tuple = ()
+) -> list[dict]:
     """Time for S vectorised seeds / time for one seed (the same vectorised path with S = 1)."""
     rows = []
     for count in counts:
         row = learner_speed(name, env_name, calls, seeds=count, overrides=overrides)
-        row["train_env_steps_per_s"] = (training_speed(name, env_name, train_steps, count, overrides=overrides)
-                                        if train_steps else None)
+        row["train_env_steps_per_s"] = (
+            training_speed(name, env_name, train_steps, count, overrides=overrides) if train_steps else None
+        )
         rows.append(row)
     one = next(r for r in rows if r["seeds"] == 1)
     for r in rows:
         r["learner_cost_vs_one_seed"] = one["updates_per_s"] / r["updates_per_s"]
-        r["train_cost_vs_one_seed"] = (one["train_env_steps_per_s"] / r["train_env_steps_per_s"]
-                                       if train_steps else None)
+        r["train_cost_vs_one_seed"] = one["train_env_steps_per_s"] / r["train_env_steps_per_s"] if train_steps else None
     return rows
 
 
@@ -149,11 +170,22 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=10)
     parser.add_argument("--train-steps", type=int, default=6000, help="env steps of the end-to-end measurement")
     parser.add_argument("--json", default="benchmarks/results/learner_speed.json", help="where to write the figures")
-    parser.add_argument("--seeds", nargs="*", type=int, default=[1, 4, 8],
-                        help="seed counts for the vectorised-seeds cost (1 is always added); none: skip")
+    parser.add_argument(
+        "--seeds",
+        nargs="*",
+        type=int,
+        default=[1, 4, 8],
+        help="seed counts for the vectorised-seeds cost (1 is always added); none: skip",
+    )
     parser.add_argument("--seeds-preset", default="hmp-nkcd")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="config overrides for every measurement, e.g. --set profile=paper")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config overrides for every measurement, e.g. --set profile=paper",
+    )
     parser.add_argument("--seeds-train-steps", type=int, default=2000, help="env steps of each end-to-end run")
     args = parser.parse_args()
 
@@ -162,18 +194,27 @@ def main() -> None:
     for name in args.presets:
         row = learner_speed(name, args.env, args.calls, overrides=args.overrides)
         row["phases"] = {}
-        row["train_env_steps_per_s"] = (training_speed(name, args.env, args.train_steps, breakdown=row["phases"],
-                                                       overrides=args.overrides)
-                                        if args.train_steps else None)
+        row["train_env_steps_per_s"] = (
+            training_speed(name, args.env, args.train_steps, breakdown=row["phases"], overrides=args.overrides)
+            if args.train_steps
+            else None
+        )
         rows.append(row)
-    print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, "
-          f"{jax.device_count()} x {jax.devices()[0].device_kind}; env {args.env}")
+    print(
+        f"machine: {platform.node()} {platform.processor() or platform.machine()}, "
+        f"{jax.device_count()} x {jax.devices()[0].device_kind}; env {args.env}"
+    )
     print(f"float32 2048x2048 matmul: {ceiling:.1f} GFLOP/s")
-    print(f"{'preset':10} {'updates/s':>10} {'ms/update':>10} {'GFLOP/upd':>10} {'GFLOP/s':>8} {'% matmul':>9} {'train env steps/s':>18}")
+    print(
+        f"{'preset':10} {'updates/s':>10} {'ms/update':>10} {'GFLOP/upd':>10} {'GFLOP/s':>8} {'% matmul':>9} "
+        f"{'train env steps/s':>18}"
+    )
     for r in rows:
         e2e = f"{r['train_env_steps_per_s']:.0f}" if r["train_env_steps_per_s"] else "-"
-        print(f"{r['preset']:10} {r['updates_per_s']:10.1f} {r['ms_per_update']:10.1f} {r['gflop_per_update']:10.2f} "
-              f"{r['gflops']:8.1f} {100 * r['gflops'] / ceiling:8.1f}% {e2e:>18}")
+        print(
+            f"{r['preset']:10} {r['updates_per_s']:10.1f} {r['ms_per_update']:10.1f} {r['gflop_per_update']:10.2f} "
+            f"{r['gflops']:8.1f} {100 * r['gflops'] / ceiling:8.1f}% {e2e:>18}"
+        )
     if args.train_steps:
         phases = sorted({phase for r in rows for phase in r["phases"]})
         print("\nwhere a training second goes (share of the end-to-end time, step-0 evaluation excluded):")
@@ -183,20 +224,35 @@ def main() -> None:
     seed_rows = []
     if args.seeds:
         counts = sorted(set(args.seeds) | {1})
-        seed_rows = seeds_cost(args.seeds_preset, args.env, args.calls, counts, args.seeds_train_steps,
-                               args.overrides)
-        print(f"\nvectorised seeds ({args.seeds_preset}): cost of S seeds in one process / one seed "
-              f"(S separate runs would cost S)")
+        seed_rows = seeds_cost(args.seeds_preset, args.env, args.calls, counts, args.seeds_train_steps, args.overrides)
+        print(
+            f"\nvectorised seeds ({args.seeds_preset}): cost of S seeds in one process / one seed "
+            f"(S separate runs would cost S)"
+        )
         print(f"{'seeds':>5} {'updates/s':>10} {'learner cost':>13} {'train env steps/s/seed':>23} {'train cost':>11}")
         for r in seed_rows:
             e2e = f"{r['train_env_steps_per_s']:.0f}" if r["train_env_steps_per_s"] else "-"
             cost = f"{r['train_cost_vs_one_seed']:.2f}x" if r["train_cost_vs_one_seed"] else "-"
-            print(f"{r['seeds']:5d} {r['updates_per_s']:10.1f} {r['learner_cost_vs_one_seed']:12.2f}x {e2e:>23} {cost:>11}")
+            print(
+                f"{r['seeds']:5d} {r['updates_per_s']:10.1f} {r['learner_cost_vs_one_seed']:12.2f}x "
+                f"{e2e:>23} {cost:>11}"
+            )
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"env": args.env, "machine": platform.node(), "overrides": args.overrides,
-                               "devices": [str(d) for d in jax.devices()], "matmul_gflops": ceiling,
-                               "presets": rows, "vectorised_seeds": seed_rows}, indent=2))
+    out.write_text(
+        json.dumps(
+            {
+                "env": args.env,
+                "machine": platform.node(),
+                "overrides": args.overrides,
+                "devices": [str(d) for d in jax.devices()],
+                "matmul_gflops": ceiling,
+                "presets": rows,
+                "vectorised_seeds": seed_rows,
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {out}")
 
 

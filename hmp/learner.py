@@ -13,6 +13,7 @@ One update, in order:
 4. Adam steps (per-component learning rates), duals clamped at >= -18, targets copied every
    ``target_update_period`` updates.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -107,14 +108,19 @@ class Learner:
         rates |= {f"component_{i}": c.learning_rate for i, c in enumerate(self.config.components)}
         clip = self.config.learner.grad_clip
         # optax.flatten runs each Adam on one concatenated vector: far fewer small kernels on a CPU.
-        transforms = {name: optax.flatten(optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr)))
-                      for name, lr in rates.items()}
+        transforms = {
+            name: optax.flatten(optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr)))
+            for name, lr in rates.items()
+        }
         labels = {"params": {name: name for name in policy_params["params"]}}
         return optax.multi_transform(transforms, labels)
 
     def _critic_optimizer(self) -> optax.GradientTransformation:
-        return optax.flatten(optax.chain(optax.clip_by_global_norm(self.config.learner.grad_clip),
-                                         optax.adam(self.config.critic.learning_rate)))
+        return optax.flatten(
+            optax.chain(
+                optax.clip_by_global_norm(self.config.learner.grad_clip), optax.adam(self.config.critic.learning_rate)
+            )
+        )
 
     def _dual_optimizer(self) -> optax.GradientTransformation:
         return optax.flatten(optax.adam(self.config.mpo.dual_learning_rate))
@@ -125,7 +131,8 @@ class Learner:
         field the group's head names for it."""
         mpo = self.config.mpo
         return {"selector": self.config.selector.epsilon} | {
-            key: getattr(mpo, c.epsilon) for key, c in self.mixture.constraints().items()}
+            key: getattr(mpo, c.epsilon) for key, c in self.mixture.constraints().items()
+        }
 
     def init(self, key: jax.Array, obs_dim: int) -> LearnerState:
         key_policy, key_critic, key = jax.random.split(key, 3)
@@ -139,13 +146,30 @@ class Learner:
         # group, each starting at the MPOConfig value its head names.
         multipliers = {"selector": jnp.full((), mpo.init_multiplier, jnp.float32)} | {
             key: jnp.full((dim,), getattr(mpo, c.init_multiplier), jnp.float32)
-            for key, c in self.mixture.constraints().items()}
-        duals = losses.Duals(multipliers, penalty_temperature=jnp.float32(mpo.init_temperature),
-                             temperature=jnp.float32(mpo.init_temperature))
-        copy = lambda tree: jax.tree.map(jnp.copy, tree)  # distinct buffers: the state is donated
-        return LearnerState(policy, copy(policy), copy(policy), critic, copy(critic), duals,
-                            self._policy_optimizer(policy).init(policy), self._critic_optimizer().init(critic),
-                            self._dual_optimizer().init(duals), jnp.int32(0), key)
+            for key, c in self.mixture.constraints().items()
+        }
+        duals = losses.Duals(
+            multipliers,
+            penalty_temperature=jnp.float32(mpo.init_temperature),
+            temperature=jnp.float32(mpo.init_temperature),
+        )
+
+        def copy(tree):  # distinct buffers: the state is donated
+            return jax.tree.map(jnp.copy, tree)
+
+        return LearnerState(
+            policy,
+            copy(policy),
+            copy(policy),
+            critic,
+            copy(critic),
+            duals,
+            self._policy_optimizer(policy).init(policy),
+            self._critic_optimizer().init(critic),
+            self._dual_optimizer().init(duals),
+            jnp.int32(0),
+            key,
+        )
 
     # ----- one update ---------------------------------------------------------------------
     def _loss(self, trainable, state: LearnerState, batch: dict, key: jax.Array):
@@ -158,14 +182,15 @@ class Learner:
         # 1. Target policy samples on s'_t, scored by the target critic. One target-policy call
         # serves both the states s_t and s'_t: [2, T, B] observations, half as many kernels.
         both = self.policy_net.apply(state.target_policy, jnp.stack([batch["obs"], batch["next_obs"]]))
-        target_here, target_next = (jax.tree.map(lambda x: x[k], both) for k in (0, 1))  # [T, B] params
+        target_here, target_next = (jax.tree.map(lambda x, k=k: x[k], both) for k in (0, 1))  # [T, B] params
         # The samples' leading dims S: [M, n] under component credit (n samples of every component's
         # own head), [N] under mixture credit (N samples of the mixture, and which component drew each).
         if cfg.credit == "component":
             actions, drawn = self.mixture.sample_each(key, target_next, self.samples_per_component()), None
         else:
             actions, drawn = jax.vmap(lambda k: self.mixture.sample(k, target_next))(
-                jax.random.split(key, mpo.num_samples))  # [N, T, B, D], [N, T, B]
+                jax.random.split(key, mpo.num_samples)
+            )  # [N, T, B, D], [N, T, B]
         score_samples = looped_under_vmap(self.critic_net.apply)  # seeds one after another on a CPU
         sampled_q = score_samples(state.target_critic, batch["next_obs"], actions)  # [S, T, B]
         if cfg.credit == "component":  # V(s') = sum_i piH(i|s') mean_j Q(s', a_ij)
@@ -176,8 +201,16 @@ class Learner:
         # 2. Retrace targets.
         log_rho = self.mixture.log_prob(target_here, batch["action"]) - batch["behaviour_log_prob"]  # [T, B]
         target_q = self.critic_net.apply(state.target_critic, batch["obs"], batch["action"])  # [T, B]
-        returns = retrace_targets(batch["reward"], batch["discount"], batch["end"], next_value, target_q, log_rho,
-                                  cfg.critic.discount, cfg.critic.retrace_lambda)
+        returns = retrace_targets(
+            batch["reward"],
+            batch["discount"],
+            batch["end"],
+            next_value,
+            target_q,
+            log_rho,
+            cfg.critic.discount,
+            cfg.critic.retrace_lambda,
+        )
 
         # 3a. Critic.
         q = self.critic_net.apply(critic, batch["obs"], batch["action"])  # [T, B]
@@ -185,28 +218,48 @@ class Learner:
 
         # 3b. Policy improvement on the T*B states s'_t.
         flat_mask = mask.reshape(T * B)
-        flatten = lambda tree: jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), tree)  # [T, B, ...]
+
+        def flatten(tree):  # [T, B, ...] -> [T*B, ...]
+            return jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), tree)
+
         lead = sampled_q.ndim - 2  # the samples' leading dims, before [T, B]
-        to_states = lambda x: x.reshape(x.shape[:lead] + (T * B,) + x.shape[lead + 2:])  # [S, T, B, ...]
+
+        def to_states(x):  # [S, T, B, ...] -> [S, T*B, ...]
+            return x.reshape(x.shape[:lead] + (T * B,) + x.shape[lead + 2 :])
+
         online = flatten(self.policy_net.apply(policy, batch["next_obs"]))
         if cfg.policy_loss == "ddpg":  # deterministic policy gradient; the critic is held fixed here
-            q_actor = self.critic_net.apply(jax.lax.stop_gradient(critic), batch["next_obs"].reshape(T * B, -1),
-                                            self.mixture.mean(online))  # [T*B]
+            q_actor = self.critic_net.apply(
+                jax.lax.stop_gradient(critic), batch["next_obs"].reshape(T * B, -1), self.mixture.mean(online)
+            )  # [T*B]
             improvement = losses.Improvement(-losses.masked_mean(q_actor, flat_mask), 0.0, {}, jnp.ones(1), jnp.ones(1))
         else:  # E-step weights on the target's samples, then the decoupled M-step
             improve = losses.component_credit if cfg.credit == "component" else losses.mixture_credit
-            improvement = improve(self.mixture, online, flatten(target_next), to_states(sampled_q),
-                                  to_states(actions), None if drawn is None else to_states(drawn), duals, mpo,
-                                  self.kl_bounds(), flat_mask)
+            improvement = improve(
+                self.mixture,
+                online,
+                flatten(target_next),
+                to_states(sampled_q),
+                to_states(actions),
+                None if drawn is None else to_states(drawn),
+                duals,
+                mpo,
+                self.kl_bounds(),
+                flat_mask,
+            )
 
         total = improvement.policy_loss + critic_loss + improvement.dual_loss
         metrics = LearnerMetrics(
-            critic_loss=critic_loss, policy_loss=improvement.policy_loss, q_mean=jnp.sum(mask * q) / jnp.sum(mask),
+            critic_loss=critic_loss,
+            policy_loss=improvement.policy_loss,
+            q_mean=jnp.sum(mask * q) / jnp.sum(mask),
             temperature=losses.positive(duals.temperature),
             selector_usage=jnp.exp(target_next["selector"]).mean(axis=(0, 1)),
-            responsibility=improvement.responsibility, own_share=improvement.own_share,
+            responsibility=improvement.responsibility,
+            own_share=improvement.own_share,
             kl={k: jnp.mean(v) for k, v in improvement.kl.items()},
-            multiplier={k: jnp.mean(losses.positive(v)) for k, v in duals.multipliers.items()})
+            multiplier={k: jnp.mean(losses.positive(v)) for k, v in duals.multipliers.items()},
+        )
         return total, metrics
 
     def samples_per_component(self) -> int:
@@ -231,8 +284,19 @@ class Learner:
         period = self.config.learner.target_update_period
         target_policy = optax.periodic_update(policy, state.target_policy, updates, period)
         target_critic = optax.periodic_update(critic, state.target_critic, updates, period)
-        new_state = LearnerState(policy, target_policy, state.actor_policy, critic, target_critic, duals,
-                                 policy_opt, critic_opt, dual_opt, updates, key)
+        new_state = LearnerState(
+            policy,
+            target_policy,
+            state.actor_policy,
+            critic,
+            target_critic,
+            duals,
+            policy_opt,
+            critic_opt,
+            dual_opt,
+            updates,
+            key,
+        )
         return new_state, metrics
 
     def make_step(self, vectorised: bool = False):

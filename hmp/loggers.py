@@ -7,6 +7,7 @@ offline unless ``WANDB_MODE`` says otherwise, in ``<run>/wandb``, with the run's
 resume the rows from the checkpoint on are sent again (TensorBoard then shows those steps twice;
 the CSV is rewritten to hold each once).
 """
+
 from __future__ import annotations
 
 import math
@@ -19,18 +20,16 @@ from hmp.extras import require
 
 
 def _scalars(row: dict) -> dict[str, float]:
-    return {k: float(v) for k, v in row.items()
-            if k != "env_steps" and isinstance(v, (int, float, np.number)) and math.isfinite(float(v))}
-
-
-# Each sink's package, and the flag named when its extra is missing.
-_MODULES = {"tensorboard": ("tensorboardX", "--log tensorboard"), "wandb": ("wandb", "--log wandb")}
+    return {
+        k: float(v)
+        for k, v in row.items()
+        if k != "env_steps" and isinstance(v, (int, float, np.number)) and math.isfinite(float(v))
+    }
 
 
 def _import(name: str):
-    """The package of sink ``name``, or one line naming the pip install of its extra."""
-    module, feature = _MODULES[name]
-    return require(module, name, feature)
+    """The package of sink ``name``, or one line naming the pip install of its extra (named as the sink)."""
+    return require(SINKS[name].PACKAGE, name, f"--log {name}")
 
 
 def check_installed(names) -> None:
@@ -41,6 +40,8 @@ def check_installed(names) -> None:
 
 class TensorBoard:
     """Event files in ``<run>/tensorboard``."""
+
+    PACKAGE = "tensorboardX"
 
     def __init__(self, run: Path, config):
         self._writer = _import("tensorboard").SummaryWriter(str(Path(run) / "tensorboard"))
@@ -55,9 +56,16 @@ class TensorBoard:
                 counts = np.asarray(usage, np.float64)
                 index = np.arange(len(counts), dtype=np.float64)
                 self._writer.add_histogram_raw(
-                    measure, min=0.0, max=float(len(counts) - 1), num=float(counts.sum()),
-                    sum=float(index @ counts), sum_squares=float(index**2 @ counts),
-                    bucket_limits=(index + 0.5).tolist(), bucket_counts=counts.tolist(), global_step=step)
+                    measure,
+                    min=0.0,
+                    max=float(len(counts) - 1),
+                    num=float(counts.sum()),
+                    sum=float(index @ counts),
+                    sum_squares=float(index**2 @ counts),
+                    bucket_limits=(index + 0.5).tolist(),
+                    bucket_counts=counts.tolist(),
+                    global_step=step,
+                )
         self._writer.flush()  # evaluations are rare: nothing waits in a buffer when the run stops
 
     def close(self) -> None:
@@ -67,12 +75,20 @@ class TensorBoard:
 class WandB:
     """A W&B run in ``<run>/wandb``, offline by default, with the config as the run's config."""
 
+    PACKAGE = "wandb"
+
     def __init__(self, run: Path, config):
         from hmp.config import to_dict
+
         wandb = _import("wandb")
-        self._run = wandb.init(project=os.environ.get("WANDB_PROJECT", "hmp"), dir=str(run),
-                               name=f"{Path(run).name}", config=to_dict(config),
-                               mode=os.environ.get("WANDB_MODE", "offline"), reinit="create_new")
+        self._run = wandb.init(
+            project=os.environ.get("WANDB_PROJECT", "hmp"),
+            dir=str(run),
+            name=f"{Path(run).name}",
+            config=to_dict(config),
+            mode=os.environ.get("WANDB_MODE", "offline"),
+            reinit="create_new",
+        )
 
     def write(self, row: dict) -> None:
         self._run.log(_scalars(row), step=int(row["env_steps"]))
@@ -81,7 +97,11 @@ class WandB:
         self._run.finish()
 
 
+# The sinks by the name RunConfig.log and ``hmp train --log`` give them.
+SINKS = {"tensorboard": TensorBoard, "wandb": WandB}
+LOGGERS = tuple(SINKS)
+
+
 def open_loggers(names, run: Path, config) -> list:
-    """The sinks named in ``names`` (each of config.LOGGERS), opened for the run folder ``run``."""
-    kinds = {"tensorboard": TensorBoard, "wandb": WandB}
-    return [kinds[name](Path(run), config) for name in names]
+    """The sinks named in ``names`` (each of LOGGERS), opened for the run folder ``run``."""
+    return [SINKS[name](Path(run), config) for name in names]

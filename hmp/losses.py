@@ -16,6 +16,7 @@ Two ways to credit the mixture's components (AgentConfig.credit, docs/ALGORITHM.
   ``component_terms``). It is MPO on the joint action (i, a), with the component's samples
   weighted as if it acted alone.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -62,8 +63,9 @@ def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.tensordot(mask, x, axes=(0, 0)) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
-def component_e_step(q: jax.Array, log_selector: jax.Array, raw_temperature: jax.Array, epsilon: float,
-                     mask: jax.Array):
+def component_e_step(
+    q: jax.Array, log_selector: jax.Array, raw_temperature: jax.Array, epsilon: float, mask: jax.Array
+):
     """The E-step on the joint (component i, action a), from n samples of each component's head.
 
     q [M, n, B] critic values, the n samples of component i in row i; log_selector [B, M] the
@@ -117,15 +119,19 @@ def decoupled_terms(mixture: Mixture, online: MixtureParams, target: MixturePara
     target_logw = target["selector"]  # [B, M]
     target_log_probs = mixture.component_log_probs(target, actions)  # [N, B, M]
     terms = {
-        "selector": (jax.nn.logsumexp(online["selector"] + target_log_probs, axis=-1),
-                     categorical_kl(target_logw, online["selector"])),
+        "selector": (
+            jax.nn.logsumexp(online["selector"] + target_log_probs, axis=-1),
+            categorical_kl(target_logw, online["selector"]),
+        ),
     }
     for i, head in enumerate(mixture.heads):
         for group in head.groups:
             mixed = dict(target["components"][i], **{group: online["components"][i][group]})
             log_probs = target_log_probs.at[..., i].set(head.log_prob(mixed, actions))  # [N, B, M]
-            terms[mixture.group_key(i, group)] = (jax.nn.logsumexp(target_logw + log_probs, axis=-1),
-                                      head.kl(target["components"][i], mixed, group))
+            terms[mixture.group_key(i, group)] = (
+                jax.nn.logsumexp(target_logw + log_probs, axis=-1),
+                head.kl(target["components"][i], mixed, group),
+            )
     return terms
 
 
@@ -143,8 +149,10 @@ def component_terms(mixture: Mixture, online: MixtureParams, target: MixturePara
     for i, head in enumerate(mixture.heads):
         for group in head.groups:
             mixed = dict(target["components"][i], **{group: online["components"][i][group]})
-            terms[mixture.group_key(i, group)] = (head.log_prob(mixed, actions[i]),
-                                                  head.kl(target["components"][i], mixed, group))
+            terms[mixture.group_key(i, group)] = (
+                head.log_prob(mixed, actions[i]),
+                head.kl(target["components"][i], mixed, group),
+            )
     return terms
 
 
@@ -171,8 +179,9 @@ def m_step(terms: dict, weights, raw_multipliers: dict, bounds: dict, mask: jax.
     return policy_loss, dual_loss, kls
 
 
-def responsibilities(mixture: Mixture, target: MixtureParams, actions: jax.Array, weights: jax.Array,
-                     mask: jax.Array) -> jax.Array:
+def responsibilities(
+    mixture: Mixture, target: MixtureParams, actions: jax.Array, weights: jax.Array, mask: jax.Array
+) -> jax.Array:
     """Share of the E-step weight that the M-step attributes to each component -> [M].
 
     The posterior r_i(a) = piH(i|s) pi_i(a|s) / sum_j piH(j|s) pi_j(a|s) under the target mixture,
@@ -190,8 +199,9 @@ def posterior(mixture: Mixture, target: MixtureParams, actions: jax.Array) -> ja
     return jax.nn.softmax(target["selector"] + mixture.component_log_probs(target, actions), axis=-1)
 
 
-def own_sample_shares(mixture: Mixture, target: MixtureParams, actions: jax.Array, drawn: jax.Array,
-                      mask: jax.Array) -> jax.Array:
+def own_sample_shares(
+    mixture: Mixture, target: MixtureParams, actions: jax.Array, drawn: jax.Array, mask: jax.Array
+) -> jax.Array:
     """Each component's share of its own samples under mixture credit -> [M]: the mean posterior
     r_i(a) over the E-step samples a [N, B, D] that component i drew (drawn [N, B] indices), on valid
     states. 1 means it keeps all it produced; ~0, a component starving. 0 where it drew none."""
@@ -210,8 +220,18 @@ def action_penalty_weights(actions: jax.Array, raw_temperature: jax.Array, epsil
 
 
 # ----- one policy-improvement step under each credit assignment (AgentConfig.credit) ---------------
-def mixture_credit(mixture: Mixture, online: MixtureParams, target: MixtureParams, q: jax.Array, actions: jax.Array,
-                   drawn: jax.Array, duals: Duals, mpo: MPOConfig, bounds: dict, mask: jax.Array) -> Improvement:
+def mixture_credit(
+    mixture: Mixture,
+    online: MixtureParams,
+    target: MixtureParams,
+    q: jax.Array,
+    actions: jax.Array,
+    drawn: jax.Array,
+    duals: Duals,
+    mpo: MPOConfig,
+    bounds: dict,
+    mask: jax.Array,
+) -> Improvement:
     """Eq. 8 as written: every group fits the whole mixture to the N mixture samples.
 
     online, target: mixture parameters over B states; q [N, B] target-critic values of actions
@@ -219,37 +239,53 @@ def mixture_credit(mixture: Mixture, online: MixtureParams, target: MixtureParam
     """
     weights, dual_loss = e_step(q, duals.temperature, mpo.epsilon, mask)
     if mpo.action_penalization:
-        penalty_weights, penalty_loss = action_penalty_weights(actions, duals.penalty_temperature,
-                                                               mpo.epsilon_penalty, mask)
+        penalty_weights, penalty_loss = action_penalty_weights(
+            actions, duals.penalty_temperature, mpo.epsilon_penalty, mask
+        )
         weights, dual_loss = weights + penalty_weights, dual_loss + penalty_loss
     terms = decoupled_terms(mixture, online, target, actions)
     policy_loss, multiplier_loss, kls = m_step(terms, weights, duals.multipliers, bounds, mask)
-    return Improvement(policy_loss, dual_loss + multiplier_loss, kls,
-                       responsibilities(mixture, target, actions, weights, mask),
-                       own_sample_shares(mixture, target, actions, drawn, mask))
+    return Improvement(
+        policy_loss,
+        dual_loss + multiplier_loss,
+        kls,
+        responsibilities(mixture, target, actions, weights, mask),
+        own_sample_shares(mixture, target, actions, drawn, mask),
+    )
 
 
-def component_credit(mixture: Mixture, online: MixtureParams, target: MixtureParams, q: jax.Array,
-                     actions: jax.Array, drawn, duals: Duals, mpo: MPOConfig, bounds: dict,
-                     mask: jax.Array) -> Improvement:
+def component_credit(
+    mixture: Mixture,
+    online: MixtureParams,
+    target: MixtureParams,
+    q: jax.Array,
+    actions: jax.Array,
+    drawn,
+    duals: Duals,
+    mpo: MPOConfig,
+    bounds: dict,
+    mask: jax.Array,
+) -> Improvement:
     """Each component fits its own samples; the selector fits q(i|s) (``component_e_step``).
 
     The arguments of ``mixture_credit``, with q [M, n, B] and actions [M, n, B, D] holding component
     i's n samples in row i (``Mixture.sample_each``); drawn is not used.
     """
     M = mixture.num_components
-    selector_target, weights, dual_loss = component_e_step(q, target["selector"], duals.temperature, mpo.epsilon,
-                                                           mask)
+    selector_target, weights, dual_loss = component_e_step(q, target["selector"], duals.temperature, mpo.epsilon, mask)
     if mpo.action_penalization:  # the out-of-bounds cost's E-step, on the same joint
         cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)  # [M, n, B]
         penalty_target, penalty_weights, penalty_loss = component_e_step(
-            cost, target["selector"], duals.penalty_temperature, mpo.epsilon_penalty, mask)
+            cost, target["selector"], duals.penalty_temperature, mpo.epsilon_penalty, mask
+        )
         selector_target, weights = selector_target + penalty_target, weights + penalty_weights
         dual_loss = dual_loss + penalty_loss
     term_weights = {"selector": selector_target} | {
-        mixture.group_key(i, g): weights[i] for i, head in enumerate(mixture.heads) for g in head.groups}
+        mixture.group_key(i, g): weights[i] for i, head in enumerate(mixture.heads) for g in head.groups
+    }
     terms = component_terms(mixture, online, target, actions)
     policy_loss, multiplier_loss, kls = m_step(terms, term_weights, duals.multipliers, bounds, mask)
     responsibility = masked_mean(selector_target.T, mask)  # [M], sums to 1 (2 with the penalty)
-    return Improvement(policy_loss, dual_loss + multiplier_loss, kls, responsibility / jnp.sum(responsibility),
-                       jnp.ones(M))
+    return Improvement(
+        policy_loss, dual_loss + multiplier_loss, kls, responsibility / jnp.sum(responsibility), jnp.ones(M)
+    )

@@ -3,6 +3,7 @@
 Shape legend: ... batch dims, M components, D action dims.
 Mixture parameters are a pytree ``{"selector": log-weights [..., M], "components": (params_i, ...)}``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -36,8 +37,9 @@ class Mixture:
         """Draw component i ~ piH, then a ~ piL(.|s, i). Returns action [..., D] and i [...]."""
         key_select, *keys = jax.random.split(key, self.num_components + 1)
         component = sample_categorical(key_select, params["selector"])  # [...]
-        actions = jnp.stack([head.sample(k, p) for head, k, p in zip(self.heads, keys, params["components"])],
-                            axis=-2)  # [..., M, D]
+        actions = jnp.stack(
+            [head.sample(k, p) for head, k, p in zip(self.heads, keys, params["components"])], axis=-2
+        )  # [..., M, D]
         action = jnp.take_along_axis(actions, component[..., None, None], axis=-2)[..., 0, :]
         return action, component
 
@@ -87,5 +89,9 @@ class Mixture:
     def sample_each(self, key: jax.Array, params: MixtureParams, n: int) -> jax.Array:
         """n actions from every component's own head: [M, n, ..., D] (component credit's E-step)."""
         keys = jax.random.split(key, self.num_components)
-        return jnp.stack([jax.vmap(lambda k: head.sample(k, p))(jax.random.split(k, n))
-                          for head, k, p in zip(self.heads, keys, params["components"])])
+        return jnp.stack(
+            [
+                jax.vmap(lambda k, head=head, p=p: head.sample(k, p))(jax.random.split(k, n))
+                for head, k, p in zip(self.heads, keys, params["components"])
+            ]
+        )

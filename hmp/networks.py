@@ -5,25 +5,20 @@ torso keeps the input scale in check) and Linear -> activation after it. Output 
 near zero, so every head starts at its configured initial distribution (sigma_ini, c_ini,
 uniform bins) whatever the state.
 """
+
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hmp.activations import ACTIVATIONS
 from hmp.config import AgentConfig
 from hmp.heads import Head, make_head
 from hmp.mixture import Mixture
 
-def elu(x: jax.Array) -> jax.Array:
-    """ELU written with exp(x) - 1 where nn.elu uses expm1: equal to it within 1e-7, and about half
-    the cost on XLA:CPU, where the critic's [N*T*B, width] activations are a large part of an update."""
-    return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
-
-
-_ACTIVATIONS = {"elu": elu, "leaky_relu": nn.leaky_relu, "tanh": jnp.tanh, "relu": nn.relu}
 _SMALL_INIT = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")
 
 
@@ -41,7 +36,7 @@ class JoinedDense(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(sizes), self.width))
         bias = self.param("bias", nn.initializers.zeros, (self.width,))
         starts = [sum(sizes[:k]) for k in range(len(sizes))]
-        return sum(x @ kernel[start:start + size] for x, start, size in zip(inputs, starts, sizes)) + bias
+        return sum(x @ kernel[start : start + size] for x, start, size in zip(inputs, starts, sizes)) + bias
 
 
 class MLP(nn.Module):
@@ -52,7 +47,7 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, *inputs: jax.Array) -> jax.Array:
-        act = _ACTIVATIONS[self.activation]
+        act = ACTIVATIONS[self.activation]
         # Named as nn.Dense's would be, so parameter trees (and checkpoints) keep their layout.
         x = act(nn.LayerNorm()(JoinedDense(self.layers[0], name="Dense_0")(*inputs)))
         for i, width in enumerate(self.layers[1:], start=1):
@@ -103,7 +98,8 @@ class Policy(nn.Module):
         log_weights = Selector(len(self.heads), sel.conditional, sel.layers, sel.activation, name="selector")(obs)
         components = tuple(
             head.params(Component(cfg.layers, cfg.activation, head.raw_size(), name=f"component_{i}")(obs))
-            for i, (cfg, head) in enumerate(zip(self.config.components, self.heads)))
+            for i, (cfg, head) in enumerate(zip(self.config.components, self.heads))
+        )
         return {"selector": log_weights, "components": components}
 
 
@@ -123,9 +119,20 @@ class Critic(nn.Module):
 def build_mixture(config: AgentConfig, action_dim: int) -> Mixture:
     """Heads as configured, discrete ones scored by ``config.discrete_density``, bounded continuous
     ones by ``config.bounded_support``."""
-    return Mixture(tuple(make_head(c.kind, action_dim, sigma_ini=c.sigma_ini, c_ini=c.c_ini, n_bins=c.n_bins,
-                                   discrete_density=config.discrete_density, bounded_support=config.bounded_support)
-                         for c in config.components))
+    return Mixture(
+        tuple(
+            make_head(
+                c.kind,
+                action_dim,
+                sigma_ini=c.sigma_ini,
+                c_ini=c.c_ini,
+                n_bins=c.n_bins,
+                discrete_density=config.discrete_density,
+                bounded_support=config.bounded_support,
+            )
+            for c in config.components
+        )
+    )
 
 
 def build_networks(config: AgentConfig, action_dim: int) -> tuple[Mixture, Policy, Critic]:

@@ -1,18 +1,19 @@
 """The run folder: resolved config, metrics CSVs, learning-curve plot, parameters.
 
-    config.json      the full resolved RunConfig, the environment spec and the code that ran it
-                     (``code_version``: hmp's version, its git commit, whether hmp/ was modified),
-                     and under "resumed" the code and env step of each ``hmp train --resume``
-    metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
-    learning_curve.png
-    params.msgpack   final target policy and critic (what `hmp eval` loads), framed like the
-                     checkpoint (``Framing``: magic, version, SHA-256)
-    checkpoint.msgpack  everything needed to continue the run (hmp/checkpoint.py)
-    finished.json    written last, once the run has reached its step count: {"env_steps": N}. A
-                     few bytes, so that a record of a study (config, metrics and this) still says
-                     which runs finished when the parameters and checkpoints are not kept
-    lock             the one-writer lock (``locked``): the PID of the process that holds it last
+config.json      the full resolved RunConfig, the environment spec and the code that ran it
+                 (``code_version``: hmp's version, its git commit, whether hmp/ was modified),
+                 and under "resumed" the code and env step of each ``hmp train --resume``
+metrics.csv      one row per evaluation (env_steps, eval_return, usage, losses, duals, ...)
+learning_curve.png
+params.msgpack   final target policy and critic (what `hmp eval` loads), framed like the
+                 checkpoint (``Framing``: magic, version, SHA-256)
+checkpoint.msgpack  everything needed to continue the run (hmp/checkpoint.py)
+finished.json    written last, once the run has reached its step count: {"env_steps": N}. A
+                 few bytes, so that a record of a study (config, metrics and this) still says
+                 which runs finished when the parameters and checkpoints are not kept
+lock             the one-writer lock (``locked``): the PID of the process that holds it last
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -40,6 +41,8 @@ CHECKPOINT, LOCK, FINISHED = "checkpoint.msgpack", "lock", "finished.json"
 # A --seeds group's checkpoint write (checkpoint.save_all): each seed's pending file, then the
 # manifest in the group folder that commits them by naming the write.
 PENDING, GROUP_MANIFEST = "checkpoint.next-{}.msgpack", "checkpoints.json"
+# The run folder of seed s in a --seeds group folder: <group>/seed_<s>.
+SEED_FOLDER = re.compile(r"seed_(\d+)")
 
 
 def slug(name: str) -> str:
@@ -79,10 +82,11 @@ class Framing:
             reads = sorted(self.older + (self.version,))
             reads = f"version{'s' if len(reads) > 1 else ''} {', '.join(map(str, reads))}"
             raise self.error(f"{where} has format version {version}; this hmp reads {reads}")
-        payload = data[self.HEADER.size:]
+        payload = data[self.HEADER.size :]
         if len(payload) != length:
-            raise self.error(f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); "
-                             "refusing to load it")
+            raise self.error(
+                f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); refusing to load it"
+            )
         if hashlib.sha256(payload).digest() != digest:
             raise self.error(f"{where} is corrupt (checksum mismatch); refusing to load it")
         try:
@@ -178,10 +182,20 @@ def holds_run(run: Path) -> bool:
     return any((Path(run) / name).exists() for name in RUN_FILES)
 
 
+def seed_run(group: Path, seed: int) -> Path:
+    """The run folder of ``seed`` in the --seeds group folder ``group``."""
+    return Path(group) / f"seed_{seed}"
+
+
+def is_seed_run(folder: Path) -> bool:
+    """Whether ``folder`` is named as a seed's run folder in a --seeds group (``seed_run``)."""
+    return SEED_FOLDER.fullmatch(Path(folder).name) is not None
+
+
 def seed_folders(folder: Path) -> list[Path]:
     """The seed_<s> folders of a --seeds group folder, by seed (with a run in them or not)."""
-    found = [p for p in Path(folder).glob("seed_*") if p.is_dir() and p.name[5:].isdigit()]
-    return sorted(found, key=lambda p: int(p.name[5:]))
+    found = [p for p in Path(folder).glob("seed_*") if p.is_dir() and is_seed_run(p)]
+    return sorted(found, key=lambda p: int(SEED_FOLDER.fullmatch(p.name).group(1)))
 
 
 def group_runs(folder: Path) -> list[Path]:
@@ -210,7 +224,7 @@ def clear(run: Path) -> None:
         (Path(run) / name).unlink(missing_ok=True)
     for file in pending_files(run):
         file.unlink()
-    if re.fullmatch(r"seed_\d+", Path(run).name):
+    if is_seed_run(run):
         (Path(run).parent / GROUP_MANIFEST).unlink(missing_ok=True)
 
 
@@ -226,8 +240,9 @@ def code_version() -> dict:
 
     def git(*args) -> str | None:
         try:
-            return subprocess.run(["git", "-C", str(package), *args], capture_output=True, text=True, timeout=30,
-                                  check=True).stdout.strip()
+            return subprocess.run(
+                ["git", "-C", str(package), *args], capture_output=True, text=True, timeout=30, check=True
+            ).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return None
 
@@ -255,6 +270,7 @@ class ConfigFile:
     """What a run's config.json holds: its config, its environment's spec (EnvSpec as a dict),
     the code_version it started on ({} for runs from before it was recorded) and one entry per
     resume (record_resume: env_steps and code_version)."""
+
     config: RunConfig
     env_spec: dict
     code: dict
@@ -267,8 +283,9 @@ def read_config(run: Path) -> ConfigFile:
         raise ValueError(f"{run} is not a run folder (no {CONFIG})")
     try:
         data = json.loads(path.read_text())
-        return ConfigFile(from_saved(data["run"]), data["env_spec"], data.get("code", {}),
-                          tuple(data.get("resumed", ())))
+        return ConfigFile(
+            from_saved(data["run"]), data["env_spec"], data.get("code", {}), tuple(data.get("resumed", ()))
+        )
     except (json.JSONDecodeError, KeyError, TypeError) as error:
         raise ValueError(f"{path} is not a readable run config ({type(error).__name__}: {error})") from None
 
@@ -330,8 +347,12 @@ def finished(run: Path) -> bool:
 
 
 def save_params(run: Path, policy, critic) -> None:
-    atomic_write(run / PARAMS, PARAMS_FRAMING.encode(
-        {"policy": flax.serialization.to_state_dict(policy), "critic": flax.serialization.to_state_dict(critic)}))
+    atomic_write(
+        run / PARAMS,
+        PARAMS_FRAMING.encode(
+            {"policy": flax.serialization.to_state_dict(policy), "critic": flax.serialization.to_state_dict(critic)}
+        ),
+    )
 
 
 def load_params(run: Path) -> dict:
@@ -349,8 +370,10 @@ def load_params(run: Path) -> dict:
         tree = None
     if not (isinstance(tree, dict) and set(tree) == {"policy", "critic"}):
         raise FileFormatError(f"{path} is not an hmp {PARAMS_FRAMING.what}; refusing to load it")
-    print(f"hmp: warning: {path} has no checksum (written before hmp framed parameters); loaded unverified",
-          file=sys.stderr)
+    print(
+        f"hmp: warning: {path} has no checksum (written before hmp framed parameters); loaded unverified",
+        file=sys.stderr,
+    )
     return tree
 
 
@@ -359,17 +382,23 @@ def load_policy_params(run: Path, policy_net, obs_dim: int):
     structure, shapes and dtypes); ValueError naming the file if they are another config's."""
     import jax
     import numpy as np
+
     saved = load_params(run)["policy"]
     template = flax.serialization.to_state_dict(
-        policy_net.init(jax.random.PRNGKey(0), np.zeros((1, obs_dim), np.float32)))
+        policy_net.init(jax.random.PRNGKey(0), np.zeros((1, obs_dim), np.float32))
+    )
 
     def layout(tree):
-        return [(jax.tree_util.keystr(where), np.shape(x), np.asarray(x).dtype)
-                for where, x in jax.tree_util.tree_leaves_with_path(tree)]
+        return [
+            (jax.tree_util.keystr(where), np.shape(x), np.asarray(x).dtype)
+            for where, x in jax.tree_util.tree_leaves_with_path(tree)
+        ]
 
     if jax.tree.structure(saved) != jax.tree.structure(template) or layout(saved) != layout(template):
-        raise FileFormatError(f"{Path(run) / PARAMS} does not fit the networks of {Path(run) / CONFIG} "
-                              "(parameters of another config?); refusing to load it")
+        raise FileFormatError(
+            f"{Path(run) / PARAMS} does not fit the networks of {Path(run) / CONFIG} "
+            "(parameters of another config?); refusing to load it"
+        )
     return jax.tree.map(np.asarray, saved)
 
 
@@ -382,11 +411,16 @@ def plot_curve(run: Path, rows: list[dict], title: str) -> None:
         return
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     steps = [r["env_steps"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(steps, [r["eval_return"] for r in rows], marker="o")
-    ax.fill_between(steps, [r["eval_return"] - r["eval_return_std"] for r in rows],
-                    [r["eval_return"] + r["eval_return_std"] for r in rows], alpha=0.2)
+    ax.fill_between(
+        steps,
+        [r["eval_return"] - r["eval_return_std"] for r in rows],
+        [r["eval_return"] + r["eval_return_std"] for r in rows],
+        alpha=0.2,
+    )
     ax.set(xlabel="environment steps", ylabel="evaluation return", title=title)
     ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -5,6 +5,7 @@ Numerical checks against float64 numpy on fresh random inputs, the posterior sha
 initialisation against an independent computation, gradients with samples outside the box, and a
 guard: a short training of a Gaussian beside a frozen component.
 """
+
 from __future__ import annotations
 
 import csv
@@ -82,21 +83,26 @@ def test_component_e_step_with_one_component_is_mpo():
 
 
 # ----- the M-step's terms under component credit ---------------------------------------------------
-MIXTURE = Mixture((make_head("gaussian", D, sigma_ini=0.5), make_head("kumaraswamy", D),
-                   make_head("categorical", D, n_bins=5)))
+MIXTURE = Mixture(
+    (make_head("gaussian", D, sigma_ini=0.5), make_head("kumaraswamy", D), make_head("categorical", D, n_bins=5))
+)
 
 
 def params(raw_selector, raws):
-    return {"selector": jax.nn.log_softmax(raw_selector, axis=-1),
-            "components": tuple(h.params(r) for h, r in zip(MIXTURE.heads, raws))}
+    return {
+        "selector": jax.nn.log_softmax(raw_selector, axis=-1),
+        "components": tuple(h.params(r) for h, r in zip(MIXTURE.heads, raws)),
+    }
 
 
 def test_component_terms_score_each_component_on_its_own_samples():
     """Each group's term is its own head with only that group online, on that component's own
     samples, and depends on that group alone; the selector's is log piH(i|s) online."""
     rng = np.random.default_rng(3)
-    raw = lambda: (jnp.asarray(rng.normal(size=(B, M)), jnp.float32),
-                   tuple(jnp.asarray(rng.normal(size=(B, h.raw_size())), jnp.float32) for h in MIXTURE.heads))
+    raw = lambda: (
+        jnp.asarray(rng.normal(size=(B, M)), jnp.float32),
+        tuple(jnp.asarray(rng.normal(size=(B, h.raw_size())), jnp.float32) for h in MIXTURE.heads),
+    )
     online, target = params(*raw()), params(*raw())
     actions = MIXTURE.sample_each(jax.random.key(0), target, n)  # [M, n, B, D]
     assert actions.shape == (M, n, B, D)
@@ -126,15 +132,21 @@ def test_posterior_of_uniform_kumaraswamy_against_a_gaussians_samples(dim):
     form of the part outside the box. With exact support every sample outside [-1, 1]^D is the
     Gaussian's (probability 1 - 0.6827^D: 0.32 at D = 1, 0.90 at D = 6); clipping every action
     into the Kumaraswamy's interval hands most of them to it."""
-    mixture = {s: Mixture((make_head("gaussian", dim), make_head("kumaraswamy", dim, bounded_support=s)))
-               for s in ("exact", "clip")}
+    mixture = {
+        s: Mixture((make_head("gaussian", dim), make_head("kumaraswamy", dim, bounded_support=s)))
+        for s in ("exact", "clip")
+    }
     states, samples = 64, 200
     rng = np.random.default_rng(dim)
     mean = rng.normal(0.0, 0.1, (states, dim))
     raw = np.concatenate([mean, np.zeros((states, dim))], -1).astype(np.float32)  # scale exactly 1 + 1e-6
-    target = {"selector": jnp.log(jnp.full((states, 2), 0.5)),
-              "components": (mixture["exact"].heads[0].params(jnp.asarray(raw)),
-                             mixture["exact"].heads[1].params(jnp.zeros((states, 2 * dim))))}
+    target = {
+        "selector": jnp.log(jnp.full((states, 2), 0.5)),
+        "components": (
+            mixture["exact"].heads[0].params(jnp.asarray(raw)),
+            mixture["exact"].heads[1].params(jnp.zeros((states, 2 * dim))),
+        ),
+    }
     actions = (mean + rng.normal(size=(samples, states, dim))).astype(np.float32)  # the Gaussian's samples
     gauss = stats.norm.logpdf(np.float64(actions), mean, 1.0 + 1e-6).sum(-1)  # [S, B]
     # The initial Kumaraswamy: both shapes 1 + 0.01 (the head's floor), near-uniform on the box.
@@ -161,10 +173,14 @@ def test_gradients_stay_finite_with_samples_outside_the_box(credit):
     far outside: the M-step loss and every gradient finite under either credit."""
     rng = np.random.default_rng(11)
     mixture = Mixture((make_head("gaussian", 6, sigma_ini=3.0), make_head("kumaraswamy", 6, c_ini=0.5)))
-    raw = lambda: (jnp.asarray(rng.normal(size=(B, 2)), jnp.float32),
-                   tuple(jnp.asarray(rng.normal(size=(B, h.raw_size())), jnp.float32) for h in mixture.heads))
-    online = {"selector": jax.nn.log_softmax(raw()[0]), "components": tuple(
-        h.params(r) for h, r in zip(mixture.heads, raw()[1]))}
+    raw = lambda: (
+        jnp.asarray(rng.normal(size=(B, 2)), jnp.float32),
+        tuple(jnp.asarray(rng.normal(size=(B, h.raw_size())), jnp.float32) for h in mixture.heads),
+    )
+    online = {
+        "selector": jax.nn.log_softmax(raw()[0]),
+        "components": tuple(h.params(r) for h, r in zip(mixture.heads, raw()[1])),
+    }
     target = jax.tree.map(lambda x: x + 0.01, online)
     mask = jnp.ones(B)
     bounds = {name: 1e-3 for name in mixture.group_names()}
@@ -197,9 +213,25 @@ def test_a_component_that_cannot_learn_does_not_take_the_gaussians_credit(frozen
     Kumaraswamy scoring every action clipped into its interval and credit by posterior share, the
     frozen head took almost all of it and the mixture acted at random."""
     run = tmp_path / "run"
-    args = ["train", "--env", "gym:toy_envs:ToySigns-v0", "--mixture", "gaussian:sigma_ini=1.0", FROZEN[frozen],
-            "--steps", "5000", "--out", str(run), "--no-progress", "--set", "eval_every=2500",
-            "--set", "eval_episodes=2", "--set", "action_repeat=1"]
+    args = [
+        "train",
+        "--env",
+        "gym:toy_envs:ToySigns-v0",
+        "--mixture",
+        "gaussian:sigma_ini=1.0",
+        FROZEN[frozen],
+        "--steps",
+        "5000",
+        "--out",
+        str(run),
+        "--no-progress",
+        "--set",
+        "eval_every=2500",
+        "--set",
+        "eval_episodes=2",
+        "--set",
+        "action_repeat=1",
+    ]
     for item in TINY + ["mpo.num_samples=8"]:
         args += ["--set", item]
     assert main(args) == 0
@@ -220,8 +252,11 @@ def test_a_run_saved_before_the_credit_options_reads_back_as_it_trained():
 
     from hmp.config import RunConfig, from_saved, to_dict
     from hmp.presets import preset
+
     record = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper-figures" / "record.json"
-    saved = json.loads(json.loads(record.read_text())["files"]["fig4-cheetah/dmc-cheetah-run/hmp-nkcd/seed_0/config.json"])
+    saved = json.loads(
+        json.loads(record.read_text())["files"]["fig4-cheetah/dmc-cheetah-run/hmp-nkcd/seed_0/config.json"]
+    )
     assert "credit" not in saved["run"]["agent"]
     old = from_saved(saved["run"])
     assert (old.agent.credit, old.agent.bounded_support) == ("mixture", "clip")

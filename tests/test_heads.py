@@ -11,6 +11,7 @@ is 6e-8, so a log-density of size L carries ~1e-7 L absolute error).
 Speed: on CPU every new array shape costs an XLA compilation, so each head is driven through one
 jitted ``evaluate`` (and one jitted ``sample``) at fixed shapes, shared by all tests and seeds.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,8 +23,15 @@ import numpy as np
 import pytest
 from scipy import integrate, special, stats
 
-from hmp.heads import (DELTA, DISCRETE_DENSITIES, CategoricalHead, DiscreteGaussianHead, GaussianHead,
-                       KumaraswamyHead, make_head)
+from hmp.heads import (
+    DELTA,
+    DISCRETE_DENSITIES,
+    CategoricalHead,
+    DiscreteGaussianHead,
+    GaussianHead,
+    KumaraswamyHead,
+    make_head,
+)
 from hmp.heads.base import pseudo_log_density, sample_categorical
 
 LN2 = np.log(2.0)
@@ -75,11 +83,18 @@ def evaluate(head, raw, raw_q, actions, pool, key, raw_sample):
     tests look at (one compilation per head: sampling compiles slowly on CPU)."""
     p, q = head.params(raw), head.params(raw_q)
     mode = head.mode(p)
-    out = {"p": p, "log_prob": head.log_prob(p, actions), "kl": head.kl(p, q), "kl_self": head.kl(p, p),
-           "mode": mode, "mean": head.mean(p), "log_prob_mode": head.log_prob(p, mode),
-           "pool": head.log_prob(p, pool),
-           "pool_grad": jax.grad(lambda p_: jnp.sum(head.log_prob(p_, pool)))(p),
-           "sample": head.sample(key, head.params(raw_sample))}
+    out = {
+        "p": p,
+        "log_prob": head.log_prob(p, actions),
+        "kl": head.kl(p, q),
+        "kl_self": head.kl(p, p),
+        "mode": mode,
+        "mean": head.mean(p),
+        "log_prob_mode": head.log_prob(p, mode),
+        "pool": head.log_prob(p, pool),
+        "pool_grad": jax.grad(lambda p_: jnp.sum(head.log_prob(p_, pool)))(p),
+        "sample": head.sample(key, head.params(raw_sample)),
+    }
     if hasattr(head, "bin_log_probs"):
         out["bins"] = head.bin_log_probs(p)
     return out
@@ -98,9 +113,12 @@ def run(head, raw=None, raw_q=None, actions=None, pool=None, rng_key=None, raw_s
     actions = np.zeros((N_ACT, N_STATE, dim)) if actions is None else actions
     pool = np.zeros((N_POOL, N_STATE, dim)) if pool is None else np.broadcast_to(pool, (N_POOL, N_STATE, dim))
     raw_sample = np.zeros((N_SAMPLE, size)) if raw_sample is None else raw_sample
-    out = evaluate(head, *(jnp.asarray(x, jnp.float32) for x in (raw, raw_q, actions, pool)),
-                   key(0) if rng_key is None else rng_key,
-                   jnp.asarray(raw_sample, jnp.float32))
+    out = evaluate(
+        head,
+        *(jnp.asarray(x, jnp.float32) for x in (raw, raw_q, actions, pool)),
+        key(0) if rng_key is None else rng_key,
+        jnp.asarray(raw_sample, jnp.float32),
+    )
     return jax.tree.map(lambda x: np.asarray(x, np.float64), out)
 
 
@@ -136,8 +154,10 @@ def ref_params(kind, kw, raw, dim):
     if kind == "gaussian":
         return {"mean": raw[..., :dim], "scale": softplus(raw[..., dim:]) * kw["sigma_ini"] / LN2 + 1e-6}
     if kind == "kumaraswamy":
-        return {"a": softplus(raw[..., :dim]) * kw["c_ini"] / LN2 + 1e-2,
-                "b": softplus(raw[..., dim:]) * kw["c_ini"] / LN2 + 1e-2}
+        return {
+            "a": softplus(raw[..., :dim]) * kw["c_ini"] / LN2 + 1e-2,
+            "b": softplus(raw[..., dim:]) * kw["c_ini"] / LN2 + 1e-2,
+        }
     if kind == "categorical":
         log_probs = special.log_softmax(raw.reshape(raw.shape[:-1] + (dim, kw["n_bins"])), axis=-1)
         return {"probs": np.exp(log_probs), "log_probs": log_probs}
@@ -207,28 +227,31 @@ def test_params_match_reference_and_start_at_initial_distribution(kind, kw, dim)
         np.testing.assert_allclose(zero["scale"], kw["sigma_ini"] + 1e-3, rtol=1e-5)
 
 
-@pytest.mark.parametrize("bad", [
-    lambda: make_head("categorical", 2, n_bins=1),
-    lambda: make_head("categorical", 2, n_bins=0),
-    lambda: make_head("categorical", 2, n_bins=2.5),
-    lambda: make_head("discrete_gaussian", 2, n_bins=1),
-    lambda: make_head("discrete_gaussian", 2, sigma_ini=0.0),
-    lambda: make_head("discrete_gaussian", 2, sigma_ini=-0.3),
-    lambda: make_head("gaussian", 2, sigma_ini=0.0),
-    lambda: make_head("gaussian", 2, sigma_ini=-1.0),
-    lambda: make_head("gaussian", 2, sigma_ini=float("nan")),
-    lambda: make_head("kumaraswamy", 2, c_ini=0.0),
-    lambda: make_head("kumaraswamy", 2, c_ini=-2.0),
-    lambda: KumaraswamyHead(1, c_ini=float("nan")),
-    lambda: CategoricalHead(3, n_bins=-4),
-    lambda: DiscreteGaussianHead(1, n_bins=5, sigma_ini=-1e-9),
-    lambda: GaussianHead(1, sigma_ini=-1e-9),
-    lambda: make_head("beta", 2),
-    lambda: make_head("categorical", 2, discrete_density="mass"),
-    lambda: make_head("discrete_gaussian", 2, discrete_density="Paper"),
-    lambda: CategoricalHead(3, n_bins=5, discrete_density="density"),
-    lambda: DiscreteGaussianHead(1, n_bins=5, discrete_density=""),
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        lambda: make_head("categorical", 2, n_bins=1),
+        lambda: make_head("categorical", 2, n_bins=0),
+        lambda: make_head("categorical", 2, n_bins=2.5),
+        lambda: make_head("discrete_gaussian", 2, n_bins=1),
+        lambda: make_head("discrete_gaussian", 2, sigma_ini=0.0),
+        lambda: make_head("discrete_gaussian", 2, sigma_ini=-0.3),
+        lambda: make_head("gaussian", 2, sigma_ini=0.0),
+        lambda: make_head("gaussian", 2, sigma_ini=-1.0),
+        lambda: make_head("gaussian", 2, sigma_ini=float("nan")),
+        lambda: make_head("kumaraswamy", 2, c_ini=0.0),
+        lambda: make_head("kumaraswamy", 2, c_ini=-2.0),
+        lambda: KumaraswamyHead(1, c_ini=float("nan")),
+        lambda: CategoricalHead(3, n_bins=-4),
+        lambda: DiscreteGaussianHead(1, n_bins=5, sigma_ini=-1e-9),
+        lambda: GaussianHead(1, sigma_ini=-1e-9),
+        lambda: make_head("beta", 2),
+        lambda: make_head("categorical", 2, discrete_density="mass"),
+        lambda: make_head("discrete_gaussian", 2, discrete_density="Paper"),
+        lambda: CategoricalHead(3, n_bins=5, discrete_density="density"),
+        lambda: DiscreteGaussianHead(1, n_bins=5, discrete_density=""),
+    ],
+)
 def test_invalid_hyperparameters_raise(bad):
     with pytest.raises(ValueError):
         bad()
@@ -317,8 +340,9 @@ def test_gaussian_sample_distribution_and_executed_mean(kind, kw, dim):
         if seed == 1:
             assert p_low[0] + p_high[0] > 0.4 and (x[:, 0] > 1.0).mean() > 0.3  # beyond the bounds occur
         # E[clip(X, -1, 1)] in closed form, against head.mean() and the average of clipped samples.
-        executed = (-p_low + p_high + m * (stats.norm.cdf(beta) - p_low)
-                    + s * (stats.norm.pdf(alpha) - stats.norm.pdf(beta)))
+        executed = (
+            -p_low + p_high + m * (stats.norm.cdf(beta) - p_low) + s * (stats.norm.pdf(alpha) - stats.norm.pdf(beta))
+        )
         got = run(head, np.broadcast_to(raw, (N_STATE, raw.size)))["mean"]  # [8, D], every row the same
         np.testing.assert_allclose(got, np.broadcast_to(executed, got.shape), rtol=1e-5, atol=1e-6)
         clipped = np.clip(x, -1.0, 1.0)
@@ -398,11 +422,12 @@ def test_log_prob_matches_reference(kind, kw, dim):
         got = run(head, raw, actions=actions)["log_prob"]
         assert got.shape == (N_ACT, N_STATE)
         # Gaussian: z^2 / 2 reaches ~1e4 for the narrowest draws; float32 relative error 6e-8.
-        np.testing.assert_allclose(got, ref_log_prob(kind, ref_params(kind, kw, raw, dim), actions),
-                                   rtol=2e-6, atol=2e-5)
+        np.testing.assert_allclose(
+            got, ref_log_prob(kind, ref_params(kind, kw, raw, dim), actions), rtol=2e-6, atol=2e-5
+        )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def legendre(n):
     return np.polynomial.legendre.leggauss(n)  # seconds for n = 512: compute once
 
@@ -485,8 +510,9 @@ def test_pseudo_density_inside_a_ball_is_eq9(kind, kw, dim, density):
         per_dim = special.logsumexp(np.where(inside, np.broadcast_to(ref["log_probs"], inside.shape), -np.inf), -1)
         got = run(head, raw, actions=actions)["log_prob"]
         np.testing.assert_allclose(got, (per_dim - LOG_NORMALISER[density]).sum(-1), rtol=1e-6, atol=1e-5)
-        np.testing.assert_allclose(got, (pick(ref["log_probs"], k) - LOG_NORMALISER[density]).sum(-1),
-                                   rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(
+            got, (pick(ref["log_probs"], k) - LOG_NORMALISER[density]).sum(-1), rtol=1e-6, atol=1e-5
+        )
         if density == "paper":  # a bin's mass: never above 1
             assert np.all(got <= 1e-6)
 
@@ -506,8 +532,9 @@ def test_pseudo_density_outside_every_ball_takes_the_nearest_ball(kind, kw, dim,
         nearest = np.argmin(np.abs(np.float64(actions)[..., None] - c), axis=-1)
         ref = ref_params(kind, kw, raw, dim)
         got = run(head, raw, actions=actions)["log_prob"]
-        np.testing.assert_allclose(got, (pick(ref["log_probs"], nearest) - LOG_NORMALISER[density]).sum(-1),
-                                   rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(
+            got, (pick(ref["log_probs"], nearest) - LOG_NORMALISER[density]).sum(-1), rtol=1e-6, atol=1e-5
+        )
         # Out-of-bounds actions score as their bound's ball (mapped into the support).
         inside_box = np.where(np.abs(actions) > 1, np.sign(actions), actions).astype(np.float32)
         np.testing.assert_allclose(got, run(head, raw, actions=inside_box)["log_prob"], rtol=1e-6, atol=1e-6)
@@ -617,9 +644,13 @@ def test_eq9_pseudo_density_brute_force(kind, n_bins, dim):
             logits = np.float64(params["logits"])
             probs = np.exp(logits - logits.max(-1, keepdims=True))
         else:
-            params = {"mean": rng.uniform(-1.5, 1.5, (n_states, dim)).astype(np.float32),
-                      "scale": rng.uniform(0.25, 2.0, (n_states, dim)).astype(np.float32)}
-            energy = -(c - np.float64(params["mean"])[..., None]) ** 2 / (2 * np.float64(params["scale"])[..., None] ** 2)
+            params = {
+                "mean": rng.uniform(-1.5, 1.5, (n_states, dim)).astype(np.float32),
+                "scale": rng.uniform(0.25, 2.0, (n_states, dim)).astype(np.float32),
+            }
+            energy = -((c - np.float64(params["mean"])[..., None]) ** 2) / (
+                2 * np.float64(params["scale"])[..., None] ** 2
+            )
             probs = np.exp(energy - energy.max(-1, keepdims=True))
         probs /= probs.sum(-1, keepdims=True)  # [S, D, K]
         actions = eq9_coordinates(rng, n_bins, n_actions * n_states * dim).reshape(n_actions, n_states, dim)
@@ -660,7 +691,7 @@ def test_eq9_gradient_counts_the_picked_bins(n_bins):
     np.testing.assert_array_equal(np.asarray(grad), counts)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def producible_coordinates():
     """Action coordinates any head can produce: samples of every case with extreme and ordinary
     parameters (unbounded Gaussians, Kumaraswamy at the clip points, bin values), plus the bounds."""
@@ -687,8 +718,9 @@ def test_every_head_scores_every_producible_action_safely(kind, kw, dim):
     coords = producible_coordinates()
     rng = np.random.default_rng(13)
     ends = coords[np.abs(coords) > 0.999]
-    pool = np.concatenate([rng.choice(coords, (N_POOL // 2, N_STATE, dim)),
-                           rng.choice(ends, (N_POOL - N_POOL // 2, N_STATE, dim))])
+    pool = np.concatenate(
+        [rng.choice(coords, (N_POOL // 2, N_STATE, dim)), rng.choice(ends, (N_POOL - N_POOL // 2, N_STATE, dim))]
+    )
     head = make_head(kind, dim, **kw)
     raw = rng.normal(0.0, 4.0, (N_STATE, head.raw_size()))
     raw[:2], raw[2:4] = -30.0, 30.0
@@ -720,13 +752,16 @@ def test_kumaraswamy_outside_its_support_against_the_exact_value(dim):
     a, b = (softplus(raw[:, :dim]) / LN2 + 1e-2, softplus(raw[:, dim:]) / LN2 + 1e-2)
 
     def density(action):  # x as the float32 head clips it (at 1 - 1e-6 float32 and float64 differ by 1%)
-        x = np.float64(np.clip((np.float32(action) + np.float32(1)) / np.float32(2), np.float32(KUMA_EPS),
-                               np.float32(1 - KUMA_EPS)))
+        x = np.float64(
+            np.clip(
+                (np.float32(action) + np.float32(1)) / np.float32(2), np.float32(KUMA_EPS), np.float32(1 - KUMA_EPS)
+            )
+        )
         return (np.log(a * b) + (a - 1) * np.log(x) + (b - 1) * np.log1p(-(x**a)) - LN2).sum(-1)
 
     got = run(head, raw, pool=actions)["pool"]
     assert np.all(got[: N_POOL // 2] == -np.inf)
-    np.testing.assert_allclose(got[N_POOL // 2:], density(actions[N_POOL // 2:]), rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(got[N_POOL // 2 :], density(actions[N_POOL // 2 :]), rtol=1e-4, atol=1e-3)
     got_clip = run(clipped, raw, pool=actions)["pool"]
     np.testing.assert_allclose(got_clip, density(actions), rtol=1e-4, atol=1e-3)
 
@@ -760,8 +795,10 @@ def test_kl_of_one_group_equals_the_full_kl(kind, kw, dim):
         p = head.params(jnp.asarray(draw_raw(kind, head, rng)))
         other = head.params(jnp.asarray(draw_raw(kind, head, rng)))
         for group in head.groups:
+
             def kl(value, group_hint):
                 return head.kl(p, dict(p, **{group: value}), group_hint)
+
             got, want = kl(other[group], group), kl(other[group], None)
             assert got.shape == want.shape == (N_STATE, dim)
             np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-6)
@@ -773,6 +810,7 @@ def test_kumaraswamy_kl_of_b_alone_keeps_its_precision_for_small_changes():
     """The KL of a change in b alone, against the same quadrature rule in float64: a change of 1%
     (a KL of ~5e-5) keeps 3 significant digits where the difference of two logs keeps none."""
     from hmp.heads.kumaraswamy import _NODES, _WEIGHTS
+
     rng = np.random.default_rng(5)
     head = make_head("kumaraswamy", 1)
     a, b_p = rng.uniform(0.5, 3.0, (2, 500, 1))
@@ -795,15 +833,19 @@ def test_gaussian_kl_matches_closed_form_and_monte_carlo(kind, kw, dim):
         got = run(head, raw, raw_q)["kl"]
         assert got.shape == (N_STATE, dim)
         rp, rq = ref_params(kind, kw, raw, dim), ref_params(kind, kw, raw_q, dim)
-        closed = (np.log(rq["scale"] / rp["scale"])
-                  + (rp["scale"] ** 2 + (rp["mean"] - rq["mean"]) ** 2) / (2 * rq["scale"] ** 2) - 0.5)  # [8, D]
+        closed = (
+            np.log(rq["scale"] / rp["scale"])
+            + (rp["scale"] ** 2 + (rp["mean"] - rq["mean"]) ** 2) / (2 * rq["scale"] ** 2)
+            - 0.5
+        )  # [8, D]
         np.testing.assert_allclose(got, closed, rtol=1e-4, atol=1e-6)
         # Monte-Carlo with samples from p (the unclipped normal): the direction is KL(p || q), per
         # dimension, and the dimensions' sum is the KL of the whole (factorised) distribution.
         n = 100_000
         x = rp["mean"] + rp["scale"] * rng.standard_normal((n,) + rp["mean"].shape)
-        ratio = (stats.norm.logpdf(x, rp["mean"], rp["scale"])
-                 - stats.norm.logpdf(x, rq["mean"], rq["scale"]))  # [n, 8, D]
+        ratio = stats.norm.logpdf(x, rp["mean"], rp["scale"]) - stats.norm.logpdf(
+            x, rq["mean"], rq["scale"]
+        )  # [n, 8, D]
         se = ratio.std(0) / np.sqrt(n)
         assert np.all(np.abs(got - ratio.mean(0)) < 5 * se), (got, ratio.mean(0), se)
         total = ref_log_prob(kind, rp, x) - ref_log_prob(kind, rq, x)  # [n, 8]
@@ -870,18 +912,25 @@ def test_kumaraswamy_kl_small_shapes():
     kind, kw, dim = CASES[2]
     assert (kind, dim) == ("kumaraswamy", 1)
     head = make_head(kind, dim, **kw)
-    pairs = np.array([  # (a_p, b_p, a_q, b_q)
-        (0.2, 1.0, 0.3, 1.0),  # power law x^a: KL = log(a_p / a_q) - 1 + a_q / a_p = 0.0945
-        (0.1, 0.1, 0.15, 0.12),
-        (0.3, 0.5, 0.5, 0.4),
-        (2.0, 0.2, 2.5, 0.25),
-        (0.25, 2.0, 0.3, 3.0),
-    ] + [(1.0, 1.0, 1.5, 1.5)] * 3)  # padding to 8 states
+    pairs = np.array(
+        [  # (a_p, b_p, a_q, b_q)
+            (0.2, 1.0, 0.3, 1.0),  # power law x^a: KL = log(a_p / a_q) - 1 + a_q / a_p = 0.0945
+            (0.1, 0.1, 0.15, 0.12),
+            (0.3, 0.5, 0.5, 0.4),
+            (2.0, 0.2, 2.5, 0.25),
+            (0.25, 2.0, 0.3, 3.0),
+        ]
+        + [(1.0, 1.0, 1.5, 1.5)] * 3
+    )  # padding to 8 states
     to_raw = lambda v: inverse_scaled_softplus(v, kw["c_ini"], 1e-2)
     got = run(head, to_raw(pairs[:, :2]), to_raw(pairs[:, 2:]))["kl"][:5]  # [5, D = 1]
     assert got.shape == (5, 1)
-    mc, se = kuma_monte_carlo_kl(np.random.default_rng(0), {"a": pairs[:5, :1], "b": pairs[:5, 1:2]},
-                                 {"a": pairs[:5, 2:3], "b": pairs[:5, 3:4]}, 200_000)
+    mc, se = kuma_monte_carlo_kl(
+        np.random.default_rng(0),
+        {"a": pairs[:5, :1], "b": pairs[:5, 1:2]},
+        {"a": pairs[:5, 2:3], "b": pairs[:5, 3:4]},
+        200_000,
+    )
     power_law = np.log(0.2 / 0.3) - 1.0 + 0.3 / 0.2
     assert abs(mc[0, 0] - power_law) < 5 * se[0, 0]  # the reference itself
     assert np.all(got >= 0.0), got
@@ -967,8 +1016,9 @@ def test_median_splits_the_executed_actions_mass_in_half(kind, kw, dim):
     elif kind == "gaussian":
         np.testing.assert_allclose(got, np.clip(np.float64(p["mean"]), -1, 1), rtol=1e-6)
     else:
-        log_probs = np.float64(head.bin_log_probs(p) if kind == "discrete_gaussian" else
-                               jax.nn.log_softmax(p["logits"], axis=-1))
+        log_probs = np.float64(
+            head.bin_log_probs(p) if kind == "discrete_gaussian" else jax.nn.log_softmax(p["logits"], axis=-1)
+        )
         cdf = np.cumsum(np.exp(log_probs), -1)
         want = centres(kw["n_bins"])[np.minimum((cdf < 0.5).sum(-1), kw["n_bins"] - 1)]
         np.testing.assert_allclose(got, want, atol=1e-6)

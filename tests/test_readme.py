@@ -13,10 +13,11 @@ what would take minutes or hours replaced by the same command's checks:
   (*.toml) up to its figures: the study file read against its runs or record.
 
 Python blocks run as they stand, in that folder, with the tests' tiny network sizes added to any
-``hmp.cli.main(["train", ...])`` they make. Lines with placeholders (``<domain>``, ``...``) are
+``hmp.train(...)`` or ``hmp.cli.main(["train", ...])`` they make. Lines with placeholders (``<domain>``, ``...``) are
 templates, not run (a test keeps them few); other programs (pip, python benchmarks/) are not run,
 but examples/run_exported_policy.py is, as the README calls it.
 """
+
 from __future__ import annotations
 
 import re
@@ -31,7 +32,7 @@ import pytest
 import hmp.analysis.study
 import hmp.cli
 from conftest import TINY
-from hmp import sweep
+from hmp import sweep, training
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
@@ -40,8 +41,11 @@ EXAMPLE = REPO / "examples" / "run_exported_policy.py"
 
 
 def blocks(language: str) -> list[str]:
-    return [block for document in DOCUMENTS
-            for block in re.findall(rf"^```{language}\n(.*?)^```", document.read_text(), flags=re.S | re.M)]
+    return [
+        block
+        for document in DOCUMENTS
+        for block in re.findall(rf"^```{language}\n(.*?)^```", document.read_text(), flags=re.S | re.M)
+    ]
 
 
 def command_lines() -> list[list[str]]:
@@ -68,8 +72,9 @@ def is_template(words: list[str]) -> bool:
 
 
 # Each distinct command line once: the README's quick start repeats some of docs/USAGE.md's.
-HMP = list({shlex.join(words): words for words in command_lines()
-            if split_environment(list(words))[1][:1] == ["hmp"]}.values())
+HMP = list(
+    {shlex.join(words): words for words in command_lines() if split_environment(list(words))[1][:1] == ["hmp"]}.values()
+)
 RUNNABLE = [words for words in HMP if not is_template(words)]
 
 
@@ -105,6 +110,7 @@ def run_command(words: list[str], monkeypatch) -> int:
 def read_study_only(study_file, out, *, runs=None, **kwargs):
     """write_study up to its figures: the record restored and the study file read against it."""
     from hmp.analysis.record import restore
+
     if runs is not None and Path(runs).is_file():
         restore(runs, Path("restored"))
         runs = Path("restored")
@@ -141,7 +147,7 @@ def test_readme_runs_the_exported_policy_example(scratch, monkeypatch):
 
 @pytest.mark.parametrize("block", blocks("python"), ids=lambda b: b.splitlines()[-1][:60])
 def test_readme_python_block(block, scratch, monkeypatch):
-    main, statuses = hmp.cli.main, []
+    main, train, statuses = hmp.cli.main, training.train, []
 
     def tiny_main(argv):
         if argv[:1] == ["train"]:
@@ -149,7 +155,13 @@ def test_readme_python_block(block, scratch, monkeypatch):
         statuses.append(main(argv))
         return statuses[-1]
 
+    def tiny_train(*args, **kwargs):  # hmp.train, and hmp.cli.main's train
+        if kwargs.get("resume") is None:
+            kwargs["sets"] = [*TINY, "eval_episodes=1", *kwargs.get("sets", ())]
+        return train(*args, **kwargs)
+
     monkeypatch.setattr(hmp.cli, "main", tiny_main)
+    monkeypatch.setattr(training, "train", tiny_train)
     try:
         exec(compile(block, "a documented example", "exec"), {"__name__": "__main__"})
     except SystemExit as exit_:

@@ -6,6 +6,7 @@ tests/update_oracle.py with the package at the commit it names. A change meant o
 update faster must reproduce them to float32 rounding; a change of the math must rewrite the file
 (from the new code) in the same commit and say why.
 """
+
 from __future__ import annotations
 
 import json

@@ -11,6 +11,7 @@ The inputs: a learner initialised from a fixed key, its online policy moved off 
 noise (so that every KL and its gradient is non-zero), and a batch [T, B] of random transitions
 whose actions come from every component (inside the box, at its ends, and beyond it).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,11 @@ from hmp.presets import PRESETS, preset
 
 OBS_DIM, ACTION_DIM, T, B = 5, 4, 3, 6
 # (preset, --set overrides): every preset under the default credit, and the mixtures under Eq. 8's.
-CASES = [(name, ()) for name in PRESETS] + [("hmp-random:seed=3,k=5", ())] + [
-    (name, ("agent.credit=mixture",)) for name in ("hmp-nkcd", "hmp-nc", "rhpo")]
+CASES = (
+    [(name, ()) for name in PRESETS]
+    + [("hmp-random:seed=3,k=5", ())]
+    + [(name, ("agent.credit=mixture",)) for name in ("hmp-nkcd", "hmp-nc", "rhpo")]
+)
 
 
 def case_name(name: str, overrides: tuple) -> str:
@@ -44,14 +48,21 @@ def fixed_inputs(name: str, overrides: tuple):
     state = learner.init(jax.random.PRNGKey(0), OBS_DIM)
     rng = np.random.default_rng(0)
     # Online parameters off the target: each leaf moved by 5% of its own scale (at least 1e-3).
-    policy = jax.tree.map(lambda x: x + rng.normal(0.0, 0.05, x.shape).astype(np.float32)
-                          * max(float(np.std(x)), 1e-3 / 0.05), state.policy)
+    policy = jax.tree.map(
+        lambda x: x + rng.normal(0.0, 0.05, x.shape).astype(np.float32) * max(float(np.std(x)), 1e-3 / 0.05),
+        state.policy,
+    )
     actions = rng.choice([-1.0, 1.0, 0.0], (T, B, ACTION_DIM)) * rng.uniform(0.2, 1.6, (T, B, ACTION_DIM))
     actions[0, 0] = 1.0  # exactly at an end, as a bang-bang head acts
-    batch = {"obs": rng.normal(size=(T, B, OBS_DIM)), "next_obs": rng.normal(size=(T, B, OBS_DIM)),
-             "action": actions, "reward": rng.uniform(size=(T, B)), "discount": np.ones((T, B)),
-             "end": (rng.uniform(size=(T, B)) < 0.2).astype(np.float64),
-             "behaviour_log_prob": rng.normal(-2.0, 1.0, (T, B))}
+    batch = {
+        "obs": rng.normal(size=(T, B, OBS_DIM)),
+        "next_obs": rng.normal(size=(T, B, OBS_DIM)),
+        "action": actions,
+        "reward": rng.uniform(size=(T, B)),
+        "discount": np.ones((T, B)),
+        "end": (rng.uniform(size=(T, B)) < 0.2).astype(np.float64),
+        "behaviour_log_prob": rng.normal(-2.0, 1.0, (T, B)),
+    }
     batch = {k: jnp.asarray(v, jnp.float32) for k, v in batch.items()}
     return learner, state, policy, batch
 
@@ -63,10 +74,15 @@ def fingerprint(name: str, overrides: tuple = ()) -> dict:
     learner, state, policy, batch = fixed_inputs(name, overrides)
     trainable = (policy, state.critic, state.duals)
     (total, metrics), grads = jax.jit(jax.value_and_grad(learner._loss, has_aux=True))(
-        trainable, state, batch, jax.random.PRNGKey(1))
-    out = {"total": float(total), "policy_loss": float(metrics.policy_loss),
-           "critic_loss": float(metrics.critic_loss), "temperature": float(metrics.temperature),
-           "responsibility": np.asarray(metrics.responsibility).tolist()}
+        trainable, state, batch, jax.random.PRNGKey(1)
+    )
+    out = {
+        "total": float(total),
+        "policy_loss": float(metrics.policy_loss),
+        "critic_loss": float(metrics.critic_loss),
+        "temperature": float(metrics.temperature),
+        "responsibility": np.asarray(metrics.responsibility).tolist(),
+    }
     out |= {f"kl/{k}": float(v) for k, v in metrics.kl.items()}
     out |= {f"multiplier/{k}": float(v) for k, v in metrics.multiplier.items()}
     for path, leaf in jax.tree_util.tree_leaves_with_path(grads):
@@ -82,9 +98,12 @@ def main() -> None:
     parser.add_argument("--write", required=True, help="JSON file to write the fingerprints to")
     args = parser.parse_args()
     import subprocess
+
     import hmp
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(hmp.__file__).parent, capture_output=True,
-                            text=True).stdout.strip()
+
+    commit = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=Path(hmp.__file__).parent, capture_output=True, text=True
+    ).stdout.strip()
     result = {"commit": commit, "cases": {case_name(n, o): fingerprint(n, o) for n, o in CASES}}
     Path(args.write).parent.mkdir(parents=True, exist_ok=True)
     Path(args.write).write_text(json.dumps(result, indent=1))

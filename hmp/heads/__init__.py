@@ -6,6 +6,7 @@ fields are hyperparameters taken by name from the head's config (HeadConfig's fi
 agent-wide ``discrete_density`` and ``bounded_support``). A new kind is one module defining such a
 class (its groups, with the constraint each uses, are its own) and ``register_head``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -17,23 +18,41 @@ from hmp.heads.discrete_gaussian import DiscreteGaussianHead
 from hmp.heads.gaussian import GaussianHead
 from hmp.heads.kumaraswamy import KumaraswamyHead
 
-HEADS: dict[str, type] = {"gaussian": GaussianHead, "kumaraswamy": KumaraswamyHead, "categorical": CategoricalHead,
-                          "discrete_gaussian": DiscreteGaussianHead, "deterministic": DeterministicHead}
+HEADS: dict[str, type] = {
+    "gaussian": GaussianHead,
+    "kumaraswamy": KumaraswamyHead,
+    "categorical": CategoricalHead,
+    "discrete_gaussian": DiscreteGaussianHead,
+    "deterministic": DeterministicHead,
+}
 
 # What a head's config offers every kind (HeadConfig's hyperparameters and the agent-wide scoring
 # options); a kind takes those it has fields for.
 SHARED_HYPERPARAMETERS = {"sigma_ini", "c_ini", "n_bins", "discrete_density", "bounded_support"}
 
-__all__ = ["BOUNDED_SUPPORTS", "DELTA", "DISCRETE_DENSITIES", "HEADS", "CategoricalHead", "Constraint",
-           "DeterministicHead", "DiscreteGaussianHead", "GaussianHead", "Head", "KumaraswamyHead", "make_head",
-           "register_head"]
+__all__ = [
+    "BOUNDED_SUPPORTS",
+    "DELTA",
+    "DISCRETE_DENSITIES",
+    "HEADS",
+    "CategoricalHead",
+    "Constraint",
+    "DeterministicHead",
+    "DiscreteGaussianHead",
+    "GaussianHead",
+    "Head",
+    "KumaraswamyHead",
+    "make_head",
+    "register_head",
+]
 
 
 def register_head(kind: str, head_class: type) -> None:
     """Make ``kind`` a head kind built by ``head_class`` (see the module docstring)."""
     if not (dataclasses.is_dataclass(head_class) and dataclasses.fields(head_class)[0].name == "action_dim"):
-        raise TypeError(f"head kind {kind!r}: {head_class.__name__} must be a dataclass whose first field is "
-                        "action_dim")
+        raise TypeError(
+            f"head kind {kind!r}: {head_class.__name__} must be a dataclass whose first field is action_dim"
+        )
     HEADS[kind] = head_class
 
 

@@ -9,9 +9,11 @@ and Retrace ratios come from the whole mixture: discrete heads map an action int
 (paper Eq. 9); a bounded continuous head gives density 0 (log -inf) outside [-1, 1]^D
 (docs/ALGORITHM.md, "Actions, supports and densities").
 """
+
 from __future__ import annotations
 
-from typing import ClassVar, Mapping, NamedTuple, Protocol
+from collections.abc import Mapping
+from typing import ClassVar, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +27,7 @@ class Constraint(NamedTuple):
 
     epsilon: str
     init_multiplier: str = "init_multiplier"
+
 
 # Radius of the ball around each bin value inside which an action takes that bin's mass (paper Eq. 9).
 DELTA = 0.1
@@ -127,8 +130,9 @@ def pseudo_log_density(log_probs: jax.Array, action: jax.Array, density: str = "
     # gradient is a scatter of [N, B, D] rather than a product of [N, B, D, K] (about 20x faster on
     # XLA:CPU at ANYmal's 12 dimensions).
     shape = jnp.broadcast_shapes(log_probs.shape[:-1], index.shape)  # [..., D]
-    picked = jnp.take_along_axis(jnp.broadcast_to(log_probs, shape + (n_bins,)),
-                                 jnp.broadcast_to(index, shape)[..., None], axis=-1)[..., 0]  # [..., D]
+    picked = jnp.take_along_axis(
+        jnp.broadcast_to(log_probs, shape + (n_bins,)), jnp.broadcast_to(index, shape)[..., None], axis=-1
+    )[..., 0]  # [..., D]
     if density == "ball":
         picked = picked - jnp.log(2.0 * DELTA)
     return jnp.sum(picked, axis=-1)

@@ -1,4 +1,5 @@
 """Categorical head: independent bins per action dimension (n_bins = 2 is bang-bang)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -6,8 +7,17 @@ from typing import ClassVar
 
 import jax
 
-from hmp.heads.base import (Constraint, Params, categorical_kl, check_density, mean_bins, median_bins, mode_bins, pseudo_log_density,
-                            sample_bins)
+from hmp.heads.base import (
+    Constraint,
+    Params,
+    categorical_kl,
+    check_density,
+    mean_bins,
+    median_bins,
+    mode_bins,
+    pseudo_log_density,
+    sample_bins,
+)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,5 @@
 """Deterministic head (the DDPG actor): a bounded action mu(s) with fixed Gaussian exploration noise."""
+
 from __future__ import annotations
 
 import dataclasses

@@ -1,4 +1,5 @@
 """Discrete Gaussian head: a categorical over bins whose probabilities come from a Gaussian."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -7,8 +8,19 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from hmp.heads.base import (Constraint, Params, bin_centres, categorical_kl, check_density, mean_bins, median_bins, mode_bins,
-                            pseudo_log_density, sample_bins, scaled_softplus)
+from hmp.heads.base import (
+    Constraint,
+    Params,
+    bin_centres,
+    categorical_kl,
+    check_density,
+    mean_bins,
+    median_bins,
+    mode_bins,
+    pseudo_log_density,
+    sample_bins,
+    scaled_softplus,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,8 +35,10 @@ class DiscreteGaussianHead:
     sigma_ini: float = 1.0
     discrete_density: str = "paper"  # base.DISCRETE_DENSITIES
     # Five coarse bins need a looser scale bound than the Gaussian's to sharpen at all.
-    groups: ClassVar[dict[str, Constraint]] = {"mean": Constraint("epsilon_mean"),
-                                               "scale": Constraint("epsilon_discrete_scale", "init_scale_multiplier")}
+    groups: ClassVar[dict[str, Constraint]] = {
+        "mean": Constraint("epsilon_mean"),
+        "scale": Constraint("epsilon_discrete_scale", "init_scale_multiplier"),
+    }
 
     def __post_init__(self):
         if not (isinstance(self.n_bins, int) and self.n_bins >= 2):

@@ -1,4 +1,5 @@
 """Diagonal Gaussian head (the MPO policy), sigma_ini sets the initial scale."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,8 +24,10 @@ class GaussianHead:
 
     action_dim: int
     sigma_ini: float = 1.0
-    groups: ClassVar[dict[str, Constraint]] = {"mean": Constraint("epsilon_mean"),
-                                               "scale": Constraint("epsilon_scale", "init_scale_multiplier")}
+    groups: ClassVar[dict[str, Constraint]] = {
+        "mean": Constraint("epsilon_mean"),
+        "scale": Constraint("epsilon_scale", "init_scale_multiplier"),
+    }
 
     def __post_init__(self):
         if not self.sigma_ini > 0:

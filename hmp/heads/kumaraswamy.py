@@ -6,6 +6,7 @@ with x_u = F_p^{-1}(u), computed per dimension by Gauss-Legendre quadrature in u
 and differentiable; evaluated in log space so that small shapes stay exact; tested against a
 large Monte-Carlo estimate).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -42,8 +43,11 @@ def _log_density_unit(a: jax.Array, b: jax.Array, x: jax.Array) -> jax.Array:
 def _log1mexp(z: jax.Array) -> jax.Array:
     """log(1 - exp(z)) for z < 0, stable at both ends (double where keeps gradients finite)."""
     near_zero = z > -0.6931
-    return jnp.where(near_zero, jnp.log(-jnp.expm1(jnp.where(near_zero, z, -1.0))),
-                     jnp.log1p(-jnp.exp(jnp.where(near_zero, -1.0, z))))
+    return jnp.where(
+        near_zero,
+        jnp.log(-jnp.expm1(jnp.where(near_zero, z, -1.0))),
+        jnp.log1p(-jnp.exp(jnp.where(near_zero, -1.0, z))),
+    )
 
 
 def _inverse_cdf(a: jax.Array, b: jax.Array, u: jax.Array) -> jax.Array:
@@ -104,8 +108,11 @@ class KumaraswamyHead:
     def mean(self, params: Params) -> jax.Array:
         # E[x] = b B(1 + 1/a, b), mapped onto [-1, 1].
         a, b = params["a"], params["b"]
-        log_beta = jax.scipy.special.gammaln(1.0 + 1.0 / a) + jax.scipy.special.gammaln(b) \
+        log_beta = (
+            jax.scipy.special.gammaln(1.0 + 1.0 / a)
+            + jax.scipy.special.gammaln(b)
             - jax.scipy.special.gammaln(1.0 + 1.0 / a + b)
+        )
         return 2.0 * b * jnp.exp(log_beta) - 1.0
 
     def kl(self, p: Params, q: Params, group: str | None = None) -> jax.Array:
@@ -125,8 +132,7 @@ class KumaraswamyHead:
         log_x = _log1mexp(y) / a_p
         # log(1 - x^a_q); where e^y underflows, 1 - x^a_q = 1 - (1 - e^y)^(a_q/a_p) ~ (a_q/a_p) e^y.
         deep = y < -20.0
-        log_one_minus_xq = jnp.where(deep, jnp.log(a_q / a_p) + y,
-                                     _log1mexp(jnp.where(deep, -1.0, a_q * log_x)))
+        log_one_minus_xq = jnp.where(deep, jnp.log(a_q / a_p) + y, _log1mexp(jnp.where(deep, -1.0, a_q * log_x)))
         if group == "a":  # b_q = b_p: the log b terms cancel
             gap = jnp.log(a_p / a_q) + (a_p - a_q) * log_x + (b_p - 1.0) * (y - log_one_minus_xq)
             return gap @ _U_WEIGHTS  # [..., D]

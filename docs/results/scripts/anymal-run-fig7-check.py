@@ -18,6 +18,7 @@ substep early; this script needs the later environment (it reports the reward fa
 observes the state after the step, so its episodes differ a little from those the runs'
 evaluation saw.
 """
+
 from __future__ import annotations
 
 import sys
@@ -31,6 +32,20 @@ from hmp.evaluate import load_saved, run_episodes
 
 FACTORS = ("move", "upright", "steady", "effort", "limits")
 
+
+def recording(policy):
+    """``policy`` that also records, per step, the share of action dimensions at +-1 and the state."""
+    saturated, states = [], []
+
+    def recorded(params, obs, key, t):
+        action, component = policy(params, obs, key, t)
+        saturated.append(np.mean(np.abs(np.asarray(action)) >= 0.99))
+        states.append(obs)
+        return action, component
+
+    return recorded, saturated, states
+
+
 if len(sys.argv) != 2:
     sys.exit(__doc__)
 folder = Path(sys.argv[1])
@@ -40,24 +55,28 @@ for variant in sorted(p.name for p in folder.iterdir() if p.is_dir()):
         seed = int(run.name.removeprefix("seed_"))
         saved = load_saved(run, seed)
         actor, mixture, env = saved.actor, saved.mixture, saved.env
-        mode_policy, saturated, states = actor.make_policy("mode"), [], []
-
-        def recorded(params, obs, key, t):
-            action, component = mode_policy(params, obs, key, t)
-            saturated.append(np.mean(np.abs(np.asarray(action)) >= 0.99))
-            states.append(obs)
-            return action, component
+        recorded, saturated, states = recording(actor.make_policy("mode"))
 
         mode = run_episodes(env, recorded, saved.params, 5, mixture.num_components)
-        sampled = run_episodes(env, actor.make_policy("sample"), saved.params, 5, mixture.num_components,
-                               jax.random.PRNGKey(seed))
+        sampled = run_episodes(
+            env, actor.make_policy("sample"), saved.params, 5, mixture.num_components, jax.random.PRNGKey(seed)
+        )
         factors = " ".join(f"{mode.info['reward_' + name]:.3f}" for name in FACTORS)
-        print(f"{variant} seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
-              f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}")
-        print(f"  deterministic: factors {factors}; at +-1 {np.mean(saturated):.2f}; "
-              f"forward velocity {mode.info['forward_velocity']:.2f} m/s")
+        print(
+            f"{variant} seed {seed}: mode lengths {mode.lengths} returns {[round(r) for r in mode.returns]}; "
+            f"sampled lengths {sampled.lengths} returns {[round(r) for r in sampled.returns]}"
+        )
+        print(
+            f"  deterministic: factors {factors}; at +-1 {np.mean(saturated):.2f}; "
+            f"forward velocity {mode.info['forward_velocity']:.2f} m/s"
+        )
         components = saved.policy_net.apply(saved.params, jnp.asarray(np.stack(states)))["components"]  # [S, 12] each
-        print("  at those states: " + "; ".join(
-            f"{head.kind} {i} (sigma_ini {head.sigma_ini}) median scale {np.median(c['scale']):.3f}, "
-            f"mean beyond +-1 {np.mean(np.abs(np.asarray(c['mean'])) > 1):.2f}"
-            for i, (head, c) in enumerate(zip(saved.config.agent.components, components))), flush=True)
+        print(
+            "  at those states: "
+            + "; ".join(
+                f"{head.kind} {i} (sigma_ini {head.sigma_ini}) median scale {np.median(c['scale']):.3f}, "
+                f"mean beyond +-1 {np.mean(np.abs(np.asarray(c['mean'])) > 1):.2f}"
+                for i, (head, c) in enumerate(zip(saved.config.agent.components, components))
+            ),
+            flush=True,
+        )
