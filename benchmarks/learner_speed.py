@@ -27,13 +27,19 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental.compilation_cache import compilation_cache
 
-from hmp.config import RunConfig, apply_overrides
+from hmp.config import RunConfig
 from hmp.envs import make_env
 from hmp.learner import Learner
-from hmp.loop import PhaseTimer, stack_seeds, train_seeds
 from hmp.networks import build_networks
 from hmp.presets import PRESETS, preset
 from hmp.replay import SequenceReplay
+
+try:
+    from hmp.loop import PhaseTimer, stack_seeds, train_seeds
+    from hmp.overrides import apply_overrides
+except ImportError:  # an older checkout measured by ab_learner.py (before hmp/loop.py and hmp/overrides.py)
+    from hmp.config import apply_overrides
+    from hmp.train import PhaseTimer, stack_seeds, train_seeds
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 20) -> float:

@@ -23,7 +23,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmp.config import RunConfig, apply_overrides
+from hmp.config import RunConfig
+
+try:
+    from hmp.overrides import apply_overrides
+except ImportError:  # a reference checkout from before hmp/overrides.py
+    from hmp.config import apply_overrides
 from hmp.learner import Learner
 from hmp.networks import build_networks
 from hmp.presets import PRESETS, preset
