@@ -16,6 +16,15 @@ TINY = [
     "learner.min_replay=200",
     "learner.updates_per_call=4",
 ]
+# TINY for runs that learn, evaluate and checkpoint every 1000 env steps (action repeat 8), which
+# the failure and run-guard tests stop, break and resume.
+CHECKPOINTED = TINY + [
+    "learner.min_replay=1000",
+    "action_repeat=8",
+    "eval_every=1000",
+    "eval_episodes=1",
+    "checkpoint_every=1000",
+]
 
 
 def one_error_line(capsys) -> str:

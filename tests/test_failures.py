@@ -18,23 +18,15 @@ import jax.numpy as jnp
 import pytest
 
 import hmp.loop
-from conftest import TINY
+from conftest import CHECKPOINTED
 from hmp import checkpoint, run_dir, sweep
 from hmp.cli import main
 from hmp.presets import parse_mixture
 
-SETTINGS = TINY + [
-    "learner.min_replay=1000",
-    "action_repeat=8",
-    "eval_every=1000",
-    "eval_episodes=1",
-    "checkpoint_every=1000",
-]
-
 
 def train_args(out, steps=2000) -> list[str]:
     args = ["train", "--preset", "mpo", "--steps", str(steps), "--no-progress", "--out", str(out)]
-    for item in SETTINGS:
+    for item in CHECKPOINTED:
         args += ["--set", item]
     return args
 

@@ -15,21 +15,13 @@ import signal
 import pytest
 
 import hmp.loop
-from conftest import TINY, one_error_line
+from conftest import CHECKPOINTED, one_error_line
 from hmp import checkpoint, run_dir
 from hmp.analysis.runs import find_runs
 from hmp.cli import main
 
-SETTINGS = TINY + [
-    "learner.min_replay=1000",
-    "action_repeat=8",
-    "eval_every=1000",
-    "eval_episodes=1",
-    "checkpoint_every=1000",
-]
 
-
-def train_args(out, steps=1000, seeds: str | None = None, settings=SETTINGS) -> list[str]:
+def train_args(out, steps=1000, seeds: str | None = None, settings=CHECKPOINTED) -> list[str]:
     args = ["train", "--preset", "mpo", "--steps", str(steps), "--no-progress", "--out", str(out)]
     args += ["--seeds", seeds] if seeds is not None else []
     for item in settings:
@@ -196,7 +188,7 @@ def test_export_asks_before_overwriting_and_refuses_a_folder(run_copy, tmp_path,
 
 
 def test_the_progress_bar_shows_one_rate_and_no_nan(tmp_path, capfd):
-    settings = [item.replace("action_repeat=8", "action_repeat=2") for item in SETTINGS]
+    settings = [item.replace("action_repeat=8", "action_repeat=2") for item in CHECKPOINTED]
     args = [a for a in train_args(tmp_path / "run", settings=settings) if a != "--no-progress"]
     assert main(args) == 0  # 500 agent steps, one episode: the bar's return at agent step 250 is before its end
     bar = capfd.readouterr().err
