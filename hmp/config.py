@@ -32,6 +32,10 @@ from hmp.loggers import LOGGERS
 POLICY_LOSSES = ("mpo", "ddpg")
 # How the M-step credits the mixture's components (AgentConfig.credit, docs/ALGORITHM.md).
 CREDITS = ("component", "mixture")
+# What the selector's target scores each component by under component credit
+# (AgentConfig.selector_target, docs/ALGORITHM.md): "samples", the critic over its own stochastic
+# samples (the joint E-step's marginal); "mode", the critic at its mode action.
+SELECTOR_TARGETS = ("samples", "mode")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
 # acts at a time, the paper's Figure 2 view), "median", that component's per-dimension median (inside
 # the range where a bounded head's mode is at an end), or "mean", the mixture's expected action
@@ -194,11 +198,20 @@ class AgentConfig:
     # selector the E-step's marginal over components; "mixture", every group fits the whole mixture
     # to mixture samples (paper Eq. 8), credit by posterior share. docs/ALGORITHM.md says why.
     credit: str = "component"
+    # Under component credit, what the selector's target q(i|s) scores component i by: "samples",
+    # piH(i|s) E_i[exp(Q / eta)] over its own samples (the joint E-step's marginal); "mode",
+    # piH(i|s) exp(Q(s, mode_i) / eta), the value of its deterministic action, without its
+    # exploration noise. docs/ALGORITHM.md, "Credit assignment".
+    selector_target: str = "samples"
 
     def validate(self) -> None:
         check_support(self.bounded_support)  # the heads' own checks (hmp/heads/base.py)
         if self.credit not in CREDITS:
             raise ValueError(f"unknown credit {self.credit!r}; choose from {', '.join(CREDITS)}")
+        if self.selector_target not in SELECTOR_TARGETS:
+            raise ValueError(
+                f"unknown selector_target {self.selector_target!r}; choose from {', '.join(SELECTOR_TARGETS)}"
+            )
         check_density(self.discrete_density)
         if not self.components:
             raise ValueError("the mixture is empty: give at least one component")
@@ -304,7 +317,7 @@ def from_dict(cls, data: dict):
 
 # Agent fields added after runs were first saved, with the value that reproduces how a run saved
 # without them trained: such a run resumes (and reads back) as it ran, not under today's defaults.
-_SAVED_BEFORE = {"credit": "mixture", "bounded_support": "clip"}
+_SAVED_BEFORE = {"credit": "mixture", "bounded_support": "clip", "selector_target": "samples"}
 
 
 def from_saved(data: dict) -> RunConfig:

@@ -240,11 +240,13 @@ _EXPERIMENTS = (
     ),
     Experiment(
         "credit",
-        "hmp-nkcd under each credit assignment: per component (the default), by posterior "
+        "hmp-nkcd under each credit assignment: per component (the default), per component with "
+        "the selector scoring each component at its mode action (hmp-nkcd-mode), by posterior "
         "share of mixture samples (paper Eq. 8), and Eq. 8 with every action clipped into "
         "the Kumaraswamy's support",
         {
             "hmp-nkcd": _NKCD,
+            "hmp-nkcd-mode": dataclasses.replace(_NKCD, selector_target="mode"),
             "hmp-nkcd-mixture": _credit(_NKCD, "mixture"),
             "hmp-nkcd-clip": _credit(_NKCD, "mixture", "clip"),
         },

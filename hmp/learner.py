@@ -192,7 +192,15 @@ class Learner:
                 jax.random.split(key, mpo.num_samples)
             )  # [N, T, B, D], [N, T, B]
         score_samples = looped_under_vmap(self.critic_net.apply)  # seeds one after another on a CPU
-        sampled_q = score_samples(state.target_critic, batch["next_obs"], actions)  # [S, T, B]
+        by_mode = cfg.credit == "component" and cfg.selector_target == "mode"
+        if by_mode:  # each component's mode action [M, 1, T, B, D] joins its samples: one critic pass
+            modes = jnp.stack([h.mode(p) for h, p in zip(self.mixture.heads, target_next["components"])])
+            sampled_q = score_samples(
+                state.target_critic, batch["next_obs"], jnp.concatenate([actions, modes[:, None]], 1)
+            )
+            sampled_q, mode_q = sampled_q[:, :-1], sampled_q[:, -1]  # [M, n, T, B], [M, T, B]
+        else:
+            sampled_q = score_samples(state.target_critic, batch["next_obs"], actions)  # [S, T, B]
         if cfg.credit == "component":  # V(s') = sum_i piH(i|s') mean_j Q(s', a_ij)
             next_value = jnp.einsum("mtb,tbm->tb", sampled_q.mean(axis=1), jnp.exp(target_next["selector"]))
         else:
@@ -246,6 +254,7 @@ class Learner:
                 mpo,
                 self.kl_bounds(),
                 flat_mask,
+                **({"q_mode": mode_q.reshape(mode_q.shape[0], T * B)} if by_mode else {}),
             )
 
         total = improvement.policy_loss + critic_loss + improvement.dual_loss

@@ -14,7 +14,8 @@ Two ways to credit the mixture's components (AgentConfig.credit, docs/ALGORITHM.
   weights normalised within them, and the selector fits the E-step's marginal over components,
   q(i|s) proportional to piH(i|s) E_{a ~ pi_i}[exp(Q(s, a) / eta)] (``component_e_step``,
   ``component_terms``). It is MPO on the joint action (i, a), with the component's samples
-  weighted as if it acted alone.
+  weighted as if it acted alone. With ``selector_target="mode"`` the selector fits instead
+  q(i|s) proportional to piH(i|s) exp(Q(s, mode_i) / eta) (``mode_selector_target``).
 """
 
 from __future__ import annotations
@@ -89,6 +90,18 @@ def component_e_step(
     component_weights = sg(jax.nn.softmax(scaled, axis=1))  # [M, n, B]
     loss = temperature * (epsilon + masked_mean(log_norm, mask))
     return selector_target, component_weights, loss
+
+
+def mode_selector_target(q_mode: jax.Array, log_selector: jax.Array, raw_temperature: jax.Array) -> jax.Array:
+    """The selector's target from each component's deterministic action (selector_target="mode").
+
+    q_mode [M, B] the critic at each component's mode action; log_selector [B, M] the target
+    selector's log piH(i|s). Returns q(i|s) [M, B] proportional to piH(i|s) exp(Q(s, mode_i) / eta),
+    eta the joint E-step's temperature (no gradient): a component is scored by the controller it
+    would be without its exploration noise, not by the spread of its samples.
+    """
+    logits = sg(log_selector).T + sg(q_mode) / positive(sg(raw_temperature))  # [M, B]
+    return sg(jax.nn.softmax(logits, axis=0))
 
 
 def e_step(q: jax.Array, raw_temperature: jax.Array, epsilon: float, mask: jax.Array):
@@ -265,14 +278,19 @@ def component_credit(
     mpo: MPOConfig,
     bounds: dict,
     mask: jax.Array,
+    q_mode: jax.Array | None = None,
 ) -> Improvement:
     """Each component fits its own samples; the selector fits q(i|s) (``component_e_step``).
 
     The arguments of ``mixture_credit``, with q [M, n, B] and actions [M, n, B, D] holding component
-    i's n samples in row i (``Mixture.sample_each``); drawn is not used.
+    i's n samples in row i (``Mixture.sample_each``); drawn is not used. q_mode [M, B], when given:
+    the critic at each component's mode action, and the selector fits ``mode_selector_target``
+    instead (the temperature's dual and the components' weights are unchanged).
     """
     M = mixture.num_components
     selector_target, weights, dual_loss = component_e_step(q, target["selector"], duals.temperature, mpo.epsilon, mask)
+    if q_mode is not None:
+        selector_target = mode_selector_target(q_mode, target["selector"], duals.temperature)
     if mpo.action_penalization:  # the out-of-bounds cost's E-step, on the same joint
         cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)  # [M, n, B]
         penalty_target, penalty_weights, penalty_loss = component_e_step(
