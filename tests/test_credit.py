@@ -82,6 +82,53 @@ def test_component_e_step_with_one_component_is_mpo():
     np.testing.assert_allclose(target, 1.0, rtol=1e-6)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_mode_selector_target_against_numpy(seed):
+    """selector_target=mode: q(i|s) = softmax_i(log piH(i|s) + Q(s, mode_i) / eta), a distribution
+    over components in every state, with no gradient to the critic values or the temperature."""
+    rng = np.random.default_rng(seed)
+    q_mode = rng.normal(0.0, rng.uniform(0.1, 5.0), (M, B)) + rng.normal(0.0, 10.0, (1, B))
+    log_selector = special.log_softmax(rng.normal(0.0, 2.0, (B, M)), axis=-1)
+    raw = rng.normal()
+    args = [jnp.asarray(x, jnp.float32) for x in (q_mode, log_selector, raw)]
+    target = np.asarray(losses.mode_selector_target(*args), np.float64)
+    eta = softplus(raw) + 1e-8
+    np.testing.assert_allclose(target, special.softmax(log_selector.T + q_mode / eta, axis=0), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(target.sum(0), 1.0, rtol=1e-5)
+    grads = jax.grad(lambda q, r: jnp.sum(losses.mode_selector_target(q, args[1], r) * jnp.arange(M)[:, None]), (0, 1))
+    assert all(np.all(np.asarray(g) == 0.0) for g in grads(args[0], args[2]))
+
+
+def test_the_learner_scores_each_component_at_its_mode():
+    """With agent.selector_target=mode, the responsibilities one update reports are the masked mean
+    over states of softmax_i(log piH(i|s') + Q'(s', mode_i(s')) / eta), computed here from the
+    target networks directly; with the default they are not (the option changes the target)."""
+    from hmp.retrace import valid_mask
+    from update_oracle import fixed_inputs
+
+    overrides = ("agent.mpo.action_penalization=false",)
+    learner, state, policy, batch = fixed_inputs("hmp-nkcd", overrides + ("agent.selector_target=mode",))
+    # A low temperature, so that the fresh critic's small differences between actions show.
+    duals = state.duals._replace(temperature=jnp.float32(-4.0))
+    trainable, key = (policy, state.critic, duals), jax.random.PRNGKey(1)
+    _, metrics = learner._loss(trainable, state, batch, key)
+    target = learner.policy_net.apply(state.target_policy, batch["next_obs"])  # [T, B] params
+    q_mode = np.stack(
+        [
+            np.asarray(learner.critic_net.apply(state.target_critic, batch["next_obs"], head.mode(p)), np.float64)
+            for head, p in zip(learner.mixture.heads, target["components"])
+        ]
+    )  # [M, T, B]
+    eta = softplus(-4.0) + 1e-8
+    share = special.softmax(np.moveaxis(np.asarray(target["selector"], np.float64), -1, 0) + q_mode / eta, axis=0)
+    mask = np.asarray(valid_mask(batch["end"]), np.float64)
+    want = (share * mask).sum(axis=(1, 2)) / mask.sum()
+    np.testing.assert_allclose(np.asarray(metrics.responsibility), want / want.sum(), rtol=1e-4, atol=1e-6)
+    default, _, _, _ = fixed_inputs("hmp-nkcd", overrides)
+    _, by_samples = default._loss(trainable, state, batch, key)
+    assert np.abs(np.asarray(by_samples.responsibility) - want / want.sum()).max() > 1e-2
+
+
 # ----- the M-step's terms under component credit ---------------------------------------------------
 MIXTURE = Mixture(
     (make_head("gaussian", D, sigma_ini=0.5), make_head("kumaraswamy", D), make_head("categorical", D, n_bins=5))

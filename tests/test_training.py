@@ -276,15 +276,16 @@ def test_looped_under_vmap_gives_vmaps_values_one_call_per_seed():
 
 
 @pytest.mark.parametrize(
-    "name, credit",
-    [(name, "component") for name in ("mpo", "rhpo", "hmp-nc", "hmp-nkcd", "ddpg", "hmp-random:seed=1,k=5")]
-    + [("hmp-nkcd", "mixture")],
+    "name, overrides",
+    [(name, ()) for name in ("mpo", "rhpo", "hmp-nc", "hmp-nkcd", "ddpg", "hmp-random:seed=1,k=5")]
+    + [("hmp-nkcd", ("credit=mixture",)), ("hmp-nkcd", ("selector_target=mode",))],
 )
-def test_every_preset_trains(name, credit):
-    """A few learner calls of every preset (and of hmp-nkcd under Eq. 8's mixture credit): finite
-    losses and state, every component's parameters (and a mixture's selector's) moved,
-    responsibilities a distribution over the components."""
-    cfg, learner, state, replay, rng = learner_on_random_data(name, [f"credit={credit}"], 0, 300)
+def test_every_preset_trains(name, overrides):
+    """A few learner calls of every preset (and of hmp-nkcd under Eq. 8's mixture credit, and with
+    the selector scoring components at their modes): finite losses and state, every component's
+    parameters (and a mixture's selector's) moved, responsibilities a distribution over the
+    components."""
+    cfg, learner, state, replay, rng = learner_on_random_data(name, list(overrides), 0, 300)
     step_fn = learner.make_step()
     before = jax.tree.map(np.asarray, state.policy)
     for _ in range(3):
