@@ -26,7 +26,7 @@ class Actor:
 
         return jax.jit(act)
 
-    def make_policy(self, rule: str):
+    def make_policy(self, rule: str, component: int | None = None):
         """Jitted ``(params, obs [O], key, t) -> (action [D], component)``: how an evaluation acts.
 
         "mode": the mode of the most probable component, which is the component returned (one
@@ -36,9 +36,26 @@ class Actor:
         head's mode sits at an end). "sample": a
         component drawn from the selector, then an action from it, with the key folded with the
         evaluation step t.
+
+        ``component``: component i acts on every step by the same rule applied to its head alone
+        (its mode, median, mean or a sample), whatever the selector says: what that component
+        learned inside the mixture.
         """
         if rule not in ("mode", "median", "mean", "sample"):
             raise ValueError(f"unknown evaluation action {rule!r}; choose from mode, median, mean, sample")
+        M = self.mixture.num_components
+        if component is not None and not 0 <= component < M:
+            raise ValueError(f"component must be in [0, {M - 1}] for this {M}-component mixture, got {component}")
+
+        def alone(params, obs, key, t):
+            head = self.mixture.heads[component]
+            dist = self.policy_net.apply(params, obs)["components"][component]
+            if rule == "sample":
+                return head.sample(jax.random.fold_in(key, t), dist), jnp.int32(component)
+            return getattr(head, rule)(dist), jnp.int32(component)
+
+        if component is not None:
+            return jax.jit(alone)
 
         def policy(params, obs, key, t):
             dist = self.policy_net.apply(params, obs)

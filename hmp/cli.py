@@ -130,6 +130,13 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--video-frames", type=int, default=1000, help="render at most this many frames (default 1000)")
     ev.add_argument(
+        "--component",
+        type=int,
+        metavar="I",
+        help="act by component I alone (0-based, in the mixture's order), by the same rule, whatever "
+        "the selector says: what that component learned inside the mixture",
+    )
+    ev.add_argument(
         "--zero-action",
         action="store_true",
         help="act with the zero action instead of the policy (a baseline: ANYmal's standing pose)",
@@ -277,7 +284,9 @@ def _eval(args) -> int:
     saved = load_saved(Path(args.run), args.seed)
     config, env, mixture, params = saved.config, saved.env, saved.mixture, saved.params
     rule = args.action or config.eval_action
-    policy = saved.actor.make_policy(rule)
+    if args.component is not None and args.zero_action:
+        raise ValueError("--component and --zero-action exclude each other")
+    policy = saved.actor.make_policy(rule, args.component)
     if args.zero_action:
         policy = lambda params, obs, key, t: (np.zeros(env.spec.action_dim, np.float32), 0)  # noqa: E731
     recorder = None
@@ -305,6 +314,9 @@ def _eval(args) -> int:
     if recorder is not None:
         print(f"wrote {args.video} ({recorder.write(args.video)} frames of {recorder.size[0]}x{recorder.size[1]})")
     acting = "the zero action" if args.zero_action else f"action rule {rule}: {EVAL_RULES[rule]}"
+    if args.component is not None:
+        kind = config.agent.components[args.component].kind
+        acting = f"component {args.component} ({kind}) alone, by its {rule}"
     print(
         f"{config.env} {config.preset}: return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} episodes "
         f"({acting})"
@@ -314,7 +326,7 @@ def _eval(args) -> int:
         print(f"success rate {result.success:.2f}")
     for name, value in result.info.items():
         print(f"mean {name} {value:.3f} (info, over all steps)")
-    if args.zero_action:
+    if args.zero_action or args.component is not None:
         return 0
     for i, (head, usage) in enumerate(zip(config.agent.components, result.usage)):
         print(

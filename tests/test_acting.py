@@ -192,3 +192,38 @@ def test_sample_rule_draws_a_component_from_the_selector_then_an_action_from_it(
     # The same key and step give the same draw; the steps give many different ones (the key is folded with t).
     np.testing.assert_array_equal(policy(params, one, key, 5)[0], draws[5][0])
     assert len({tuple(a) for a in actions[components == 0]}) == (components == 0).sum() > 100
+
+
+@pytest.mark.parametrize("rule", ["mode", "median", "mean"])
+def test_a_component_alone_acts_by_its_own_head_whatever_the_selector(rule):
+    """``component=i``: every state acts with head i's own action by the rule (the Gaussian's clipped
+    mean for mode and median, the Categorical's most probable bin, each head's expected action),
+    although the selector prefers other components in most states."""
+    mixture, policy_net, params, obs = random_policy(4)
+    dist = numpy_dist(policy_net, params, obs)
+    gaussian, _, categorical, _ = dist["components"]
+    bins = np.linspace(-1, 1, 5)
+    cat = {
+        "mode": bins[np.argmax(categorical["logits"], -1)],
+        "median": None,  # the median of a 5-bin head is checked by the mode rule's test above
+        "mean": (special_softmax(categorical["logits"]) * bins).sum(-1),
+    }[rule]
+    actor = Actor(mixture, policy_net)
+    for i, want in ((0, np.clip(gaussian["mean"], -1, 1) if rule != "mean" else None), (2, cat)):
+        assert (np.argmax(dist["selector"], -1) != i).mean() > 0.3  # the selector would pick others
+        action, component = actor.make_policy(rule, component=i)(params, obs, None, 0)
+        np.testing.assert_array_equal(component, i)
+        if want is not None:
+            np.testing.assert_allclose(action, want, atol=1e-5)
+        head_action = getattr(mixture.heads[i], rule)(policy_net.apply(params, obs)["components"][i])
+        np.testing.assert_allclose(action, head_action, atol=1e-5)
+
+
+def test_a_component_outside_the_mixture_is_refused_in_one_line(tiny_run, capsys):
+    from hmp.cli import main
+
+    assert main(["eval", str(tiny_run), "--episodes", "1", "--component", "7"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "component must be in [0," in err[0], err
+    assert main(["eval", str(tiny_run), "--episodes", "1", "--component", "0"]) == 0
+    assert "component 0 (" in capsys.readouterr().out
