@@ -212,6 +212,11 @@ class AgentConfig:
             raise ValueError(
                 f"unknown selector_target {self.selector_target!r}; choose from {', '.join(SELECTOR_TARGETS)}"
             )
+        if self.selector_target != "samples" and self.credit != "component":
+            raise ValueError(
+                f"selector_target={self.selector_target} is a choice of component credit; credit={self.credit} "
+                "fits the selector to the posterior (leave selector_target=samples)"
+            )
         check_density(self.discrete_density)
         if not self.components:
             raise ValueError("the mixture is empty: give at least one component")

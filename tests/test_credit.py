@@ -310,3 +310,21 @@ def test_a_run_saved_before_the_credit_options_reads_back_as_it_trained():
     assert old.agent.components == preset("hmp-nkcd").components  # the rest as saved
     new = RunConfig(agent=dataclasses.replace(RunConfig().agent, credit="mixture"))
     assert from_saved(to_dict(new)) == new and from_saved(to_dict(RunConfig())) == RunConfig()
+
+
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ("agent.selector_target=best", "unknown selector_target 'best'; choose from samples, mode"),
+        ("agent.credit=mixture agent.selector_target=mode", "selector_target=mode is a choice of component credit"),
+    ],
+)
+def test_a_selector_target_that_cannot_apply_is_refused_in_one_line(setting, message, capsys):
+    """An unknown selector target, or the mode target under mixture credit (which has no selector
+    target of its own to replace), stops `hmp train` with one line, before anything trains."""
+    args = ["train", "--env", "dmc:cartpole-swingup", "--steps", "10", "--print-config"]
+    for item in setting.split():
+        args += ["--set", item]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
