@@ -151,6 +151,10 @@ _FROZEN_KUMARASWAMY = HeadConfig("kumaraswamy", c_ini=1.0, learning_rate=1e-12)
 _FROZEN_CATEGORICAL = HeadConfig("categorical", n_bins=5, learning_rate=1e-12)
 
 
+def _with_samples(agent: AgentConfig, num_samples: int) -> AgentConfig:
+    return dataclasses.replace(agent, mpo=dataclasses.replace(agent.mpo, num_samples=num_samples))
+
+
 def _credit(agent: AgentConfig, credit: str, support: str = "exact") -> AgentConfig:
     return dataclasses.replace(agent, credit=credit, bounded_support=support)
 
@@ -229,12 +233,19 @@ _EXPERIMENTS = (
         "guard",
         "a standard Gaussian beside a component that cannot learn (frozen at its initial, "
         "uniform distribution): the mixture should learn as the Gaussian alone (mpo) does; "
-        "under each credit assignment (docs/ALGORITHM.md)",
+        "under each credit assignment, with the selector scored at the modes (-mode), and with "
+        "20 E-step samples per component (-n40) (docs/ALGORITHM.md)",
         {
             "guard-kumaraswamy": _agent(HeadConfig(), _FROZEN_KUMARASWAMY),
             "guard-categorical": _agent(HeadConfig(), _FROZEN_CATEGORICAL),
             "guard-kumaraswamy-mixture": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture"),
             "guard-kumaraswamy-clip": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture", "clip"),
+            # The selector scored at each component's mode; each component given as many E-step
+            # samples of its own (20) as MPO alone takes (docs/results/credit/).
+            "guard-kumaraswamy-mode": dataclasses.replace(
+                _agent(HeadConfig(), _FROZEN_KUMARASWAMY), selector_target="mode"
+            ),
+            "guard-kumaraswamy-n40": _with_samples(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), 40),
             "mpo": preset("mpo"),
         },
     ),
