@@ -163,9 +163,11 @@ _EXPERIMENTS = (
     Experiment(
         "nc",
         "Section 5.2, Figure 3: a narrow Gaussian (sigma 0.3) with a bang-bang categorical "
-        "(2 bins), and the Gaussian replaced by a fine categorical (9 bins)",
+        "(2 bins) (hmp-nc-mode: its selector scored at the components' modes), and the Gaussian "
+        "replaced by a fine categorical (9 bins)",
         {
             "hmp-nc": _agent(_NARROW, _BANG_BANG),
+            "hmp-nc-mode": dataclasses.replace(_agent(_NARROW, _BANG_BANG), selector_target="mode"),
             "hmp-cc": _agent(_FINE_BINS, _BANG_BANG),
             "rhpo": preset("rhpo"),
             **_alone({"gaussian-0.3": _NARROW, "categorical-2": _BANG_BANG, "categorical-9": _FINE_BINS}),
