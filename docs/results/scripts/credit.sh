@@ -30,6 +30,7 @@ log "start at $(git -C "$CODE" rev-parse --short HEAD)"
   sweep guard-finger guard dmc:finger-spin guard-kumaraswamy guard-categorical mpo
   sweep lr-cheetah learning_rates dmc:cheetah-run lr-pair lr-2e-05 lr-0.002; } &
 { sweep cartpole credit dmc:cartpole-swingup hmp-nkcd
+  sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd-mode
   sweep cartpole-nc nc dmc:cartpole-swingup hmp-nc
   sweep cartpole-nc-mode nc dmc:cartpole-swingup hmp-nc-mode
   sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd hmp-nkcd-mixture
