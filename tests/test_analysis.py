@@ -545,6 +545,8 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
         ["sweep-a/sweep.json"]
         + [f"{run}/{name}" for run in finished for name in ("config.json", "metrics.csv", "finished.json")]
     )
+    for run in finished:  # each run's folder named inside the runs folder, not by this machine's path
+        assert json.loads(record["files"][f"{run}/config.json"])["run"]["out"] == run
     assert record["binary"] == {"sweep-a/dmc-cartpole-swingup/mix/seed_1/params.msgpack": episode_params}
     assert (tmp_path / "out" / episode_params).read_bytes() == (
         runs / "sweep-a" / "dmc-cartpole-swingup" / "mix" / "seed_1" / run_dir.PARAMS

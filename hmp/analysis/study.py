@@ -231,6 +231,9 @@ def _write_record(study: Study, sweeps: _Sweeps, path: Path) -> None:
             for name in (run_dir.CONFIG, run_dir.METRICS, run_dir.FINISHED):
                 if (run.path / name).is_file():
                     files[run.path / name] = (run.path / name).read_text()
+            files[run.path / run_dir.CONFIG] = _portable_config(
+                files[run.path / run_dir.CONFIG], run.path.relative_to(study.runs).as_posix()
+            )
             files.setdefault(run.path / run_dir.FINISHED, run_dir.finished_mark(run.config.steps))
             if (run.path.parent / TRIAL_CONFIG).is_file():
                 files[run.path.parent / TRIAL_CONFIG] = (run.path.parent / TRIAL_CONFIG).read_text()
@@ -239,6 +242,15 @@ def _write_record(study: Study, sweeps: _Sweeps, path: Path) -> None:
         if kept:
             files[study.runs / sweep / SWEEP_FILE] = (study.runs / sweep / SWEEP_FILE).read_text()
     write_record(study.runs, files, binary, path)
+
+
+def _portable_config(text: str, out: str) -> str:
+    """A run's config.json as the record keeps it: the run's folder (run.out) named inside the runs
+    folder, ``out``, not by the path of the machine it ran on."""
+    data = json.loads(text)
+    if isinstance(data.get("run"), dict) and "out" in data["run"]:
+        data["run"]["out"] = out
+    return json.dumps(data, indent=2)
 
 
 def _compute(study: Study, sweeps: _Sweeps) -> list[dict]:
