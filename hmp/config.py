@@ -33,9 +33,9 @@ POLICY_LOSSES = ("mpo", "ddpg")
 # How the M-step credits the mixture's components (AgentConfig.credit, docs/ALGORITHM.md).
 CREDITS = ("component", "mixture")
 # What the selector's target scores each component by under component credit
-# (AgentConfig.selector_target, docs/ALGORITHM.md): "samples", the critic over its own stochastic
-# samples (the joint E-step's marginal); "mode", the critic at its mode action.
-SELECTOR_TARGETS = ("samples", "mode")
+# (AgentConfig.selector_target, docs/ALGORITHM.md): "mode", the critic at its mode action; "samples",
+# the critic over its own stochastic samples (the joint E-step's marginal).
+SELECTOR_TARGETS = ("mode", "samples")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
 # acts at a time, the paper's Figure 2 view), "median", that component's per-dimension median (inside
 # the range where a bounded head's mode is at an end), or "mean", the mixture's expected action
@@ -198,11 +198,12 @@ class AgentConfig:
     # selector the E-step's marginal over components; "mixture", every group fits the whole mixture
     # to mixture samples (paper Eq. 8), credit by posterior share. docs/ALGORITHM.md says why.
     credit: str = "component"
-    # Under component credit, what the selector's target q(i|s) scores component i by: "samples",
-    # piH(i|s) E_i[exp(Q / eta)] over its own samples (the joint E-step's marginal); "mode",
+    # What the selector's target q(i|s) scores component i by under component credit: "mode",
     # piH(i|s) exp(Q(s, mode_i) / eta), the value of its deterministic action, without its
-    # exploration noise. docs/ALGORITHM.md, "Credit assignment".
-    selector_target: str = "samples"
+    # exploration noise; "samples", piH(i|s) E_i[exp(Q / eta)] over its own samples (the joint
+    # E-step's marginal). Credit "mixture" fits the selector to Eq. 8's posterior over samples and
+    # takes "samples" only. docs/ALGORITHM.md, "Credit assignment".
+    selector_target: str = "mode"
 
     def validate(self) -> None:
         check_support(self.bounded_support)  # the heads' own checks (hmp/heads/base.py)
@@ -215,7 +216,7 @@ class AgentConfig:
         if self.selector_target != "samples" and self.credit != "component":
             raise ValueError(
                 f"selector_target={self.selector_target} is a choice of component credit; credit={self.credit} "
-                "fits the selector to the posterior (leave selector_target=samples)"
+                "fits the selector to the posterior of the mixture's samples: set selector_target=samples with it"
             )
         check_density(self.discrete_density)
         if not self.components:

@@ -156,18 +156,23 @@ def _with_samples(agent: AgentConfig, num_samples: int) -> AgentConfig:
 
 
 def _credit(agent: AgentConfig, credit: str, support: str = "exact") -> AgentConfig:
-    return dataclasses.replace(agent, credit=credit, bounded_support=support)
+    return dataclasses.replace(agent, credit=credit, bounded_support=support, selector_target="samples")
+
+
+def _by_samples(agent: AgentConfig) -> AgentConfig:
+    """The selector scored over each component's own samples, not at its mode (AgentConfig.selector_target)."""
+    return dataclasses.replace(agent, selector_target="samples")
 
 
 _EXPERIMENTS = (
     Experiment(
         "nc",
         "Section 5.2, Figure 3: a narrow Gaussian (sigma 0.3) with a bang-bang categorical "
-        "(2 bins) (hmp-nc-mode: its selector scored at the components' modes), and the Gaussian "
-        "replaced by a fine categorical (9 bins)",
+        "(2 bins) (hmp-nc-samples: its selector scored over the components' samples), and the "
+        "Gaussian replaced by a fine categorical (9 bins)",
         {
             "hmp-nc": _agent(_NARROW, _BANG_BANG),
-            "hmp-nc-mode": dataclasses.replace(_agent(_NARROW, _BANG_BANG), selector_target="mode"),
+            "hmp-nc-samples": _by_samples(_agent(_NARROW, _BANG_BANG)),
             "hmp-cc": _agent(_FINE_BINS, _BANG_BANG),
             "rhpo": preset("rhpo"),
             **_alone({"gaussian-0.3": _NARROW, "categorical-2": _BANG_BANG, "categorical-9": _FINE_BINS}),
@@ -235,31 +240,29 @@ _EXPERIMENTS = (
         "guard",
         "a standard Gaussian beside a component that cannot learn (frozen at its initial, "
         "uniform distribution): the mixture should learn as the Gaussian alone (mpo) does; "
-        "under each credit assignment, with the selector scored at the modes (-mode), and with "
-        "20 E-step samples per component (-n40) (docs/ALGORITHM.md)",
+        "under each credit assignment, with the selector scored over the components' samples "
+        "(-samples), and so with 20 E-step samples per component (-samples-n40) (docs/ALGORITHM.md)",
         {
             "guard-kumaraswamy": _agent(HeadConfig(), _FROZEN_KUMARASWAMY),
             "guard-categorical": _agent(HeadConfig(), _FROZEN_CATEGORICAL),
             "guard-kumaraswamy-mixture": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture"),
             "guard-kumaraswamy-clip": _credit(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), "mixture", "clip"),
-            # The selector scored at each component's mode; each component given as many E-step
-            # samples of its own (20) as MPO alone takes (docs/results/credit/).
-            "guard-kumaraswamy-mode": dataclasses.replace(
-                _agent(HeadConfig(), _FROZEN_KUMARASWAMY), selector_target="mode"
-            ),
-            "guard-kumaraswamy-n40": _with_samples(_agent(HeadConfig(), _FROZEN_KUMARASWAMY), 40),
+            # The selector scored over each component's samples; and so with as many E-step
+            # samples per component (20) as MPO alone takes (docs/results/credit/).
+            "guard-kumaraswamy-samples": _by_samples(_agent(HeadConfig(), _FROZEN_KUMARASWAMY)),
+            "guard-kumaraswamy-samples-n40": _with_samples(_by_samples(_agent(HeadConfig(), _FROZEN_KUMARASWAMY)), 40),
             "mpo": preset("mpo"),
         },
     ),
     Experiment(
         "credit",
         "hmp-nkcd under each credit assignment: per component (the default), per component with "
-        "the selector scoring each component at its mode action (hmp-nkcd-mode), by posterior "
+        "the selector scoring each component over its samples (hmp-nkcd-samples), by posterior "
         "share of mixture samples (paper Eq. 8), and Eq. 8 with every action clipped into "
         "the Kumaraswamy's support",
         {
             "hmp-nkcd": _NKCD,
-            "hmp-nkcd-mode": dataclasses.replace(_NKCD, selector_target="mode"),
+            "hmp-nkcd-samples": _by_samples(_NKCD),
             "hmp-nkcd-mixture": _credit(_NKCD, "mixture"),
             "hmp-nkcd-clip": _credit(_NKCD, "mixture", "clip"),
         },

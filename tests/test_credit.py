@@ -102,7 +102,7 @@ def test_mode_selector_target_against_numpy(seed):
 def test_the_learner_scores_each_component_at_its_mode():
     """With agent.selector_target=mode, the responsibilities one update reports are the masked mean
     over states of softmax_i(log piH(i|s') + Q'(s', mode_i(s')) / eta), computed here from the
-    target networks directly; with the default they are not (the option changes the target)."""
+    target networks directly (the default); scored over each component's samples they are not."""
     from hmp.retrace import valid_mask
     from update_oracle import fixed_inputs
 
@@ -124,8 +124,8 @@ def test_the_learner_scores_each_component_at_its_mode():
     mask = np.asarray(valid_mask(batch["end"]), np.float64)
     want = (share * mask).sum(axis=(1, 2)) / mask.sum()
     np.testing.assert_allclose(np.asarray(metrics.responsibility), want / want.sum(), rtol=1e-4, atol=1e-6)
-    default, _, _, _ = fixed_inputs("hmp-nkcd", overrides)
-    _, by_samples = default._loss(trainable, state, batch, key)
+    by_samples_learner, _, _, _ = fixed_inputs("hmp-nkcd", overrides + ("agent.selector_target=samples",))
+    _, by_samples = by_samples_learner._loss(trainable, state, batch, key)
     assert np.abs(np.asarray(by_samples.responsibility) - want / want.sum()).max() > 1e-2
 
 
@@ -308,20 +308,22 @@ def test_a_run_saved_before_the_credit_options_reads_back_as_it_trained():
     old = from_saved(saved["run"])
     assert (old.agent.credit, old.agent.bounded_support) == ("mixture", "clip")
     assert old.agent.components == preset("hmp-nkcd").components  # the rest as saved
-    new = RunConfig(agent=dataclasses.replace(RunConfig().agent, credit="mixture"))
+    new = RunConfig(agent=dataclasses.replace(RunConfig().agent, credit="mixture", selector_target="samples"))
     assert from_saved(to_dict(new)) == new and from_saved(to_dict(RunConfig())) == RunConfig()
 
 
 @pytest.mark.parametrize(
     "setting, message",
     [
-        ("agent.selector_target=best", "unknown selector_target 'best'; choose from samples, mode"),
+        ("agent.selector_target=best", "unknown selector_target 'best'; choose from mode, samples"),
         ("agent.credit=mixture agent.selector_target=mode", "selector_target=mode is a choice of component credit"),
+        ("agent.credit=mixture", "set selector_target=samples with it"),
     ],
 )
 def test_a_selector_target_that_cannot_apply_is_refused_in_one_line(setting, message, capsys):
-    """An unknown selector target, or the mode target under mixture credit (which has no selector
-    target of its own to replace), stops `hmp train` with one line, before anything trains."""
+    """An unknown selector target, or the mode target under mixture credit (which fits the selector to
+    Eq. 8's posterior and has no target of its own to replace; the default's too), stops `hmp train`
+    with one line, before anything trains."""
     args = ["train", "--env", "dmc:cartpole-swingup", "--steps", "10", "--print-config"]
     for item in setting.split():
         args += ["--set", item]

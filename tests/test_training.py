@@ -278,11 +278,11 @@ def test_looped_under_vmap_gives_vmaps_values_one_call_per_seed():
 @pytest.mark.parametrize(
     "name, overrides",
     [(name, ()) for name in ("mpo", "rhpo", "hmp-nc", "hmp-nkcd", "ddpg", "hmp-random:seed=1,k=5")]
-    + [("hmp-nkcd", ("credit=mixture",)), ("hmp-nkcd", ("selector_target=mode",))],
+    + [("hmp-nkcd", ("credit=mixture", "selector_target=samples")), ("hmp-nkcd", ("selector_target=samples",))],
 )
 def test_every_preset_trains(name, overrides):
     """A few learner calls of every preset (and of hmp-nkcd under Eq. 8's mixture credit, and with
-    the selector scoring components at their modes): finite losses and state, every component's
+    the selector scoring components over their samples): finite losses and state, every component's
     parameters (and a mixture's selector's) moved, responsibilities a distribution over the
     components."""
     cfg, learner, state, replay, rng = learner_on_random_data(name, list(overrides), 0, 300)

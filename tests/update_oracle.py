@@ -34,11 +34,14 @@ from hmp.networks import build_networks
 from hmp.presets import PRESETS, preset
 
 OBS_DIM, ACTION_DIM, T, B = 5, 4, 3, 6
-# (preset, --set overrides): every preset under the default credit, and the mixtures under Eq. 8's.
+# (preset, --set overrides): every preset under the defaults, the mixtures with the selector scored
+# over the components' samples, and under Eq. 8's credit.
+MIXTURES = ("hmp-nkcd", "hmp-nc", "rhpo")
 CASES = (
     [(name, ()) for name in PRESETS]
     + [("hmp-random:seed=3,k=5", ())]
-    + [(name, ("agent.credit=mixture",)) for name in ("hmp-nkcd", "hmp-nc", "rhpo")]
+    + [(name, ("agent.selector_target=samples",)) for name in MIXTURES]
+    + [(name, ("agent.credit=mixture", "agent.selector_target=samples")) for name in MIXTURES]
 )
 
 

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The credit-assignment runs (docs/results/credit/): the guard against a component that cannot
-# learn (also with the selector scored at the components' modes, and with 20 E-step samples per
-# component), Figure 7's learning-rate pair, hmp-nkcd and hmp-nc on cartpole-swingup, hmp-nkcd
-# under each credit assignment and on the other Figure 4 tasks; 3 seeds x 100k env steps per trial, two
+# learn (also with the selector scored over the components' samples, the former default, and so
+# with 20 E-step samples per component), Figure 7's learning-rate pair, hmp-nkcd and hmp-nc on
+# cartpole-swingup by either selector target, hmp-nkcd under each credit assignment and on the
+# other Figure 4 tasks; 3 seeds x 100k env steps per trial, two
 # lanes side by side (one trial each at a time). Resumable: run it
 # again and finished trials are skipped, a trial cut short resumes from its last checkpoint.
 #
@@ -24,19 +25,20 @@ sweep() {  # sweep OUT EXPERIMENT TASK VARIANT...
   log "$out $* exit $?"
 }
 log "start at $(git -C "$CODE" rev-parse --short HEAD)"
-{ sweep guard-cheetah guard dmc:cheetah-run guard-kumaraswamy guard-categorical
-  sweep guard-cheetah-mode guard dmc:cheetah-run guard-kumaraswamy-mode
-  sweep guard-cheetah-n40 guard dmc:cheetah-run guard-kumaraswamy-n40
-  sweep guard-finger guard dmc:finger-spin guard-kumaraswamy guard-categorical mpo
+{ sweep guard-cheetah guard dmc:cheetah-run guard-kumaraswamy-samples guard-categorical
+  sweep guard-cheetah-mode guard dmc:cheetah-run guard-kumaraswamy
+  sweep guard-cheetah-n40 guard dmc:cheetah-run guard-kumaraswamy-samples-n40
+  sweep guard-finger guard dmc:finger-spin mpo guard-categorical
   sweep lr-cheetah learning_rates dmc:cheetah-run lr-pair lr-2e-05 lr-0.002; } &
-{ sweep cartpole credit dmc:cartpole-swingup hmp-nkcd
-  sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd-mode
-  sweep cartpole-nc nc dmc:cartpole-swingup hmp-nc
-  sweep cartpole-nc-mode nc dmc:cartpole-swingup hmp-nc-mode
-  sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd hmp-nkcd-mixture
-  sweep credit-cheetah-mode credit dmc:cheetah-run hmp-nkcd-mode
+{ sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
+  sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
+  sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
+  sweep cartpole-nc nc dmc:cartpole-swingup hmp-nc-samples
+  sweep cartpole-nc-mode nc dmc:cartpole-swingup hmp-nc
+  sweep credit-cheetah-mode credit dmc:cheetah-run hmp-nkcd
   sweep credit-finger credit dmc:finger-spin hmp-nkcd
   sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd
-  sweep credit-anymal credit anymal:walk hmp-nkcd; } &
+  sweep credit-anymal credit anymal:walk hmp-nkcd
+  sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd-samples hmp-nkcd-mixture; } &
 wait
 log "all done"
