@@ -258,13 +258,15 @@ _EXPERIMENTS = (
         "credit",
         "hmp-nkcd under each credit assignment: per component (the default), per component with "
         "the selector scoring each component over its samples (hmp-nkcd-samples), by posterior "
-        "share of mixture samples (paper Eq. 8), and Eq. 8 with every action clipped into "
-        "the Kumaraswamy's support",
+        "share of mixture samples (paper Eq. 8), Eq. 8 with every action clipped into "
+        "the Kumaraswamy's support, and the default with 20 E-step samples per component "
+        "(hmp-nkcd-n80), as many as MPO alone draws",
         {
             "hmp-nkcd": _NKCD,
             "hmp-nkcd-samples": _by_samples(_NKCD),
             "hmp-nkcd-mixture": _credit(_NKCD, "mixture"),
             "hmp-nkcd-clip": _credit(_NKCD, "mixture", "clip"),
+            "hmp-nkcd-n80": _with_samples(_NKCD, 80),
         },
     ),
     Experiment(

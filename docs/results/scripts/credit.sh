@@ -2,8 +2,8 @@
 # The credit-assignment runs (docs/results/credit/): the guard against a component that cannot
 # learn (also with the selector scored over the components' samples, the former default, and so
 # with 20 E-step samples per component), Figure 7's learning-rate pair, hmp-nkcd and hmp-nc on
-# cartpole-swingup by either selector target, hmp-nkcd under each credit assignment and on the
-# other Figure 4 tasks; 3 seeds x 100k env steps per trial, two
+# cartpole-swingup by either selector target, hmp-nkcd under each credit assignment, with 20
+# E-step samples per component, and on the other Figure 4 tasks; 3 seeds x 100k env steps per trial, two
 # lanes side by side (one trial each at a time). Resumable: run it
 # again and finished trials are skipped, a trial cut short resumes from its last checkpoint.
 #
@@ -29,7 +29,8 @@ log "start at $(git -C "$CODE" rev-parse --short HEAD)"
   sweep guard-cheetah-mode guard dmc:cheetah-run guard-kumaraswamy
   sweep guard-cheetah-n40 guard dmc:cheetah-run guard-kumaraswamy-samples-n40
   sweep guard-finger guard dmc:finger-spin mpo guard-categorical
-  sweep lr-cheetah learning_rates dmc:cheetah-run lr-pair lr-2e-05 lr-0.002; } &
+  sweep lr-cheetah learning_rates dmc:cheetah-run lr-pair lr-2e-05 lr-0.002
+  sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
