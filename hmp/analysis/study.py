@@ -228,12 +228,11 @@ def _write_record(study: Study, sweeps: _Sweeps, path: Path) -> None:
     for sweep in _sweep_names(study):
         kept = [run for run in sweeps.runs(sweep) if run_dir.finished(run.path)]
         for run in kept:
-            for name in (run_dir.CONFIG, run_dir.METRICS, run_dir.FINISHED):
+            config = (run.path / run_dir.CONFIG).read_text()  # a run is found by its config.json
+            files[run.path / run_dir.CONFIG] = _portable_config(config, run.path.relative_to(study.runs).as_posix())
+            for name in (run_dir.METRICS, run_dir.FINISHED):
                 if (run.path / name).is_file():
                     files[run.path / name] = (run.path / name).read_text()
-            files[run.path / run_dir.CONFIG] = _portable_config(
-                files[run.path / run_dir.CONFIG], run.path.relative_to(study.runs).as_posix()
-            )
             files.setdefault(run.path / run_dir.FINISHED, run_dir.finished_mark(run.config.steps))
             if (run.path.parent / TRIAL_CONFIG).is_file():
                 files[run.path.parent / TRIAL_CONFIG] = (run.path.parent / TRIAL_CONFIG).read_text()
