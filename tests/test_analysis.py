@@ -697,6 +697,44 @@ def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
         assert episode["variant"] in queued[episode["sweep"]][1]
 
 
+def test_the_credit_study_names_sweeps_and_variants_that_exist():
+    """docs/results/credit.toml: every figure's sweeps and variants are queued in credit.sh or
+    paper-figures.sh (as experiments' variants) or recorded in credit/record.json (a copied row)."""
+    import re
+    from pathlib import Path
+
+    import tomllib
+
+    from hmp.analysis.record import read_record
+    from hmp.experiments import get
+
+    results = Path(__file__).resolve().parents[1] / "docs" / "results"
+    study = tomllib.loads((results / "credit.toml").read_text())
+    available = {}  # sweep folder -> variant names it holds or will hold
+    patterns = {
+        "credit.sh": r"^\s*(?:\{ )?sweep (\S+) (\S+) \S+ ([^;]+?)(?:; \} &)?$",
+        "paper-figures.sh": r"sweep (\S+)\s+(\S+)\s+.*? -- (.+)$",
+    }
+    for script, pattern in patterns.items():
+        for line in (results / "scripts" / script).read_text().splitlines():
+            if match := re.match(pattern, line):
+                names = match.group(3).split()
+                assert all(name in get(match.group(2)).variants for name in names), line
+                available.setdefault(match.group(1), set()).update(names)
+    assert {"guard-finger", "fig4-components"} <= set(available), "the queue scripts' sweep lines were not found"
+    for path in read_record(results / "credit" / "record.json")["files"]:
+        parts = Path(path).parts
+        if len(parts) >= 4:
+            available.setdefault(parts[0], set()).add(parts[2])
+    for figure in study["figures"]:
+        variants = set()
+        for sweep in figure["sweeps"]:
+            assert sweep in available, f"{figure['name']}: sweep {sweep} is neither queued nor recorded"
+            variants |= available[sweep]
+        assert {figure["mixture"], *figure["against"]} <= variants, figure["name"]
+    assert set(study["commits"]) <= set(available)
+
+
 def test_a_record_restores_what_is_missing_and_keeps_what_is_there(tmp_path, capsys):
     from hmp.analysis.record import read_record, restore, write_record
     from hmp.cli import main as hmp
