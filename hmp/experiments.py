@@ -261,7 +261,7 @@ _EXPERIMENTS = (
         "share of mixture samples (paper Eq. 8), Eq. 8 with every action clipped into "
         "the Kumaraswamy's support, and the default with 20 E-step samples per component "
         "(hmp-nkcd-n80), as many as MPO alone draws; and MPO alone with the 5 E-step samples each "
-        "hmp-nkcd component draws (mpo-n5)",
+        "hmp-nkcd component draws (mpo-n5), and with 10 (mpo-n10)",
         {
             "hmp-nkcd": _NKCD,
             "hmp-nkcd-samples": _by_samples(_NKCD),
@@ -269,6 +269,7 @@ _EXPERIMENTS = (
             "hmp-nkcd-clip": _credit(_NKCD, "mixture", "clip"),
             "hmp-nkcd-n80": _with_samples(_NKCD, 80),
             "mpo-n5": _with_samples(preset("mpo"), 5),
+            "mpo-n10": _with_samples(preset("mpo"), 10),
         },
     ),
     Experiment(

@@ -3,7 +3,7 @@
 # learn (also with the selector scored over the components' samples, the former default, and so
 # with 20 E-step samples per component), Figure 7's learning-rate pair, hmp-nkcd and hmp-nc on
 # cartpole-swingup by either selector target, hmp-nkcd under each credit assignment, with 20
-# E-step samples per component (and MPO alone with hmp-nkcd's 5), and on the other Figure 4 tasks; 3 seeds x 100k env steps per trial, two
+# E-step samples per component (and MPO alone with hmp-nkcd's 5, and with 10), and on the other Figure 4 tasks; 3 seeds x 100k env steps per trial, two
 # lanes side by side (one trial each at a time). Resumable: run it
 # again and finished trials are skipped, a trial cut short resumes from its last checkpoint.
 #
@@ -38,6 +38,7 @@ log "start at $(git -C "$CODE" rev-parse --short HEAD)"
   sweep credit-cheetah-mode credit dmc:cheetah-run hmp-nkcd
   sweep credit-finger credit dmc:finger-spin hmp-nkcd
   sweep credit-cheetah-n5 credit dmc:cheetah-run mpo-n5
+  sweep credit-cheetah-n10 credit dmc:cheetah-run mpo-n10
   sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80
   sweep lr-cheetah-slow learning_rates dmc:cheetah-run lr-2e-05
   sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd
