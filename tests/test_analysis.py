@@ -668,10 +668,41 @@ def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
     assert not any(p.is_dir() for p in tmp_path.iterdir())  # nothing written
 
 
+# How each queue script writes a sweep line: (sweep folder, experiment, variants).
+_SWEEP_LINES = {
+    "paper-figures.sh": r"sweep (\S+)\s+(\S+)\s+.*? -- (.+)$",
+    "credit.sh": r"^\s*(?:\{ )?sweep (\S+) (\S+) \S+ ([^;]+?)(?:; \} &)?$",
+}
+
+
+def _queued_sweeps(script: str) -> dict:
+    """docs/results/scripts/SCRIPT's sweep lines -> {sweep folder: (experiment, [variants])}."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "results" / "scripts" / script).read_text()
+    queued = {}
+    for line in text.splitlines():
+        if match := re.match(_SWEEP_LINES[script], line):
+            queued[match.group(1)] = (match.group(2), match.group(3).split())
+    assert queued, f"no sweep lines found in {script}"
+    return queued
+
+
+def _assert_figures_find_their_variants(study: dict, available: dict) -> None:
+    """Every figure's sweeps are in ``available`` (sweep -> variant names), and its mixture and
+    the variants it is compared with are among theirs."""
+    for figure in study["figures"]:
+        variants = set()
+        for sweep in figure["sweeps"]:
+            assert sweep in available, f"{figure['name']}: sweep {sweep} is neither queued nor recorded"
+            variants |= set(available[sweep])
+        assert {figure["mixture"], *figure["against"]} <= variants, figure["name"]
+
+
 def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
     """docs/results/paper-figures.toml against docs/results/scripts/paper-figures.sh and hmp's experiments:
     a typo in a sweep or variant name would otherwise show as 'not started' for ever."""
-    import re
     from pathlib import Path
 
     import tomllib
@@ -680,19 +711,10 @@ def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
 
     results = Path(__file__).resolve().parents[1] / "docs" / "results"
     study = tomllib.loads((results / "paper-figures.toml").read_text())
-    queued = {}  # sweep folder -> (experiment, variants)
-    for line in (results / "scripts" / "paper-figures.sh").read_text().splitlines():
-        if match := re.match(r"sweep (\S+)\s+(\S+)\s+.*? -- (.+)$", line):
-            queued[match.group(1)] = (match.group(2), match.group(3).split())
-    assert queued, "no sweep lines found in the queue script"
-    for figure in study["figures"]:
-        variants = set()
-        for sweep in figure["sweeps"]:
-            assert sweep in queued, f"{figure['name']}: sweep {sweep} is not in the queue"
-            experiment, names = queued[sweep]
-            assert all(name in get(experiment).variants for name in names)
-            variants |= set(names)
-        assert {figure["mixture"], *figure["against"]} <= variants, figure["name"]
+    queued = _queued_sweeps("paper-figures.sh")
+    for experiment, names in queued.values():
+        assert all(name in get(experiment).variants for name in names), (experiment, names)
+    _assert_figures_find_their_variants(study, {sweep: names for sweep, (_, names) in queued.items()})
     for episode in study["episodes"]:
         assert episode["variant"] in queued[episode["sweep"]][1]
 
@@ -700,7 +722,6 @@ def test_the_paper_study_names_sweeps_and_variants_its_queue_runs():
 def test_the_credit_study_names_sweeps_and_variants_that_exist():
     """docs/results/credit.toml: every figure's sweeps and variants are queued in credit.sh or
     paper-figures.sh (as experiments' variants) or recorded in credit/record.json (a copied row)."""
-    import re
     from pathlib import Path
 
     import tomllib
@@ -711,27 +732,15 @@ def test_the_credit_study_names_sweeps_and_variants_that_exist():
     results = Path(__file__).resolve().parents[1] / "docs" / "results"
     study = tomllib.loads((results / "credit.toml").read_text())
     available = {}  # sweep folder -> variant names it holds or will hold
-    patterns = {
-        "credit.sh": r"^\s*(?:\{ )?sweep (\S+) (\S+) \S+ ([^;]+?)(?:; \} &)?$",
-        "paper-figures.sh": r"sweep (\S+)\s+(\S+)\s+.*? -- (.+)$",
-    }
-    for script, pattern in patterns.items():
-        for line in (results / "scripts" / script).read_text().splitlines():
-            if match := re.match(pattern, line):
-                names = match.group(3).split()
-                assert all(name in get(match.group(2)).variants for name in names), line
-                available.setdefault(match.group(1), set()).update(names)
-    assert {"guard-finger", "fig4-components"} <= set(available), "the queue scripts' sweep lines were not found"
+    for script in _SWEEP_LINES:
+        for sweep, (experiment, names) in _queued_sweeps(script).items():
+            assert all(name in get(experiment).variants for name in names), (script, sweep, names)
+            available.setdefault(sweep, set()).update(names)
     for path in read_record(results / "credit" / "record.json")["files"]:
         parts = Path(path).parts
-        if len(parts) >= 4:
+        if len(parts) >= 4:  # SWEEP/TASK/VARIANT/seed_S/file
             available.setdefault(parts[0], set()).add(parts[2])
-    for figure in study["figures"]:
-        variants = set()
-        for sweep in figure["sweeps"]:
-            assert sweep in available, f"{figure['name']}: sweep {sweep} is neither queued nor recorded"
-            variants |= available[sweep]
-        assert {figure["mixture"], *figure["against"]} <= variants, figure["name"]
+    _assert_figures_find_their_variants(study, available)
     assert set(study["commits"]) <= set(available)
 
 
