@@ -3,9 +3,10 @@
 # learn (also with the selector scored over the components' samples, the former default, and so
 # with 20 E-step samples per component), Figure 7's learning-rate pair, hmp-nkcd and hmp-nc on
 # cartpole-swingup by either selector target, hmp-nkcd under each credit assignment, with 20
-# E-step samples per component (and MPO alone with hmp-nkcd's 5, and with 10), and on the other Figure 4 tasks; 3 seeds x 100k env steps per trial, two
-# lanes side by side (one trial each at a time). Resumable: run it
-# again and finished trials are skipped, a trial cut short resumes from its last checkpoint.
+# E-step samples per component (and MPO alone with hmp-nkcd's 5, and with 10), and on the other
+# Figure 4 tasks; 3 seeds x 100k env steps per trial, two lanes side by side (one trial each at a
+# time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
+# its last checkpoint.
 #
 #   RUNS=DIR CODE=WORKTREE docs/results/scripts/credit.sh
 #
