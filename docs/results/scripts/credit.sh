@@ -31,7 +31,6 @@ log "start at $(git -C "$CODE" rev-parse --short HEAD)"
   sweep guard-cheetah-n40 guard dmc:cheetah-run guard-kumaraswamy-samples-n40
   sweep guard-finger guard dmc:finger-spin mpo guard-categorical
   sweep lr-cheetah learning_rates dmc:cheetah-run lr-pair lr-0.002
-  sweep lr-cheetah-slow learning_rates dmc:cheetah-run lr-2e-05
   sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd
   sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd-samples hmp-nkcd-mixture; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
@@ -43,6 +42,7 @@ log "start at $(git -C "$CODE" rev-parse --short HEAD)"
   sweep credit-finger credit dmc:finger-spin hmp-nkcd
   sweep credit-cheetah-n5 credit dmc:cheetah-run mpo-n5
   sweep credit-cheetah-n10 credit dmc:cheetah-run mpo-n10
+  sweep lr-cheetah-slow learning_rates dmc:cheetah-run lr-2e-05
   sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80
   sweep credit-anymal credit anymal:walk hmp-nkcd; } &
 wait
