@@ -1,15 +1,16 @@
-"""Learner ms per update of two code versions, measured alternately in fresh processes.
+"""Learner ms per update of two or more code versions, measured alternately in fresh processes.
 
-    python benchmarks/ab_learner.py BEFORE AFTER [--env anymal:walk] [--presets hmp-nkcd hmp-nc]
+    python benchmarks/ab_learner.py BEFORE AFTER [MORE...] [--env anymal:walk] [--presets hmp-nkcd hmp-nc]
                                     [--seeds 3] [--rounds 2] [--calls 6] [--pause] [--json out.json]
 
-BEFORE and AFTER are folders holding an ``hmp`` package (a checkout or a git worktree at a
-commit). Each round runs BEFORE then AFTER, each in its own process with that folder first on
-PYTHONPATH, timing the jitted learner call (learner_speed.py) for every preset, one seed and
-``--seeds`` seeds vectorised. ``--pause`` stops this machine's running ``hmp.cli train``
+Each version is a folder holding an ``hmp`` package (a checkout or a git worktree at a commit),
+optionally followed by environment settings for its process: ``FOLDER:VAR=VALUE,VAR=VALUE``
+(for example ``.:HMP_XLA_YNN=1``). Each round runs the versions in order, each in its own process
+with its folder first on PYTHONPATH, timing the jitted learner call (learner_speed.py) for every
+preset, one seed and ``--seeds`` seeds vectorised. ``--pause`` stops this machine's running ``hmp.cli train``
 processes (SIGSTOP) for the measurement and resumes them after, so that trials under way do not
-share the cores with it. Prints and writes per version and round the ms per update, and the
-after / before ratio of each figure's median over rounds.
+share the cores with it. Prints and writes per version and round the ms per update, and each
+version's ratio to the first of each figure's median over rounds.
 """
 
 from __future__ import annotations
@@ -38,8 +39,18 @@ def measure(presets: list[str], env: str, seeds: int, calls: int) -> dict:
     return out
 
 
-def run_version(folder: str, args) -> dict:
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([folder, str(HERE)]))
+def split_version(version: str) -> tuple[str, dict]:
+    """``FOLDER[:VAR=VALUE,...]`` -> (folder, {VAR: VALUE})."""
+    folder, _, settings = version.partition(":")
+    pairs = [item.split("=", 1) for item in settings.split(",") if item]
+    if any(len(pair) != 2 for pair in pairs):
+        raise SystemExit(f"error: {version!r}: expected FOLDER or FOLDER:VAR=VALUE[,VAR=VALUE]")
+    return folder, dict(pairs)
+
+
+def run_version(version: str, args) -> dict:
+    folder, settings = split_version(version)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([folder, str(HERE)]), **settings)
     command = [
         sys.executable,
         __file__,
@@ -74,8 +85,7 @@ def pause_trials() -> list[int]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("before", nargs="?")
-    parser.add_argument("after", nargs="?")
+    parser.add_argument("versions", nargs="*", help="FOLDER or FOLDER:VAR=VALUE[,VAR=VALUE]; the first is the baseline")
     parser.add_argument("--env", default="anymal:walk")
     parser.add_argument("--presets", nargs="+", default=["hmp-nkcd", "hmp-nc"])
     parser.add_argument("--seeds", type=int, default=3)
@@ -88,13 +98,16 @@ def main() -> None:
     if args.measure:
         print(json.dumps(measure(args.presets, args.env, args.seeds, args.calls)))
         return
-    if not (args.before and args.after):
-        parser.error("BEFORE and AFTER folders are required")
+    if len(args.versions) < 2:
+        parser.error("two or more versions are required (BEFORE AFTER ...)")
+    for version in args.versions:
+        split_version(version)  # a malformed one is refused before anything runs
+    names = ["before", "after"] + [f"version_{i}" for i in range(2, len(args.versions))]
 
     pids = pause_trials() if args.pause else []
     try:
         rounds = [
-            {name: run_version(folder, args) for name, folder in (("before", args.before), ("after", args.after))}
+            {name: run_version(version, args) for name, version in zip(names, args.versions)}
             for _ in range(args.rounds)
         ]
     finally:
@@ -109,23 +122,28 @@ def main() -> None:
     def median(name, k):
         return statistics.median(r[name][k] for r in rounds)
 
-    ratios = {k: median("after", k) / median("before", k) for k in keys}
+    over_first = {name: {k: median(name, k) / median("before", k) for k in keys} for name in names[1:]}
     print(
         f"{args.env} on {platform.node() or 'this machine'} ({os.cpu_count()} cpus); ms per update, rounds in order;"
-        " the ratio of medians"
+        " each version's ratio of medians to the first"
     )
     for k in keys:
-        cells = "  ".join(f"{r['before'][k]:7.1f} -> {r['after'][k]:7.1f}" for r in rounds)
-        print(f"{k:16s} {cells}   after/before {ratios[k]:.2f}")
+        cells = "  ".join(" -> ".join(f"{r[name][k]:7.1f}" for name in names) for r in rounds)
+        print(f"{k:16s} {cells}   " + " ".join(f"{over_first[name][k]:.2f}" for name in names[1:]))
     result = {
         "env": args.env,
-        "before": commit_of(args.before),
-        "after": commit_of(args.after),
+        "versions": {
+            name: {"commit": commit_of(split_version(v)[0]), "settings": split_version(v)[1]}
+            for name, v in zip(names, args.versions)
+        },
+        "before": commit_of(split_version(args.versions[0])[0]),
+        "after": commit_of(split_version(args.versions[1])[0]),
         "paused": pids,
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
         "rounds": rounds,
-        "after_over_before": ratios,
+        "after_over_before": over_first["after"],
+        "over_before": over_first,
     }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(result, indent=1))

@@ -17,6 +17,8 @@ One update, in order:
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -30,6 +32,23 @@ from hmp.mixture import Mixture
 from hmp.retrace import retrace_targets, valid_mask
 
 _DUAL_FLOOR = -18.0
+# XLA:CPU options for the learner's program: the YNN library fusions off. With them (jax 0.10) the
+# critic's pass over the E-step samples ran 1.26x slower (docs/BENCHMARKS.md), and a product of two
+# of their fused matmuls came out wrong (tests/test_networks.py keeps the pattern that failed).
+_CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.cache
+def compiler_options() -> dict:
+    """The XLA options the learner is compiled with: ``_CPU_COMPILER_OPTIONS`` on a CPU whose XLA
+    knows them, none on an accelerator or with HMP_XLA_YNN=1 in the environment."""
+    if jax.default_backend() != "cpu" or os.environ.get("HMP_XLA_YNN") == "1":
+        return {}
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=_CPU_COMPILER_OPTIONS).lower(jnp.float32(0)).compile()
+    except Exception:  # noqa: BLE001 (an XLA that does not have the option)
+        return {}
+    return dict(_CPU_COMPILER_OPTIONS)
 
 
 def looped_under_vmap(fn):
@@ -323,4 +342,4 @@ class Learner:
             actor_policy = start if self.config.learner.actor_lag else state.target_policy
             return state._replace(actor_policy=actor_policy), jax.tree.map(lambda m: m.mean(axis=0), metrics)
 
-        return jax.jit(jax.vmap(run) if vectorised else run, donate_argnums=0)
+        return jax.jit(jax.vmap(run) if vectorised else run, donate_argnums=0, compiler_options=compiler_options())

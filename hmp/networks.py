@@ -26,17 +26,51 @@ class JoinedDense(nn.Module):
     """nn.Dense on the concatenation of its inputs, with the same parameters, without building it:
     inputs [..., I_k] -> sum_k x_k @ kernel[rows of k] + bias, [..., width]. Leading dims broadcast,
     so an input with fewer of them (an observation [T, B, O] beside actions [N, T, B, D]) is
-    multiplied once, not once per sample."""
+    multiplied once, not once per sample.
+
+    ``split=True`` (two inputs) returns the parts instead of their sum: (x_0 @ kernel_0 + bias, x_1,
+    kernel_1), for a LayerNorm that takes its statistics from them (``SumLayerNorm``)."""
 
     width: int
 
     @nn.compact
-    def __call__(self, *inputs: jax.Array) -> jax.Array:
+    def __call__(self, *inputs: jax.Array, split: bool = False):
         sizes = [x.shape[-1] for x in inputs]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(sizes), self.width))
         bias = self.param("bias", nn.initializers.zeros, (self.width,))
         starts = [sum(sizes[:k]) for k in range(len(sizes))]
+        if split:
+            (x0, x1), (s0, s1) = inputs, sizes
+            return x0 @ kernel[:s0] + bias, x1, kernel[s0 : s0 + s1]
         return sum(x @ kernel[start : start + size] for x, start, size in zip(inputs, starts, sizes)) + bias
+
+
+class SumLayerNorm(nn.Module):
+    """nn.LayerNorm (the same parameters, epsilon 1e-6) of h = u + a @ W, from its parts: u [..., F]
+    with fewer leading dims than a [S, ..., D], W [D, F].
+
+    With u and the rows of W centred over the F features (u', W'), h - mean(h) = u' + a @ W' and
+    var(h) = (|u'|^2 + 2 a . (W' u') + a^T (W' W'^T) a) / F: per sample O(D^2) work instead of two
+    reductions over F, and one elementwise pass for the output. For the critic's pass over the
+    E-step samples (N*T*B rows of width F, D small), where the LayerNorm's reductions cost about
+    half the pass's largest matmul on XLA:CPU (docs/BENCHMARKS.md)."""
+
+    epsilon: float = 1e-6
+
+    @nn.compact
+    def __call__(self, u: jax.Array, a: jax.Array, kernel: jax.Array) -> jax.Array:
+        width = u.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (width,))
+        bias = self.param("bias", nn.initializers.zeros, (width,))
+        u = u - u.mean(axis=-1, keepdims=True)  # [..., F]
+        kernel = kernel - kernel.mean(axis=-1, keepdims=True)  # [D, F]
+        # Each statistic kept as [S, ..., 1]: the same sums with the axis dropped and re-added were
+        # miscompiled by XLA:CPU's YNN fusions (jax 0.10; tests/test_networks.py checks the result).
+        cross = jnp.sum(a * (u @ kernel.T), axis=-1, keepdims=True)  # a . (W' u')
+        quad = jnp.sum(a * (a @ (kernel @ kernel.T)), axis=-1, keepdims=True)  # a^T W' W'^T a
+        var = jnp.maximum((jnp.sum(u * u, axis=-1, keepdims=True) + 2.0 * cross + quad) / width, 0.0)
+        v = a * kernel[0] if a.shape[-1] == 1 else a @ kernel  # one action dim: a product, not a matmul
+        return (u + v) * jax.lax.rsqrt(var + self.epsilon) * scale + bias
 
 
 class MLP(nn.Module):
@@ -48,8 +82,13 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, *inputs: jax.Array) -> jax.Array:
         act = ACTIVATIONS[self.activation]
-        # Named as nn.Dense's would be, so parameter trees (and checkpoints) keep their layout.
-        x = act(nn.LayerNorm()(JoinedDense(self.layers[0], name="Dense_0")(*inputs)))
+        # Named as nn.Dense's and nn.LayerNorm's would be, so parameter trees (and checkpoints) keep
+        # their layout.
+        first = JoinedDense(self.layers[0], name="Dense_0")
+        if len(inputs) == 2 and inputs[0].ndim < inputs[1].ndim:  # [T, B, O] beside [S, T, B, D]
+            x = act(SumLayerNorm(name="LayerNorm_0")(*first(*inputs, split=True)))
+        else:
+            x = act(nn.LayerNorm(name="LayerNorm_0")(first(*inputs)))
         for i, width in enumerate(self.layers[1:], start=1):
             x = act(nn.Dense(width, name=f"Dense_{i}")(x))
         return x

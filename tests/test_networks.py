@@ -4,8 +4,10 @@ ELU (numpy's expm1), then ELU layers and a linear output; observations broadcast
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from hmp.activations import elu
+from hmp.learner import compiler_options
 from hmp.networks import Critic
 
 
@@ -48,3 +50,50 @@ def test_elu_matches_expm1_form():
     np.testing.assert_allclose(elu(jnp.asarray(x)), np.where(x > 0, x, np.expm1(np.minimum(x, 0.0))), atol=2e-7)
     grad = jax.grad(lambda v: elu(v).sum())(jnp.asarray(x))
     np.testing.assert_allclose(grad, np.where(x > 0, 1.0, np.exp(np.minimum(x, 0.0))), rtol=1e-6)
+
+
+@pytest.mark.parametrize("action_dim", [1, 6, 12])
+@pytest.mark.parametrize("options", ["default", "learner"])
+def test_jitted_critic_over_the_e_step_samples_matches_numpy(action_dim, options):
+    """At the E-step's sizes (width 256, [S, T, B] = [24, 10, 32] actions per observation [T, B]),
+    compiled as the learner's program is and with XLA's defaults: the LayerNorm taken from the first
+    layer's parts (networks.SumLayerNorm) against the float64 pass on the joined input."""
+    rng = np.random.default_rng(action_dim)
+    critic = Critic((256, 256))
+    params = critic.init(jax.random.PRNGKey(action_dim), jnp.zeros((1, 45)), jnp.zeros((1, action_dim)))
+    params = jax.tree.map(lambda x: x + 0.1 * rng.normal(size=x.shape).astype(np.float32), params)
+    obs = rng.normal(size=(10, 32, 45)).astype(np.float32)
+    actions = rng.uniform(-1.5, 1.5, (24, 10, 32, action_dim)).astype(np.float32)
+    apply = jax.jit(critic.apply, compiler_options=compiler_options() if options == "learner" else {})
+    want = numpy_critic(params, obs, actions)
+    np.testing.assert_allclose(apply(params, obs, actions), want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
+
+
+def test_the_learners_compiler_options_compute_two_fused_products_right():
+    """(u + a W) * sum_d (u W^T)_d a_d, the pattern of SumLayerNorm's statistics written with the
+    summed axis dropped and re-added, which XLA:CPU's YNN fusions (jax 0.10) computed wrong: under the
+    options the learner is compiled with (learner.compiler_options) it matches numpy."""
+    rng = np.random.default_rng(0)
+    u, a, w = (rng.normal(size=s).astype(np.float32) for s in ((10, 32, 256), (24, 10, 32, 12), (12, 256)))
+
+    def product(u, a, w):
+        return (u + a @ w) * jnp.sum((u @ w.T) * a, axis=-1)[..., None]
+
+    u64, a64, w64 = (x.astype(np.float64) for x in (u, a, w))
+    want = (u64 + a64 @ w64) * np.sum((u64 @ w64.T) * a64, axis=-1)[..., None]
+    got = jax.jit(product, compiler_options=compiler_options())(u, a, w)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
+
+
+def test_learner_compiler_options_are_cpu_only_and_can_be_turned_off(monkeypatch):
+    compiler_options.cache_clear()
+    try:
+        got = compiler_options()
+        assert got in ({}, {"xla_cpu_experimental_ynn_fusion_type": ""})  # {} where XLA lacks the option
+        if jax.default_backend() != "cpu":
+            assert got == {}
+        monkeypatch.setenv("HMP_XLA_YNN", "1")
+        compiler_options.cache_clear()
+        assert compiler_options() == {}
+    finally:
+        compiler_options.cache_clear()
