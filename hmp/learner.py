@@ -32,17 +32,20 @@ from hmp.mixture import Mixture
 from hmp.retrace import retrace_targets, valid_mask
 
 _DUAL_FLOOR = -18.0
-# XLA:CPU options for the learner's program: the YNN library fusions off. With them (jax 0.10) the
-# critic's pass over the E-step samples ran 1.26x slower (docs/BENCHMARKS.md), and a product of two
-# of their fused matmuls came out wrong (tests/test_networks.py keeps the pattern that failed).
+# XLA:CPU options for the one-seed learner program: the YNN library fusions off. At ANYmal's sizes
+# (jax 0.10) that update ran 0.83x as long without them, while the vectorised seeds' program, whose
+# batched matmuls those fusions serve better, ran 1.3x as long, so it keeps XLA's defaults
+# (docs/BENCHMARKS.md). With the fusions, a product of two fused matmuls once came out wrong;
+# tests/test_networks.py keeps that pattern and checks the critic under both settings.
 _CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 @functools.cache
-def compiler_options() -> dict:
-    """The XLA options the learner is compiled with: ``_CPU_COMPILER_OPTIONS`` on a CPU whose XLA
-    knows them, none on an accelerator or with HMP_XLA_YNN=1 in the environment."""
-    if jax.default_backend() != "cpu" or os.environ.get("HMP_XLA_YNN") == "1":
+def compiler_options(vectorised: bool = False) -> dict:
+    """The XLA options a learner step is compiled with: ``_CPU_COMPILER_OPTIONS`` for one seed on a
+    CPU whose XLA knows them; none for vectorised seeds, on an accelerator, or with HMP_XLA_YNN=1 in
+    the environment (XLA's defaults)."""
+    if vectorised or jax.default_backend() != "cpu" or os.environ.get("HMP_XLA_YNN") == "1":
         return {}
     try:
         jax.jit(lambda x: x + 1, compiler_options=_CPU_COMPILER_OPTIONS).lower(jnp.float32(0)).compile()
@@ -342,4 +345,5 @@ class Learner:
             actor_policy = start if self.config.learner.actor_lag else state.target_policy
             return state._replace(actor_policy=actor_policy), jax.tree.map(lambda m: m.mean(axis=0), metrics)
 
-        return jax.jit(jax.vmap(run) if vectorised else run, donate_argnums=0, compiler_options=compiler_options())
+        step = jax.vmap(run) if vectorised else run
+        return jax.jit(step, donate_argnums=0, compiler_options=compiler_options(vectorised))

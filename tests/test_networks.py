@@ -72,7 +72,7 @@ def test_jitted_critic_over_the_e_step_samples_matches_numpy(action_dim, options
 def test_the_learners_compiler_options_compute_two_fused_products_right():
     """(u + a W) * sum_d (u W^T)_d a_d, the pattern of SumLayerNorm's statistics written with the
     summed axis dropped and re-added, which XLA:CPU's YNN fusions (jax 0.10) computed wrong: under the
-    options the learner is compiled with (learner.compiler_options) it matches numpy."""
+    options the one-seed learner is compiled with (learner.compiler_options) it matches numpy."""
     rng = np.random.default_rng(0)
     u, a, w = (rng.normal(size=s).astype(np.float32) for s in ((10, 32, 256), (24, 10, 32, 12), (12, 256)))
 
@@ -85,13 +85,14 @@ def test_the_learners_compiler_options_compute_two_fused_products_right():
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
 
 
-def test_learner_compiler_options_are_cpu_only_and_can_be_turned_off(monkeypatch):
+def test_learner_compiler_options_are_cpu_and_one_seed_only_and_can_be_turned_off(monkeypatch):
     compiler_options.cache_clear()
     try:
         got = compiler_options()
         assert got in ({}, {"xla_cpu_experimental_ynn_fusion_type": ""})  # {} where XLA lacks the option
         if jax.default_backend() != "cpu":
             assert got == {}
+        assert compiler_options(vectorised=True) == {}
         monkeypatch.setenv("HMP_XLA_YNN", "1")
         compiler_options.cache_clear()
         assert compiler_options() == {}
