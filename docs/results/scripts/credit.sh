@@ -31,8 +31,8 @@ log "start at $(git -C "$CODE" rev-parse --short HEAD)"
   sweep guard-cheetah-n40 guard dmc:cheetah-run guard-kumaraswamy-samples-n40
   sweep guard-finger guard dmc:finger-spin mpo guard-categorical
   sweep lr-cheetah learning_rates dmc:cheetah-run lr-pair lr-0.002
-  sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd
-  sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd-samples hmp-nkcd-mixture; } &
+  sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd-samples hmp-nkcd-mixture
+  sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
@@ -43,7 +43,7 @@ log "start at $(git -C "$CODE" rev-parse --short HEAD)"
   sweep credit-cheetah-n5 credit dmc:cheetah-run mpo-n5
   sweep credit-cheetah-n10 credit dmc:cheetah-run mpo-n10
   sweep lr-cheetah-slow learning_rates dmc:cheetah-run lr-2e-05
-  sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80
-  sweep credit-anymal credit anymal:walk hmp-nkcd; } &
+  sweep credit-anymal credit anymal:walk hmp-nkcd
+  sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80; } &
 wait
 log "all done"
