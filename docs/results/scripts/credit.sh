@@ -13,6 +13,8 @@
 # RUNS: the folder that holds the sweeps (default runs/credit). CODE: a worktree of the repository
 # at the commit under test (git worktree add CODE COMMIT), so edits made while it runs do not reach
 # the runs (default: this checkout). Stop: SIGINT each `hmp.cli sweep` (each trial checkpoints).
+# ANYmal's row needs MuJoCo Menagerie: the anymal extra downloads it on first use; offline, export
+# MENAGERIE_ROOT=<a local copy> before starting.
 set -u
 RUNS=${RUNS:-runs/credit}
 CODE=$(cd "${CODE:-$(dirname "$0")/../../..}" && pwd)
