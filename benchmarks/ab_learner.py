@@ -48,8 +48,7 @@ def split_version(version: str) -> tuple[str, dict]:
     return folder, dict(pairs)
 
 
-def run_version(version: str, args) -> dict:
-    folder, settings = split_version(version)
+def run_version(folder: str, settings: dict, args) -> dict:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([folder, str(HERE)]), **settings)
     command = [
         sys.executable,
@@ -100,14 +99,13 @@ def main() -> None:
         return
     if len(args.versions) < 2:
         parser.error("two or more versions are required (BEFORE AFTER ...)")
-    for version in args.versions:
-        split_version(version)  # a malformed one is refused before anything runs
-    names = ["before", "after"] + [f"version_{i}" for i in range(2, len(args.versions))]
+    versions = [split_version(v) for v in args.versions]  # a malformed one is refused before anything runs
+    names = ["before", "after"] + [f"version_{i}" for i in range(2, len(versions))]
 
     pids = pause_trials() if args.pause else []
     try:
         rounds = [
-            {name: run_version(version, args) for name, version in zip(names, args.versions)}
+            {name: run_version(folder, settings, args) for name, (folder, settings) in zip(names, versions)}
             for _ in range(args.rounds)
         ]
     finally:
@@ -130,14 +128,12 @@ def main() -> None:
     for k in keys:
         cells = "  ".join(" -> ".join(f"{r[name][k]:7.1f}" for name in names) for r in rounds)
         print(f"{k:16s} {cells}   " + " ".join(f"{over_first[name][k]:.2f}" for name in names[1:]))
+    described = [(name, commit_of(folder), settings) for name, (folder, settings) in zip(names, versions)]
     result = {
         "env": args.env,
-        "versions": {
-            name: {"commit": commit_of(split_version(v)[0]), "settings": split_version(v)[1]}
-            for name, v in zip(names, args.versions)
-        },
-        "before": commit_of(split_version(args.versions[0])[0]),
-        "after": commit_of(split_version(args.versions[1])[0]),
+        "versions": {name: {"commit": commit, "settings": settings} for name, commit, settings in described},
+        "before": described[0][1],
+        "after": described[1][1],
         "paused": pids,
         "machine": platform.machine(),
         "cpus": os.cpu_count(),

@@ -28,8 +28,8 @@ class JoinedDense(nn.Module):
     so an input with fewer of them (an observation [T, B, O] beside actions [N, T, B, D]) is
     multiplied once, not once per sample.
 
-    ``split=True`` (two inputs) returns the parts instead of their sum: (x_0 @ kernel_0 + bias, x_1,
-    kernel_1), for a LayerNorm that takes its statistics from them (``SumLayerNorm``)."""
+    ``split=True`` (two inputs) returns the parts instead of their sum: (x_0 @ kernel_0 + bias,
+    kernel_1), for a LayerNorm that takes its statistics from them and x_1 (``SumLayerNorm``)."""
 
     width: int
 
@@ -38,10 +38,10 @@ class JoinedDense(nn.Module):
         sizes = [x.shape[-1] for x in inputs]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(sizes), self.width))
         bias = self.param("bias", nn.initializers.zeros, (self.width,))
-        starts = [sum(sizes[:k]) for k in range(len(sizes))]
         if split:
-            (x0, x1), (s0, s1) = inputs, sizes
-            return x0 @ kernel[:s0] + bias, x1, kernel[s0 : s0 + s1]
+            (x0, _), (s0, s1) = inputs, sizes
+            return x0 @ kernel[:s0] + bias, kernel[s0 : s0 + s1]
+        starts = [sum(sizes[:k]) for k in range(len(sizes))]
         return sum(x @ kernel[start : start + size] for x, start, size in zip(inputs, starts, sizes)) + bias
 
 
@@ -86,7 +86,8 @@ class MLP(nn.Module):
         # their layout.
         first = JoinedDense(self.layers[0], name="Dense_0")
         if len(inputs) == 2 and inputs[0].ndim < inputs[1].ndim:  # [T, B, O] beside [S, T, B, D]
-            x = act(SumLayerNorm(name="LayerNorm_0")(*first(*inputs, split=True)))
+            u, action_kernel = first(*inputs, split=True)
+            x = act(SumLayerNorm(name="LayerNorm_0")(u, inputs[1], action_kernel))
         else:
             x = act(nn.LayerNorm(name="LayerNorm_0")(first(*inputs)))
         for i, width in enumerate(self.layers[1:], start=1):
