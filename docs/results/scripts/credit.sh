@@ -27,7 +27,32 @@ sweep() {  # sweep OUT EXPERIMENT TASK VARIANT...
       --variants "$@" --parallel 1 >> "$out.log" 2>&1
   log "$out $* exit $?"
 }
+# The former agent's Figure 4 rows beside the re-runs: hmp-nkcd (as hmp-nkcd-former), RHPO and
+# DDPG on the four tasks, copied from the paper-figures study's runs (restore its record.json into
+# RUNS first). Skipped when present.
+former_figure4() {
+  [ -d former-fig4 ] && return
+  local sweep task variant
+  for sweep in fig4-cheetah fig4-cheetah-ddpg fig4-finger fig4-metaworld fig4-anymal; do
+    for task in "$sweep"/*/; do
+      for variant in hmp-nkcd rhpo ddpg; do
+        [ -d "$task$variant" ] || continue
+        mkdir -p "former-fig4/$(basename "$task")"
+        cp -r "$task$variant" "former-fig4/$(basename "$task")/${variant/#hmp-nkcd/hmp-nkcd-former}"
+      done
+    done
+  done
+  python - <<'PY'
+import json
+tasks = ["dmc:cheetah-run", "dmc:finger-spin", "metaworld:push-v3", "anymal:walk"]
+sweep = {"experiment": "nkcd", "tasks": tasks, "seeds": [0, 1, 2], "steps": 100000, "overrides": [],
+         "variants": ["hmp-nkcd-former", "rhpo", "ddpg"]}
+open("former-fig4/sweep.json", "w").write(json.dumps(sweep, indent=1))
+PY
+  log "former-fig4 copied"
+}
 log "start at $(git -C "$CODE" rev-parse --short HEAD)"
+former_figure4
 { sweep guard-cheetah guard dmc:cheetah-run guard-kumaraswamy-samples guard-categorical
   sweep guard-cheetah-mode guard dmc:cheetah-run guard-kumaraswamy
   sweep guard-cheetah-n40 guard dmc:cheetah-run guard-kumaraswamy-samples-n40
