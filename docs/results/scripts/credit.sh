@@ -45,9 +45,9 @@ former_figure4() {
   python - <<'PY'
 import json
 tasks = ["dmc:cheetah-run", "dmc:finger-spin", "metaworld:push-v3", "anymal:walk"]
-sweep = {"experiment": "nkcd", "tasks": tasks, "seeds": [0, 1, 2], "steps": 100000, "overrides": [],
+folder = {"experiment": "nkcd", "tasks": tasks, "seeds": [0, 1, 2], "steps": 100000, "overrides": [],
          "variants": ["hmp-nkcd-former", "rhpo", "ddpg"]}
-open("former-fig4/sweep.json", "w").write(json.dumps(sweep, indent=1))
+open("former-fig4/sweep.json", "w").write(json.dumps(folder, indent=1))
 PY
   log "former-fig4 copied"
 }
