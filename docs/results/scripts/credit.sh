@@ -32,6 +32,7 @@ sweep() {  # sweep OUT EXPERIMENT TASK VARIANT...
 # RUNS first). Skipped when present.
 former_figure4() {
   [ -d former-fig4 ] && return
+  [ -d fig4-cheetah ] || { log "former-fig4 not made: restore paper-figures/record.json first"; return; }
   local sweep task variant
   for sweep in fig4-cheetah fig4-cheetah-ddpg fig4-finger fig4-metaworld fig4-anymal; do
     for task in "$sweep"/*/; do
@@ -46,7 +47,7 @@ former_figure4() {
 import json
 tasks = ["dmc:cheetah-run", "dmc:finger-spin", "metaworld:push-v3", "anymal:walk"]
 folder = {"experiment": "nkcd", "tasks": tasks, "seeds": [0, 1, 2], "steps": 100000, "overrides": [],
-         "variants": ["hmp-nkcd-former", "rhpo", "ddpg"]}
+          "variants": ["hmp-nkcd-former", "rhpo", "ddpg"]}
 open("former-fig4/sweep.json", "w").write(json.dumps(folder, indent=1))
 PY
   log "former-fig4 copied"
