@@ -33,8 +33,8 @@ sweep() {  # sweep OUT EXPERIMENT TASK VARIANT...
 former_figure4() {
   [ -d former-fig4 ] && return
   [ -d fig4-cheetah ] || { log "former-fig4 not made: restore paper-figures/record.json first"; return; }
-  local sweep task variant
-  for sweep in fig4-cheetah fig4-cheetah-ddpg fig4-finger fig4-metaworld fig4-anymal; do
+  local sources="fig4-cheetah fig4-cheetah-ddpg fig4-finger fig4-metaworld fig4-anymal" sweep task variant
+  for sweep in $sources; do
     for task in "$sweep"/*/; do
       for variant in hmp-nkcd rhpo ddpg; do
         [ -d "$task$variant" ] || continue
@@ -43,11 +43,11 @@ former_figure4() {
       done
     done
   done
-  python - <<'PY'
-import json
-tasks = ["dmc:cheetah-run", "dmc:finger-spin", "metaworld:push-v3", "anymal:walk"]
-folder = {"experiment": "nkcd", "tasks": tasks, "seeds": [0, 1, 2], "steps": 100000, "overrides": [],
-          "variants": ["hmp-nkcd-former", "rhpo", "ddpg"]}
+  python - $sources <<'PY'
+import json, sys  # former-fig4's sweep.json: the copied sweeps' own, their tasks joined
+sources = [json.load(open(f"{name}/sweep.json")) for name in sys.argv[1:]]
+tasks = list(dict.fromkeys(task for s in sources for task in s["tasks"]))
+folder = sources[0] | {"tasks": tasks, "variants": ["hmp-nkcd-former", "rhpo", "ddpg"]}
 open("former-fig4/sweep.json", "w").write(json.dumps(folder, indent=1))
 PY
   log "former-fig4 copied"
