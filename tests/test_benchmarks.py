@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from learner_profile import op_names, thread_occupancy  # noqa: E402
+from learner_profile import completion_spans, idle_waits, op_names, thread_occupancy  # noqa: E402
 
 
 def test_thread_occupancy_against_a_per_microsecond_count():
@@ -33,6 +33,47 @@ def test_thread_occupancy_against_a_per_microsecond_count():
         (count == 1).sum(),
         (count == 0).sum(),
     )
+
+
+def test_completion_spans_pair_each_launch_with_its_end_marker():
+    # Operation "a" runs three times: launched for 2 us, finished asynchronously 50, 3 and 40 us
+    # after its start; a marker before the first launch belongs to a call outside the trace.
+    # "b" finishes within its own event, and "c" has no marker at all.
+    rng = np.random.default_rng(1)
+    starts = np.sort(rng.uniform(100, 1000, 3))
+    ops = [{"name": "a", "ts": float(t), "dur": 2.0} for t in starts]
+    ops += [{"name": "b", "ts": 10.0, "dur": 7.0}, {"name": "c", "ts": 20.0, "dur": 4.0}]
+    ends = [{"name": "end: a", "ts": float(t + d - 0.5), "dur": 0.5} for t, d in zip(starts, (50.0, 3.0, 40.0))]
+    ends += [{"name": "end: a", "ts": 1.0, "dur": 0.5}, {"name": "end: b", "ts": 12.0, "dur": 0.3}]
+    order = rng.permutation(len(ops))  # the pairing does not depend on the events' order
+    spans = completion_spans([ops[i] for i in order], [ends[i] for i in rng.permutation(len(ends))])
+    np.testing.assert_allclose([spans[list(order).index(i)] for i in range(len(ops))], [50, 3, 40, 7, 4], rtol=1e-12)
+
+
+def test_thread_occupancy_counts_an_operation_in_flight_apart_from_idle_time():
+    events = [
+        {"tid": 1, "ts": 0.0, "dur": 10.0, "span": 100.0},  # launched, then runs out of sight to 100
+        {"tid": 1, "ts": 150.0, "dur": 20.0},
+        {"tid": 2, "ts": 40.0, "dur": 20.0},
+    ]
+    result = thread_occupancy(events)
+    # us 0-10 and 150-170 on thread 1, 40-60 on thread 2 (each end inclusive at 1 us resolution)
+    assert result["wall_us"] == 170.0
+    assert result["both_us"] == 0.0 and result["one_us"] == 11 + 21 + 21
+    assert result["none_us"] == 171 - 53
+    # idle but with the first operation in flight: us 11-39 and 61-100
+    assert result["none_in_flight_us"] == 29 + 40
+
+
+def test_idle_waits_share_the_idle_time_among_the_operations_in_flight():
+    events = [
+        {"tid": 1, "ts": 0.0, "dur": 10.0, "span": 100.0},  # in flight at us 11-100
+        {"tid": 2, "ts": 20.0, "dur": 5.0, "span": 60.0},  # in flight at us 26-80
+        {"tid": 1, "ts": 150.0, "dur": 20.0},
+    ]
+    # idle us 11-19: the first alone (9); 26-80: both (55, halved); 81-100: the first alone (20)
+    np.testing.assert_allclose(idle_waits(events), [9 + 27.5 + 20, 27.5, 0.0])
+    assert sum(idle_waits(events)) == thread_occupancy(events)["none_in_flight_us"]
 
 
 def test_op_names_map_instructions_to_their_jax_source():
