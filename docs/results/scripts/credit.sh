@@ -4,7 +4,8 @@
 # with 20 E-step samples per component), Figure 7's learning-rate pair, hmp-nkcd and hmp-nc on
 # cartpole-swingup by either selector target, hmp-nkcd under each credit assignment, with 20
 # E-step samples per component (and MPO alone with hmp-nkcd's 5, and with 10), and on the other
-# Figure 4 tasks; 3 seeds x 100k env steps per trial, two lanes side by side (one trial each at a
+# Figure 4 tasks, where each of its components alone follows (the Gaussian alone on finger-spin is
+# the guard's mpo); 3 seeds x 100k env steps per trial, two lanes side by side (one trial each at a
 # time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
 #
@@ -60,7 +61,9 @@ former_figure4
   sweep guard-finger guard dmc:finger-spin mpo guard-categorical
   sweep lr-cheetah learning_rates dmc:cheetah-run lr-pair lr-0.002
   sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd-samples hmp-nkcd-mixture
-  sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd; } &
+  sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd
+  sweep components-finger nkcd dmc:finger-spin categorical kumaraswamy discrete_gaussian
+  sweep components-metaworld nkcd metaworld:push-v3 categorical kumaraswamy gaussian discrete_gaussian; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
@@ -72,6 +75,7 @@ former_figure4
   sweep credit-cheetah-n10 credit dmc:cheetah-run mpo-n10
   sweep lr-cheetah-slow learning_rates dmc:cheetah-run lr-2e-05
   sweep credit-anymal credit anymal:walk hmp-nkcd
-  sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80; } &
+  sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80
+  sweep components-anymal nkcd anymal:walk categorical kumaraswamy gaussian discrete_gaussian; } &
 wait
 log "all done"
