@@ -25,8 +25,9 @@ NaN or Inf (hmp/loop.py), so the checkpoint on disk is always a good one. The la
 after the final evaluation, is marked finished.
 
 File layout (run_dir.Framing, shared with params.msgpack): 8 bytes magic, uint32 format version,
-uint64 payload length, the payload's SHA-256 (32 bytes), then the payload, a flax.serialization
-msgpack map (arrays keep dtype and shape).
+uint64 payload length, a SHA-256 (32 bytes) of those three fields and the payload (of the payload
+alone before format 5), then the payload, a flax.serialization msgpack map (arrays keep dtype and
+shape).
 The write is atomic (temp file, fsync, rename, run_dir.atomic_write), so a kill mid-write
 leaves the previous checkpoint. A wrong magic, version, length or checksum is refused with one
 line (CheckpointError, a ValueError: exit status 2 on the command line), never half-loaded.
@@ -66,15 +67,17 @@ from hmp.config import RunConfig, from_saved, to_dict
 FILENAME = run_dir.CHECKPOINT
 # 2: per-dimension KL multipliers ([D] per component group); 3: the actor's parameters (actor_policy);
 # 4: the episode under way (meta "obs", ANYmal's simulation state), which an hmp reading 3 would
-# drop without a word. Version 3 is still read: its checkpoints were all taken between episodes.
-FORMAT_VERSION = 4
+# drop without a word; 5: each Adam's moments as trees shaped like the parameters they train (one
+# flat vector each before). Versions 3 and 4 are still read: version 3's checkpoints were all taken
+# between episodes, and the flat moments of both are split back into trees (_moments_as_trees).
+FORMAT_VERSION = 5
 
 
 class CheckpointError(run_dir.FileFormatError):
     """A checkpoint that is missing, truncated, corrupt or from another format or run."""
 
 
-FRAMING = run_dir.Framing(b"HMPCKPT\x00", FORMAT_VERSION, "checkpoint", CheckpointError, older=(3,))
+FRAMING = run_dir.Framing(b"HMPCKPT\x00", FORMAT_VERSION, "checkpoint", CheckpointError, older=(3, 4), sealed_from=5)
 
 
 @dataclasses.dataclass
@@ -207,6 +210,7 @@ class Checkpoint:
     learner: dict
     replay: dict
     where: str
+    version: int = FORMAT_VERSION  # the file's format version
 
     @property
     def config(self) -> RunConfig:
@@ -225,9 +229,10 @@ class Checkpoint:
         LearnerState of the same config (its structure, shapes and dtypes are checked); replay, rng
         and envs in place. The observation [O] is that of the episode under way, None between
         episodes."""
+        learner = self.learner if self.version >= 5 else _moments_as_trees(self.learner, template)
         try:
-            state = flax.serialization.from_state_dict(template, self.learner)
-        except (KeyError, TypeError, ValueError) as error:
+            state = flax.serialization.from_state_dict(template, learner)
+        except (AttributeError, KeyError, TypeError, ValueError) as error:  # flax's, for a part of another shape
             raise CheckpointError(f"{self.where} does not fit this config's learner ({error})") from None
         leaves = jax.tree_util.tree_leaves_with_path(state)
         for (where, saved), reference in zip(leaves, jax.tree.leaves(template), strict=True):
@@ -270,15 +275,47 @@ def load(run: Path) -> Checkpoint:
     file = path(run)
     if not file.is_file():
         raise CheckpointError(f"{run} has no checkpoint ({FILENAME}); nothing to resume")
-    tree = decode(file.read_bytes(), str(file))
+    data = file.read_bytes()
+    tree = decode(data, str(file))
+    version = run_dir.Framing.HEADER.unpack_from(data)[1]  # one decode accepts
     try:
-        checkpoint = Checkpoint(json.loads(tree["meta"]), tree["learner"], tree["replay"], str(file))
+        checkpoint = Checkpoint(json.loads(tree["meta"]), tree["learner"], tree["replay"], str(file), version)
         if not all(isinstance(part, dict) for part in (checkpoint.meta, checkpoint.learner, checkpoint.replay)):
             raise TypeError("meta, learner and replay must be maps")
         _ = checkpoint.config, checkpoint.env_steps + 0, checkpoint.finished  # present and valid
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f"{file} lacks parts of a checkpoint ({error}); refusing to load it") from None
     return checkpoint
+
+
+def _state_dict_children(node) -> dict | None:
+    """A pytree node's children by the keys flax.serialization gives them, None for a leaf."""
+    if isinstance(node, dict):
+        return {str(key): child for key, child in node.items()}
+    if hasattr(node, "_fields"):  # a NamedTuple (optax's states, MaskedNode, Duals)
+        return {field: getattr(node, field) for field in node._fields}
+    if isinstance(node, (tuple, list)):
+        return {str(i): child for i, child in enumerate(node)}
+    return None
+
+
+def _moments_as_trees(saved, template):
+    """A format 3 or 4 learner state dict, each Adam's moments (mu, nu) split into trees shaped as in
+    ``template`` (a LearnerState of the config). Those versions kept each Adam's moments as one flat
+    vector: optax.flatten's, the leaves of the parameters it trains raveled in pytree order. Parts
+    that do not fit are left as saved, for ``restore`` to refuse in one line."""
+    children = _state_dict_children(template)
+    if children is None:
+        return saved
+    if isinstance(saved, dict):
+        return {key: _moments_as_trees(v, children[key]) if key in children else v for key, v in saved.items()}
+    leaves, treedef = jax.tree.flatten(template)
+    sizes = [int(np.size(leaf)) for leaf in leaves]
+    if not isinstance(saved, np.ndarray) or saved.ndim != 1 or saved.size != sum(sizes):
+        return saved
+    parts = np.split(saved, np.cumsum(sizes)[:-1]) if leaves else []
+    tree = jax.tree.unflatten(treedef, [part.reshape(np.shape(leaf)) for part, leaf in zip(parts, leaves)])
+    return flax.serialization.to_state_dict(tree)
 
 
 def non_finite_leaf(state) -> str | None:

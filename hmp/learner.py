@@ -129,23 +129,19 @@ class Learner:
         rates = {"selector": self.config.selector.learning_rate}
         rates |= {f"component_{i}": c.learning_rate for i, c in enumerate(self.config.components)}
         clip = self.config.learner.grad_clip
-        # optax.flatten runs each Adam on one concatenated vector: far fewer small kernels on a CPU.
-        transforms = {
-            name: optax.flatten(optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr)))
-            for name, lr in rates.items()
-        }
+        # Each Adam works on the parameter tree, leaf by leaf. (optax.flatten, one concatenated
+        # vector per Adam, launches fewer kernels but cost more on XLA:CPU: docs/BENCHMARKS.md.)
+        transforms = {name: optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr)) for name, lr in rates.items()}
         labels = {"params": {name: name for name in policy_params["params"]}}
         return optax.multi_transform(transforms, labels)
 
     def _critic_optimizer(self) -> optax.GradientTransformation:
-        return optax.flatten(
-            optax.chain(
-                optax.clip_by_global_norm(self.config.learner.grad_clip), optax.adam(self.config.critic.learning_rate)
-            )
+        return optax.chain(
+            optax.clip_by_global_norm(self.config.learner.grad_clip), optax.adam(self.config.critic.learning_rate)
         )
 
     def _dual_optimizer(self) -> optax.GradientTransformation:
-        return optax.flatten(optax.adam(self.config.mpo.dual_learning_rate))
+        return optax.adam(self.config.mpo.dual_learning_rate)
 
     def kl_bounds(self) -> dict:
         """epsilon_p for every group: the selector's on its KL, a component group's on each action

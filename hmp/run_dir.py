@@ -57,19 +57,30 @@ class FileFormatError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class Framing:
     """The framing of every binary file hmp reads back (checkpoint, parameters): 8 bytes magic,
-    uint32 format version, uint64 payload length, the payload's SHA-256, then the payload, a
-    flax.serialization msgpack map. ``decode`` refuses anything else with one line (``error``)."""
+    uint32 format version, uint64 payload length, a SHA-256, then the payload, a
+    flax.serialization msgpack map. ``decode`` refuses anything else with one line (``error``).
+
+    The SHA-256 is that of the payload; from version ``sealed_from`` on, of the magic, version and
+    length too, so that no damaged header reads as another version this hmp also reads."""
 
     magic: bytes
     version: int
     what: str  # the file's kind in messages: "checkpoint", "parameters file"
     error: type = FileFormatError
     older: tuple[int, ...] = ()  # earlier versions this hmp still reads (their readers handle what is missing)
+    sealed_from: int | None = None  # the first version whose checksum covers the header too
     HEADER: ClassVar[struct.Struct] = struct.Struct("<8sIQ32s")
+    SEALED: ClassVar[struct.Struct] = struct.Struct("<8sIQ")  # the header's part that a sealed checksum covers
+
+    def digest(self, magic: bytes, version: int, payload: bytes) -> bytes:
+        sealed = self.sealed_from is not None and version >= self.sealed_from
+        head = self.SEALED.pack(magic, version, len(payload)) if sealed else b""
+        return hashlib.sha256(head + payload).digest()
 
     def encode(self, tree: dict) -> bytes:
         payload = flax.serialization.msgpack_serialize(tree)
-        return self.HEADER.pack(self.magic, self.version, len(payload), hashlib.sha256(payload).digest()) + payload
+        digest = self.digest(self.magic, self.version, payload)
+        return self.HEADER.pack(self.magic, self.version, len(payload), digest) + payload
 
     def decode(self, data: bytes, where: str) -> dict:
         """The tree ``encode`` wrote, or ``error`` naming ``where`` and what is wrong."""
@@ -87,7 +98,7 @@ class Framing:
             raise self.error(
                 f"{where} is truncated or padded ({len(payload)} of {length} payload bytes); refusing to load it"
             )
-        if hashlib.sha256(payload).digest() != digest:
+        if self.digest(magic, version, payload) != digest:
             raise self.error(f"{where} is corrupt (checksum mismatch); refusing to load it")
         try:
             return flax.serialization.msgpack_restore(payload)

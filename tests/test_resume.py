@@ -18,12 +18,15 @@ import sys
 import time
 from pathlib import Path
 
+import flax.serialization
 import jax
 import numpy as np
+import optax
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from jax.flatten_util import ravel_pytree
 
 import hmp.loop
 from conftest import TINY
@@ -31,9 +34,12 @@ from hmp import checkpoint, run_dir
 from hmp.cli import main
 from hmp.config import RunConfig, from_dict, to_dict
 from hmp.envs import make_env
+from hmp.learner import Learner, LearnerState
+from hmp.networks import build_networks
 from hmp.overrides import apply_overrides
 from hmp.presets import preset
 from hmp.replay import FIELDS, SequenceReplay
+from update_oracle import former_optimizers
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = TINY + [
@@ -279,7 +285,7 @@ def _damage(run: Path, how: str) -> None:
         ("flipped", "is corrupt (checksum mismatch); refusing to load it"),
         (
             "other-format",
-            f"has format version {checkpoint.FORMAT_VERSION + 1}; this hmp reads versions 3, "
+            f"has format version {checkpoint.FORMAT_VERSION + 1}; this hmp reads versions 3, 4, "
             f"{checkpoint.FORMAT_VERSION}",
         ),
         ("incomplete", "lacks parts of a checkpoint"),
@@ -314,8 +320,77 @@ def test_a_version_3_checkpoint_is_read_as_taken_between_episodes(reference, tmp
         if version == 3:
             assert "obs" not in checkpoint.load(run).meta and checkpoint.load(run).env_steps == 3000
         else:
-            with pytest.raises(checkpoint.CheckpointError, match="has format version 2; this hmp reads versions 3, 4"):
+            with pytest.raises(
+                checkpoint.CheckpointError, match="has format version 2; this hmp reads versions 3, 4, 5"
+            ):
                 checkpoint.load(run)
+
+
+def learner_template(config) -> LearnerState:
+    """A fresh learner state of ``config`` on cartpole (the structure a checkpoint restores into)."""
+    spec = make_env("dmc:cartpole-swingup").spec
+    learner = Learner(config.agent, *build_networks(config.agent, spec.action_dim))
+    return learner.init(jax.random.PRNGKey(0), spec.obs_dim)
+
+
+def former_optimizer_states(config, state: LearnerState) -> tuple:
+    """The three optimiser states as format 4 kept them (each Adam through optax.flatten), built by
+    optax itself from ``state``'s parameters."""
+    former = former_optimizers(config.agent, state.policy)
+    return tuple(opt.init(params) for opt, params in zip(former, (state.policy, state.critic, state.duals)))
+
+
+def as_format_4(learner: dict, template: LearnerState, config) -> dict:
+    """A format-5 learner state dict rewritten as format 4 wrote it: every Adam's moments raveled
+    into one vector in pytree order (what optax.flatten stores), checked against optax's own
+    flattened states' layout."""
+    state = flax.serialization.from_state_dict(template, learner)
+
+    def ravel(node):
+        if isinstance(node, optax.ScaleByAdamState):
+            return node._replace(mu=ravel_pytree(node.mu)[0], nu=ravel_pytree(node.nu)[0])
+        return node
+
+    state = jax.tree.map(ravel, state, is_leaf=lambda node: isinstance(node, optax.ScaleByAdamState))
+    former = former_optimizer_states(config, state)
+    for saved, built in zip((state.policy_opt, state.critic_opt, state.dual_opt), former, strict=True):
+        shapes = [(keys, np.shape(x)) for keys, x in leaves(flax.serialization.to_state_dict(saved))]
+        assert shapes == [(keys, np.shape(x)) for keys, x in leaves(flax.serialization.to_state_dict(built))]
+    return flax.serialization.to_state_dict(state)
+
+
+def test_a_version_4_checkpoint_with_flat_adam_moments_resumes_bit_exact(reference, tmp_path, monkeypatch):
+    """Format 4 kept each Adam's moments as one flat vector (optax.flatten); resuming such a
+    checkpoint splits them back into trees and continues exactly as the uninterrupted run."""
+    run = tmp_path / "B4"
+    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
+    assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGTERM
+    monkeypatch.undo()
+    saved = checkpoint.load(run)
+    tree = checkpoint.decode((run / "checkpoint.msgpack").read_bytes())
+    tree["learner"] = as_format_4(tree["learner"], learner_template(saved.config), saved.config)
+    assert np.ndim(tree["learner"]["critic_opt"]["1"]["0"]["mu"]) == 1  # the flat layout, not a tree
+    (run / "checkpoint.msgpack").write_bytes(dataclasses.replace(checkpoint.FRAMING, version=4).encode(tree))
+
+    assert checkpoint.load(run).version == 4
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert_same_run(reference, run)
+
+
+def test_a_flat_moment_of_the_wrong_size_is_refused_in_one_line(reference, tmp_path, capsys):
+    run = tmp_path / "bad4"
+    run.mkdir()
+    for p in reference.iterdir():
+        (run / p.name).write_bytes(p.read_bytes())
+    tree = checkpoint.decode((run / "checkpoint.msgpack").read_bytes())
+    tree["meta"] = json.dumps(json.loads(tree["meta"]) | {"finished": False})
+    learner = as_format_4(tree["learner"], learner_template(checkpoint.load(run).config), checkpoint.load(run).config)
+    learner["critic_opt"]["1"]["0"]["mu"] = learner["critic_opt"]["1"]["0"]["mu"][:-1]
+    tree["learner"] = learner
+    (run / "checkpoint.msgpack").write_bytes(dataclasses.replace(checkpoint.FRAMING, version=4).encode(tree))
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "does not fit this config" in err and len(err.splitlines()) == 1, err
 
 
 def test_out_folder_holding_a_run_is_refused(reference, capsys):

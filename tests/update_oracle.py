@@ -22,6 +22,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from hmp.config import RunConfig
 
@@ -73,6 +74,23 @@ def fixed_inputs(name: str, overrides: tuple):
     }
     batch = {k: jnp.asarray(v, jnp.float32) for k, v in batch.items()}
     return learner, state, policy, batch
+
+
+def former_optimizers(agent, policy: dict) -> tuple:
+    """The learner's three optimisers as they were before each Adam worked on the parameter tree:
+    each through optax.flatten (one vector of its parameters' leaves). Returns (policy, critic,
+    duals) optax transformations."""
+    clip = agent.learner.grad_clip
+    rates = {"selector": agent.selector.learning_rate}
+    rates |= {f"component_{i}": c.learning_rate for i, c in enumerate(agent.components)}
+    flat_adams = {
+        name: optax.flatten(optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))) for name, lr in rates.items()
+    }
+    return (
+        optax.multi_transform(flat_adams, {"params": {name: name for name in policy["params"]}}),
+        optax.flatten(optax.chain(optax.clip_by_global_norm(clip), optax.adam(agent.critic.learning_rate))),
+        optax.flatten(optax.adam(agent.mpo.dual_learning_rate)),
+    )
 
 
 def fingerprint(name: str, overrides: tuple = ()) -> dict:
