@@ -277,7 +277,7 @@ def load(run: Path) -> Checkpoint:
         raise CheckpointError(f"{run} has no checkpoint ({FILENAME}); nothing to resume")
     data = file.read_bytes()
     tree = decode(data, str(file))
-    version = run_dir.Framing.HEADER.unpack_from(data)[1]  # one decode accepts
+    version = run_dir.Framing.HEADER.unpack_from(data)[1]  # one that decode accepted
     try:
         checkpoint = Checkpoint(json.loads(tree["meta"]), tree["learner"], tree["replay"], str(file), version)
         if not all(isinstance(part, dict) for part in (checkpoint.meta, checkpoint.learner, checkpoint.replay)):
