@@ -384,7 +384,8 @@ def test_a_flat_moment_of_the_wrong_size_is_refused_in_one_line(reference, tmp_p
         (run / p.name).write_bytes(p.read_bytes())
     tree = checkpoint.decode((run / "checkpoint.msgpack").read_bytes())
     tree["meta"] = json.dumps(json.loads(tree["meta"]) | {"finished": False})
-    learner = as_format_4(tree["learner"], learner_template(checkpoint.load(run).config), checkpoint.load(run).config)
+    config = checkpoint.load(run).config
+    learner = as_format_4(tree["learner"], learner_template(config), config)
     learner["critic_opt"]["1"]["0"]["mu"] = learner["critic_opt"]["1"]["0"]["mu"][:-1]
     tree["learner"] = learner
     (run / "checkpoint.msgpack").write_bytes(dataclasses.replace(checkpoint.FRAMING, version=4).encode(tree))
