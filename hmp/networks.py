@@ -127,71 +127,20 @@ class Selector(nn.Module):
 
 class Policy(nn.Module):
     """Observation [..., O] -> mixture parameters. Top-level parameter names are the optimiser
-    labels: "selector" and "component_{i}".
-
-    The selector and components are separate networks, each with its own parameters (as ``init``
-    builds them). ``stacked`` (the default) applies the networks that share their hidden layers and
-    activation as one: one first-layer dot over the joined kernels, one LayerNorm over [..., G,
-    width], one batched dot per further layer, then each network's output layer. The same
-    function of the same parameters as applying each network on its own (``stacked=False``;
-    tests/test_networks.py compares them), in a few large operations instead of many small ones.
-    """
+    labels: "selector" and "component_{i}"."""
 
     config: AgentConfig
     heads: tuple[Head, ...]
-    stacked: bool = True
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> dict:
         sel = self.config.selector
-        if self.stacked and not self.is_initializing():
-            return self._apply_stacked(self.variables["params"], obs)
         log_weights = Selector(len(self.heads), sel.conditional, sel.layers, sel.activation, name="selector")(obs)
         components = tuple(
             head.params(Component(cfg.layers, cfg.activation, head.raw_size(), name=f"component_{i}")(obs))
             for i, (cfg, head) in enumerate(zip(self.config.components, self.heads))
         )
         return {"selector": log_weights, "components": components}
-
-    def _apply_stacked(self, params: dict, obs: jax.Array) -> dict:
-        sel = self.config.selector
-        # (parameter name, hidden layers, activation) of every network with an MLP.
-        networks = [("selector", tuple(sel.layers), sel.activation)] if sel.conditional else []
-        networks += [(f"component_{i}", tuple(c.layers), c.activation) for i, c in enumerate(self.config.components)]
-        outputs = {}
-        for layers, activation in dict.fromkeys((n[1], n[2]) for n in networks):
-            names = [name for name, n_layers, n_act in networks if (n_layers, n_act) == (layers, activation)]
-            hidden = stacked_mlps([params[name]["MLP_0"] for name in names], layers, activation, obs)  # [..., G, w]
-            for g, name in enumerate(names):
-                out = params[name]["Dense_0"]
-                outputs[name] = hidden[..., g, :] @ out["kernel"] + out["bias"]
-        if sel.conditional:
-            logits = outputs["selector"]
-        else:
-            logits = jnp.broadcast_to(params["selector"]["logits"], obs.shape[:-1] + (len(self.heads),))
-        components = tuple(head.params(outputs[f"component_{i}"]) for i, head in enumerate(self.heads))
-        return {"selector": jax.nn.log_softmax(logits, axis=-1), "components": components}
-
-
-def stacked_mlps(params: list[dict], layers: Sequence[int], activation: str, x: jax.Array) -> jax.Array:
-    """G ``MLP``s of the same layers and activation on one input, as a few batched operations:
-    their parameter trees [G] and x [..., I] -> [..., G, layers[-1]]. Each network's LayerNorm is
-    nn.LayerNorm's (the same statistics, epsilon 1e-6)."""
-    act = ACTIVATIONS[activation]
-    G, width = len(params), layers[0]
-    kernel = jnp.concatenate([p["Dense_0"]["kernel"] for p in params], axis=1)  # [I, G*w]
-    bias = jnp.concatenate([p["Dense_0"]["bias"] for p in params])
-    h = (x @ kernel + bias).reshape(x.shape[:-1] + (G, width))  # [..., G, w]
-    mean = h.mean(axis=-1, keepdims=True)
-    var = jnp.maximum(jnp.mean(h * h, axis=-1, keepdims=True) - mean * mean, 0.0)  # flax's fast variance
-    scale = jnp.stack([p["LayerNorm_0"]["scale"] for p in params])  # [G, w]
-    shift = jnp.stack([p["LayerNorm_0"]["bias"] for p in params])
-    h = act((h - mean) * jax.lax.rsqrt(var + 1e-6) * scale + shift)
-    for i in range(1, len(layers)):
-        kernel = jnp.stack([p[f"Dense_{i}"]["kernel"] for p in params])  # [G, w_in, w_out]
-        bias = jnp.stack([p[f"Dense_{i}"]["bias"] for p in params])
-        h = act(jnp.einsum("...gi,gio->...go", h, kernel) + bias)
-    return h
 
 
 class Critic(nn.Module):

@@ -1,6 +1,5 @@
-"""The networks against numpy forward passes. The critic: one Linear on [observation, clipped action],
-LayerNorm, ELU (numpy's expm1), then ELU layers and a linear output; observations broadcast over
-samples. The policy: each network on its own, whether applied one by one or stacked."""
+"""The critic against a numpy forward pass: one Linear on [observation, clipped action], LayerNorm,
+ELU (numpy's expm1), then ELU layers and a linear output; observations broadcast over samples."""
 
 import jax
 import jax.numpy as jnp
@@ -9,9 +8,7 @@ import pytest
 
 from hmp.activations import elu
 from hmp.learner import compiler_options
-from hmp.config import AgentConfig, HeadConfig, SelectorConfig
-from hmp.networks import Critic, Policy, build_mixture
-from hmp.presets import preset
+from hmp.networks import Critic
 
 
 def numpy_critic(params: dict, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
@@ -29,83 +26,6 @@ def numpy_critic(params: dict, obs: np.ndarray, action: np.ndarray) -> np.ndarra
     for i in range(1, len([k for k in torso if k.startswith("Dense_")])):
         h = act(h @ torso[f"Dense_{i}"]["kernel"] + torso[f"Dense_{i}"]["bias"])
     return (h @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"])[..., 0]
-
-
-_NUMPY_ACTIVATIONS = {
-    "elu": lambda v: np.where(v > 0, v, np.expm1(np.minimum(v, 0))),
-    "tanh": np.tanh,
-    "relu": lambda v: np.maximum(v, 0.0),
-    "leaky_relu": lambda v: np.where(v > 0, v, 0.01 * v),
-}
-
-
-def numpy_network(p: dict, activation: str, obs: np.ndarray) -> np.ndarray:
-    """A policy network (selector or component): MLP then its output layer, in float64."""
-    act, torso = _NUMPY_ACTIVATIONS[activation], p["MLP_0"]
-    h = obs @ torso["Dense_0"]["kernel"] + torso["Dense_0"]["bias"]
-    mean, var = h.mean(-1, keepdims=True), h.var(-1, keepdims=True)
-    h = act((h - mean) / np.sqrt(var + 1e-6) * torso["LayerNorm_0"]["scale"] + torso["LayerNorm_0"]["bias"])
-    for i in range(1, len([k for k in torso if k.startswith("Dense_")])):
-        h = act(h @ torso[f"Dense_{i}"]["kernel"] + torso[f"Dense_{i}"]["bias"])
-    return h @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"]
-
-
-_MIXED = AgentConfig(  # networks of three architectures, two of them shared by two networks each
-    components=(
-        HeadConfig("gaussian", layers=(24, 16)),
-        HeadConfig("kumaraswamy", layers=(24,), activation="tanh"),
-        HeadConfig("categorical", n_bins=3, layers=(24, 16)),
-        HeadConfig("discrete_gaussian", n_bins=4, layers=(24,), activation="tanh"),
-    ),
-    selector=SelectorConfig(layers=(16,)),
-)
-
-
-@pytest.mark.parametrize(
-    "config",
-    [preset("hmp-nkcd"), _MIXED, AgentConfig(components=_MIXED.components, selector=SelectorConfig(conditional=False))],
-    ids=["hmp-nkcd", "mixed-architectures", "unconditional-selector"],
-)
-def test_the_stacked_policy_is_each_network_applied_on_its_own(config):
-    """The default (stacked) policy against numpy's pass of each network alone, and its gradients
-    against those of the networks applied one by one (stacked=False), on fresh parameters."""
-    rng = np.random.default_rng(7)
-    O, D = 9, 3
-    mixture = build_mixture(config, D)
-    stacked, separate = Policy(config, mixture.heads), Policy(config, mixture.heads, stacked=False)
-    params = stacked.init(jax.random.PRNGKey(3), jnp.zeros((1, O)))
-    params = jax.tree.map(lambda x: x + 0.3 * rng.normal(size=x.shape).astype(np.float32), params)
-    obs = rng.normal(size=(2, 5, 4, O)).astype(np.float32)  # leading dims [2, T, B], as the learner's target call
-
-    got = stacked.apply(params, obs)
-    p64 = jax.tree.map(lambda x: np.asarray(x, np.float64), params["params"])
-    for i, (cfg, head) in enumerate(zip(config.components, mixture.heads)):
-        want = head.params(jnp.asarray(numpy_network(p64[f"component_{i}"], cfg.activation, obs), jnp.float32))
-        for key in want:
-            np.testing.assert_allclose(got["components"][i][key], want[key], rtol=1e-4, atol=1e-5)
-    sel = config.selector
-    logits = (
-        numpy_network(p64["selector"], sel.activation, obs)
-        if sel.conditional
-        else np.broadcast_to(p64["selector"]["logits"], obs.shape[:-1] + (len(mixture.heads),))
-    )
-    logits = logits - logits.max(-1, keepdims=True)
-    want_log_weights = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
-    np.testing.assert_allclose(got["selector"], want_log_weights, rtol=1e-4, atol=1e-5)
-
-    weights = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), jnp.float32), got)
-
-    def scalar(policy):
-        def f(p):
-            out = policy.apply(p, obs)
-            return sum(jnp.sum(w * x) for w, x in zip(jax.tree.leaves(weights), jax.tree.leaves(out)))
-
-        return f
-
-    grad_stacked, grad_separate = jax.grad(scalar(stacked))(params), jax.grad(scalar(separate))(params)
-    assert jax.tree.structure(grad_stacked) == jax.tree.structure(grad_separate)
-    for a, b in zip(jax.tree.leaves(grad_stacked), jax.tree.leaves(grad_separate)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
 def test_critic_matches_numpy_with_observations_broadcast_over_samples():
