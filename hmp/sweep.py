@@ -10,11 +10,12 @@ one process, ``hmp train --seeds``) run into one sweep folder, locally or on a R
 
 Re-running the same command resumes the sweep; a sweep.json written by another command is
 refused, and so is a second sweep process on the folder (its lock, run_dir.locked). Each
-trial's state is read from its seed folders: finished when every seed's run is marked finished
-(run_dir.finished; skipped), else from their checkpoints (the seeds train in lockstep and
-checkpoint together): resumable when every seed has one or a group write was cut short (``hmp
-train --resume TRIAL_DIR`` finishes it), new otherwise (started afresh with ``--overwrite``:
-before its first checkpoint a trial has nothing to keep).
+trial's state is read from its seed folders when the sweep begins and again just before the trial
+starts (another process may have finished or checkpointed it meanwhile): finished when every
+seed's run is marked finished (run_dir.finished; skipped), else from their checkpoints (the seeds
+train in lockstep and checkpoint together): resumable when every seed has one or a group write was
+cut short (``hmp train --resume TRIAL_DIR`` finishes it), new otherwise (started afresh with
+``--overwrite``: before its first checkpoint a trial has nothing to keep).
 
 ``--start-before TIME`` starts no trial after TIME (a machine that is taken away at a known
 time): the trials under way finish, the others are left for the same command (exit 75).
@@ -186,6 +187,12 @@ class Job:
     def command(self) -> list[str]:
         return train_command(self.trial, self.folder, self.state)
 
+    def current(self) -> Job:
+        """This job with its trial's state read again from disk: another process (a second sweep
+        lane, a hand-run ``hmp train``) may have finished or checkpointed the trial since ``plan``
+        read it, and a job still marked NEW would start it again with ``--overwrite``."""
+        return dataclasses.replace(self, state=trial_state(self.folder, tuple(self.trial.seeds)))
+
     def prepare(self) -> None:
         """Create the folder; write a NEW trial's config (what its command reads)."""
         from hmp import config, run_dir
@@ -253,7 +260,11 @@ def run_local(jobs: list[Job], parallel: int, start_before: float | None = None)
     with Signals() as signals:
         while (pending and may_start()) or running:
             while pending and len(running) < parallel and not signals.received and may_start():
-                job = pending.pop(0)
+                job = pending.pop(0).current()
+                if job.state == FINISHED:
+                    status[job.name] = 0
+                    print(f"skip   {job.name}: finished by another process since the sweep began", flush=True)
+                    continue
                 job.prepare()
                 running[job] = (launch(job.command, job.log, threads), time.monotonic())
                 print(
@@ -291,7 +302,11 @@ def _ray_trial(config: dict, jobs: list[dict], threads: int, stop_file: str) -> 
     if os.path.exists(stop_file):
         tune.report({"exit_code": None})
         return
-    process = launch(job["command"], Path(job["log"]), threads)
+    state = trial_state(Path(job["folder"]), tuple(job["seeds"]))  # as run_local: read again at the start
+    if state == FINISHED:
+        tune.report({"exit_code": 0})
+        return
+    process = launch(job["commands"][state], Path(job["log"]), threads)
     while process.poll() is None:
         if os.path.exists(stop_file):
             process.send_signal(signal.SIGTERM)
@@ -322,7 +337,15 @@ def run_ray(
     stop_file = storage / "stop"
     storage.mkdir(parents=True, exist_ok=True)
     stop_file.unlink(missing_ok=True)
-    records = [{"log": str(job.log), "command": job.command} for job in jobs]
+    records = [
+        {
+            "log": str(job.log),
+            "folder": str(job.folder),
+            "seeds": list(job.trial.seeds),
+            "commands": {state: train_command(job.trial, job.folder, state) for state in (NEW, RESUME)},
+        }
+        for job in jobs
+    ]
     trainable = tune.with_parameters(
         _ray_trial, jobs=records, threads=max(1, int(cpus_per_trial)), stop_file=str(stop_file)
     )

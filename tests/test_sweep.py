@@ -241,6 +241,34 @@ def test_local_trials_run_in_slots_and_failures_are_listed_with_their_logs(tmp_p
     assert "boom" in lines["hmp-nc"] and "boom" not in lines["mpo"]  # each process's output in its own log
 
 
+def test_a_trial_another_process_finished_or_checkpointed_meanwhile_is_not_overwritten(tmp_path, monkeypatch, capsys):
+    """plan() reads every trial's state when the sweep begins; the sweep reads it again just before a
+    trial starts. While the first trial runs, another process finishes the second trial and
+    checkpoints the third: the second is skipped (its run kept, not wiped by --overwrite), the third
+    resumes."""
+    out = tmp_path / "s"
+    jobs = sweep.plan(sweep.Spec("smoke", (TASK,), (0, 1), 2000, tuple(SETS)), out)
+    assert [job.state for job in jobs] == [sweep.NEW, sweep.NEW]
+    third = dataclasses.replace(jobs[1].trial, variant="third")
+    extra = sweep.Job(third, out.resolve() / third.relative_dir, sweep.NEW)
+    started = []
+
+    def meanwhile(trial, folder, state):
+        started.append((trial.variant, state))
+        if trial.variant == "mpo":  # the first trial's run: the other process does its work now
+            for seed in (0, 1):
+                fake_checkpoint(jobs[1].folder / f"seed_{seed}", finished=True)
+                fake_checkpoint(extra.folder / f"seed_{seed}", finished=False)
+        return [sys.executable, "-c", "pass"]
+
+    monkeypatch.setattr(sweep, "train_command", meanwhile)
+    status, stopped = sweep.run_local(jobs + [extra], 1)
+    assert started == [("mpo", sweep.NEW), ("third", sweep.RESUME)]
+    assert status == {"dmc-cartpole-swingup/mpo": 0, "dmc-cartpole-swingup/hmp-nc": 0, "dmc-cartpole-swingup/third": 0}
+    assert "skip   dmc-cartpole-swingup/hmp-nc: finished by another process" in capsys.readouterr().out
+    assert all(checkpoint.load(jobs[1].folder / f"seed_{seed}").finished for seed in (0, 1))
+
+
 def test_no_trial_starts_after_the_start_before_time(tmp_path, monkeypatch, capsys):
     """The trial under way at the time finishes, the next is left unstarted; through the command
     line, a time already passed starts nothing: exit 75 with the command that continues (without
