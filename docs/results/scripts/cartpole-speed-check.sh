@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The learning check of the faster learner (docs/results/cartpole-speed-check/): hmp-nkcd on
-# cartpole-swingup, 3 seeds x 100k env steps, the same command as docs/results/cartpole-paper/.
-# Resumable: run it again and a trial cut short continues from its checkpoint.
+# The learning check of a learner change: hmp-nkcd on cartpole-swingup, 3 seeds x 100k env steps,
+# the same command as docs/results/cartpole-paper/ (results: docs/results/cartpole-speed-check/ at
+# a3fe326, docs/results/cartpole-learner-check/ at 879cb87). Resumable: run it again and a trial
+# cut short continues from its checkpoint.
 #
 #   RUNS=DIR CODE=WORKTREE docs/results/scripts/cartpole-speed-check.sh
 #
