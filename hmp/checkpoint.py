@@ -230,6 +230,7 @@ class Checkpoint:
         and envs in place. The observation [O] is that of the episode under way, None between
         episodes."""
         learner = self.learner if self.version >= 5 else _moments_as_trees(self.learner, template)
+        learner = _absent_as_none(learner, template)
         try:
             state = flax.serialization.from_state_dict(template, learner)
         except (AttributeError, KeyError, TypeError, ValueError) as error:  # flax's, for a part of another shape
@@ -297,6 +298,19 @@ def _state_dict_children(node) -> dict | None:
     if isinstance(node, (tuple, list)):
         return {str(i): child for i, child in enumerate(node)}
     return None
+
+
+def _absent_as_none(saved, template):
+    """``saved`` with every NamedTuple field that ``template`` holds as None and the saved state
+    lacks put back as None: an optional part a checkpoint taken before it existed could not hold
+    (Duals.selector_temperature, and the optimiser's moments over it)."""
+    children = _state_dict_children(template)
+    if children is None or not isinstance(saved, dict):
+        return saved
+    out = {key: _absent_as_none(v, children[key]) if key in children else v for key, v in saved.items()}
+    if hasattr(template, "_fields"):
+        out |= {field: None for field, child in children.items() if child is None and field not in out}
+    return out
 
 
 def _moments_as_trees(saved, template):

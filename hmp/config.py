@@ -79,7 +79,10 @@ def ranged(default, allowed: Range):
 
 
 def is_numeric(tp) -> bool:
-    """Whether a config field of type ``tp`` holds numbers (an int, a float, a tuple of ints)."""
+    """Whether a config field of type ``tp`` holds numbers (an int, a float, a tuple of ints, or
+    one of these or None)."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return any(is_numeric(arg) for arg in typing.get_args(tp) if arg is not type(None))
     if typing.get_origin(tp) is tuple:
         return typing.get_args(tp)[0] in (int, float)
     return tp in (int, float)
@@ -150,6 +153,11 @@ class MPOConfig:
     dual_learning_rate: float = ranged(1e-2, POSITIVE)
     action_penalization: bool = True  # MPO's second E-step on the out-of-bounds cost (reference default)
     epsilon_penalty: float = ranged(1e-3, POSITIVE)
+    # selector_target="mode": None, the selector's target q(i|s) ~ piH(i|s) exp(Q(s, mode_i) / eta)
+    # takes the joint E-step's temperature eta; a number, the target has a temperature of its own
+    # whose dual holds the state-averaged KL(q(.|s) || piH(.|s)) to this bound (an E-step over
+    # the M modes).
+    epsilon_selector_target: float | None = ranged(None, POSITIVE)
 
 
 @config_class
@@ -212,6 +220,12 @@ class AgentConfig:
         if self.selector_target not in SELECTOR_TARGETS:
             raise ValueError(
                 f"unknown selector_target {self.selector_target!r}; choose from {', '.join(SELECTOR_TARGETS)}"
+            )
+        by_mode = (self.credit, self.selector_target) == ("component", "mode")
+        if self.mpo.epsilon_selector_target is not None and not by_mode:
+            raise ValueError(
+                "mpo.epsilon_selector_target bounds the selector's mode target: it needs credit=component "
+                f"and selector_target=mode, got credit={self.credit} and selector_target={self.selector_target}"
             )
         if self.selector_target != "samples" and self.credit != "component":
             raise ValueError(

@@ -159,6 +159,11 @@ def _credit(agent: AgentConfig, credit: str, support: str = "exact") -> AgentCon
     return dataclasses.replace(agent, credit=credit, bounded_support=support, selector_target="samples")
 
 
+def _with_selector_epsilon(agent: AgentConfig, epsilon: float) -> AgentConfig:
+    """The selector's mode target with a temperature of its own (MPOConfig.epsilon_selector_target)."""
+    return dataclasses.replace(agent, mpo=dataclasses.replace(agent.mpo, epsilon_selector_target=epsilon))
+
+
 def _by_samples(agent: AgentConfig) -> AgentConfig:
     """The selector scored over each component's own samples, not at its mode (AgentConfig.selector_target)."""
     return dataclasses.replace(agent, selector_target="samples")
@@ -261,7 +266,9 @@ _EXPERIMENTS = (
         "share of mixture samples (paper Eq. 8), Eq. 8 with every action clipped into "
         "the Kumaraswamy's support, and the default with 20 E-step samples per component "
         "(hmp-nkcd-n80), as many as MPO alone draws; and MPO alone with the 5 E-step samples each "
-        "hmp-nkcd component draws (mpo-n5), and with 10 (mpo-n10)",
+        "hmp-nkcd component draws (mpo-n5), and with 10 (mpo-n10); and the default with the "
+        "selector's target at a temperature of its own, its KL from the selector held to 0.1 "
+        "(hmp-nkcd-sel01)",
         {
             "hmp-nkcd": _NKCD,
             "hmp-nkcd-samples": _by_samples(_NKCD),
@@ -270,6 +277,7 @@ _EXPERIMENTS = (
             "hmp-nkcd-n80": _with_samples(_NKCD, 80),
             "mpo-n5": _with_samples(preset("mpo"), 5),
             "mpo-n10": _with_samples(preset("mpo"), 10),
+            "hmp-nkcd-sel01": _with_selector_epsilon(_NKCD, 0.1),
         },
     ),
     Experiment(

@@ -109,6 +109,8 @@ class LearnerMetrics(NamedTuple):
     policy_loss: jax.Array
     q_mean: jax.Array  # mean Q(s_t, a_t) over the valid steps
     temperature: jax.Array  # eta, the E-step's temperature
+    # The selector target's own temperature (mpo.epsilon_selector_target), None where it has none.
+    selector_temperature: jax.Array | None
     selector_usage: jax.Array  # [M] mean target selector probability on the batch
     responsibility: jax.Array  # [M] share of the E-step weight credited to each component
     own_share: jax.Array  # [M] each component's credit for its own samples (1 under component credit)
@@ -169,6 +171,7 @@ class Learner:
         duals = losses.Duals(
             multipliers,
             penalty_temperature=jnp.float32(mpo.init_temperature),
+            selector_temperature=None if mpo.epsilon_selector_target is None else jnp.float32(mpo.init_temperature),
             temperature=jnp.float32(mpo.init_temperature),
         )
 
@@ -281,6 +284,7 @@ class Learner:
             policy_loss=improvement.policy_loss,
             q_mean=jnp.sum(mask * q) / jnp.sum(mask),
             temperature=losses.positive(duals.temperature),
+            selector_temperature=jax.tree.map(losses.positive, duals.selector_temperature),  # None stays None
             selector_usage=jnp.exp(target_next["selector"]).mean(axis=(0, 1)),
             responsibility=improvement.responsibility,
             own_share=improvement.own_share,

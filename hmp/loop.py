@@ -58,6 +58,8 @@ def _scalar_metrics(metrics) -> dict:
     into one column each, per-group ones named ``<field>/<group>``."""
     out = {}
     for name, value in metrics._asdict().items():
+        if value is None:  # a metric this config does not have (LearnerMetrics.selector_temperature)
+            continue
         if isinstance(value, dict):
             out |= {f"{name}/{group}": float(v) for group, v in value.items()}
         elif name in _PER_COMPONENT:

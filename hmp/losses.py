@@ -15,7 +15,9 @@ Two ways to credit the mixture's components (AgentConfig.credit, docs/ALGORITHM.
   q(i|s) proportional to piH(i|s) E_{a ~ pi_i}[exp(Q(s, a) / eta)] (``component_e_step``,
   ``component_terms``). It is MPO on the joint action (i, a), with the component's samples
   weighted as if it acted alone. With ``selector_target="mode"`` the selector fits instead
-  q(i|s) proportional to piH(i|s) exp(Q(s, mode_i) / eta) (``mode_selector_target``).
+  q(i|s) proportional to piH(i|s) exp(Q(s, mode_i) / eta) (``mode_selector_target``), eta the
+  joint E-step's temperature or, with ``MPOConfig.epsilon_selector_target``, one of its own from
+  an E-step over the M modes (``component_e_step`` with n = 1).
 """
 
 from __future__ import annotations
@@ -41,6 +43,9 @@ class Duals(NamedTuple):
 
     multipliers: dict  # group name -> [] for the selector, [D] for a component group (one per dimension)
     penalty_temperature: jax.Array  # the action penalty's E-step temperature
+    # The selector target's own temperature (MPOConfig.epsilon_selector_target), None where the
+    # target takes the joint E-step's.
+    selector_temperature: jax.Array | None
     temperature: jax.Array  # eta, the E-step temperature (Eq. 5)
 
 
@@ -285,12 +290,19 @@ def component_credit(
     The arguments of ``mixture_credit``, with q [M, n, B] and actions [M, n, B, D] holding component
     i's n samples in row i (``Mixture.sample_each``); drawn is not used. q_mode [M, B], when given:
     the critic at each component's mode action, and the selector fits ``mode_selector_target``
-    instead (the temperature's dual and the components' weights are unchanged).
+    instead (the temperature's dual and the components' weights are unchanged); where
+    ``duals.selector_temperature`` is set, that target's temperature is its own, trained by the
+    dual of an E-step over the M modes with bound ``mpo.epsilon_selector_target``.
     """
     M = mixture.num_components
     selector_target, weights, dual_loss = component_e_step(q, target["selector"], duals.temperature, mpo.epsilon, mask)
-    if q_mode is not None:
+    if q_mode is not None and duals.selector_temperature is None:
         selector_target = mode_selector_target(q_mode, target["selector"], duals.temperature)
+    elif q_mode is not None:  # an E-step of its own over the M modes: KL(q(.|s) || piH(.|s)) held to its bound
+        selector_target, _, selector_loss = component_e_step(
+            q_mode[:, None], target["selector"], duals.selector_temperature, mpo.epsilon_selector_target, mask
+        )
+        dual_loss = dual_loss + selector_loss
     if mpo.action_penalization:  # the out-of-bounds cost's E-step, on the same joint
         cost = -jnp.linalg.norm(actions - jnp.clip(actions, -1.0, 1.0), axis=-1)  # [M, n, B]
         penalty_target, penalty_weights, penalty_loss = component_e_step(

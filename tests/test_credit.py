@@ -232,7 +232,9 @@ def test_gradients_stay_finite_with_samples_outside_the_box(credit):
     mask = jnp.ones(B)
     bounds = {name: 1e-3 for name in mixture.group_names()}
     multipliers = {name: jnp.zeros(()) if name == "selector" else jnp.zeros(6) for name in mixture.group_names()}
-    duals = losses.Duals(multipliers, penalty_temperature=jnp.float32(0.0), temperature=jnp.float32(0.0))
+    duals = losses.Duals(
+        multipliers, penalty_temperature=jnp.float32(0.0), selector_temperature=None, temperature=jnp.float32(0.0)
+    )
     if credit == "mixture":
         actions, drawn = jax.vmap(lambda k: mixture.sample(k, target))(jax.random.split(jax.random.key(1), 20))
         q = jnp.asarray(rng.normal(size=(20, B)), jnp.float32)
