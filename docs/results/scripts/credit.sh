@@ -3,7 +3,8 @@
 # learn (also with the selector scored over the components' samples, the former default, and so
 # with 20 E-step samples per component), Figure 7's learning-rate pair, hmp-nkcd and hmp-nc on
 # cartpole-swingup by either selector target, hmp-nkcd under each credit assignment, with 20
-# E-step samples per component (and MPO alone with hmp-nkcd's 5, and with 10), and on the other
+# E-step samples per component (and MPO alone with hmp-nkcd's 5, and with 10), with the selector's
+# mode target at a temperature of its own (on cheetah-run and cartpole-swingup), and on the other
 # Figure 4 tasks, where each of its components alone follows (the Gaussian alone on finger-spin is
 # the guard's mpo); 3 seeds x 100k env steps per trial, two lanes side by side (one trial each at a
 # time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
@@ -63,7 +64,8 @@ former_figure4
   sweep credit-cheetah credit dmc:cheetah-run hmp-nkcd-samples hmp-nkcd-mixture
   sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd
   sweep components-finger nkcd dmc:finger-spin categorical kumaraswamy discrete_gaussian
-  sweep components-metaworld nkcd metaworld:push-v3 categorical kumaraswamy gaussian discrete_gaussian; } &
+  sweep components-metaworld nkcd metaworld:push-v3 categorical kumaraswamy gaussian discrete_gaussian
+  sweep credit-cartpole-sel01 credit dmc:cartpole-swingup hmp-nkcd-sel01; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
@@ -76,6 +78,7 @@ former_figure4
   sweep lr-cheetah-slow learning_rates dmc:cheetah-run lr-2e-05
   sweep credit-anymal credit anymal:walk hmp-nkcd
   sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80
-  sweep components-anymal nkcd anymal:walk categorical kumaraswamy gaussian discrete_gaussian; } &
+  sweep components-anymal nkcd anymal:walk categorical kumaraswamy gaussian discrete_gaussian
+  sweep credit-cheetah-sel01 credit dmc:cheetah-run hmp-nkcd-sel01; } &
 wait
 log "all done"
