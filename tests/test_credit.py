@@ -129,6 +129,87 @@ def test_the_learner_scores_each_component_at_its_mode():
     assert np.abs(np.asarray(by_samples.responsibility) - want / want.sum()).max() > 1e-2
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_selector_targets_own_temperature_holds_its_kl_to_the_bound(seed):
+    """mpo.epsilon_selector_target: the mode target's temperature minimises the dual of an E-step
+    over the M modes, eta eps + eta mean_s log sum_i piH(i|s) exp(Q(s, mode_i) / eta). At that
+    minimum (found here in float64 by scipy) the target's state-averaged KL(q(.|s) || piH(.|s)) is
+    eps, the dual's gradient is zero, and the target is softmax_i(log piH + Q_mode / eta)."""
+    from scipy import optimize
+
+    rng = np.random.default_rng(seed)
+    q_mode = rng.normal(0.0, rng.uniform(0.05, 2.0), (M, B)) + rng.normal(0.0, 10.0, (1, B))
+    log_selector = special.log_softmax(rng.normal(0.0, 1.0, (B, M)), axis=-1)
+    mask = (rng.random(B) < 0.7).astype(np.float64)
+    mask[0] = 1.0
+    epsilon = rng.uniform(0.01, 0.1)
+
+    def dual(eta):
+        log_norm = special.logsumexp(log_selector.T + q_mode / eta, axis=0)  # [B]
+        return eta * epsilon + eta * np.sum(mask * log_norm) / mask.sum()
+
+    eta = optimize.minimize_scalar(dual, bounds=(1e-4, 1e3), method="bounded", options={"xatol": 1e-10}).x
+    want = special.softmax(log_selector.T + q_mode / eta, axis=0)  # [M, B]
+    kl = np.sum(want * (np.log(want) - log_selector.T), axis=0)
+    np.testing.assert_allclose(np.sum(mask * kl) / mask.sum(), epsilon, rtol=1e-3)  # the oracle's own check
+
+    raw = jnp.float32(np.log(np.expm1(eta)))  # softplus^-1
+    args = [jnp.asarray(x, jnp.float32) for x in (q_mode[:, None], log_selector)]
+    target, _, loss = losses.component_e_step(*args, raw, epsilon, jnp.asarray(mask, jnp.float32))
+    np.testing.assert_allclose(np.asarray(target), want, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(loss, dual(eta), rtol=1e-5)
+    grad = jax.grad(lambda r: losses.component_e_step(*args, r, epsilon, jnp.asarray(mask, jnp.float32))[2])
+    scale = abs(float(grad(raw + 1.0)))  # the gradient one unit away, for scale
+    assert scale > 1e-3 and abs(float(grad(raw))) < 1e-3 * scale
+
+
+def test_the_learner_gives_the_selectors_mode_target_its_own_temperature():
+    """With mpo.epsilon_selector_target the responsibilities one update reports are the masked mean
+    of softmax_i(log piH(i|s') + Q'(s', mode_i(s')) / eta_H) at the selector's own temperature eta_H
+    (not the joint one), its dual's gradient is that of eta_H (eps + mean_s log sum_i piH exp(Q/eta_H))
+    (numpy, from the target networks directly), and the joint temperature's gradient is as without
+    the option. Without it the learner keeps no such temperature."""
+    from hmp.retrace import valid_mask
+    from update_oracle import fixed_inputs
+
+    overrides = ("agent.mpo.action_penalization=false",)
+    epsilon, raw_own = 0.05, -1.0
+    learner, state, policy, batch = fixed_inputs(
+        "hmp-nkcd", overrides + (f"agent.mpo.epsilon_selector_target={epsilon}",)
+    )
+    plain, plain_state, _, _ = fixed_inputs("hmp-nkcd", overrides)
+    assert plain_state.duals.selector_temperature is None and state.duals.selector_temperature is not None
+    duals = state.duals._replace(temperature=jnp.float32(-4.0), selector_temperature=jnp.float32(raw_own))
+    key = jax.random.PRNGKey(1)
+    grads, metrics = jax.grad(learner._loss, has_aux=True)((policy, state.critic, duals), state, batch, key)
+    plain_grads, _ = jax.grad(plain._loss, has_aux=True)(
+        (policy, state.critic, duals._replace(selector_temperature=None)), plain_state, batch, key
+    )
+
+    target = learner.policy_net.apply(state.target_policy, batch["next_obs"])
+    q_mode = np.stack(
+        [
+            np.asarray(learner.critic_net.apply(state.target_critic, batch["next_obs"], head.mode(p)), np.float64)
+            for head, p in zip(learner.mixture.heads, target["components"])
+        ]
+    ).reshape(4, -1)  # [M, T*B]
+    log_selector = np.moveaxis(np.asarray(target["selector"], np.float64), -1, 0).reshape(4, -1)
+    mask = np.asarray(valid_mask(batch["end"]), np.float64).reshape(-1)
+
+    def dual(raw):
+        eta = softplus(raw) + 1e-8
+        return eta * epsilon + eta * np.sum(mask * special.logsumexp(log_selector + q_mode / eta, axis=0)) / mask.sum()
+
+    share = special.softmax(log_selector + q_mode / (softplus(raw_own) + 1e-8), axis=0)
+    want = (share * mask).sum(axis=1) / mask.sum()
+    np.testing.assert_allclose(np.asarray(metrics.responsibility), want / want.sum(), rtol=1e-4, atol=1e-6)
+    h = 1e-4
+    numeric = (dual(raw_own + h) - dual(raw_own - h)) / (2 * h)
+    np.testing.assert_allclose(float(grads[2].selector_temperature), numeric, rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(float(grads[2].temperature), float(plain_grads[2].temperature), rtol=1e-5)
+    assert float(metrics.selector_temperature) == pytest.approx(softplus(raw_own), rel=1e-6)
+
+
 # ----- the M-step's terms under component credit ---------------------------------------------------
 MIXTURE = Mixture(
     (make_head("gaussian", D, sigma_ini=0.5), make_head("kumaraswamy", D), make_head("categorical", D, n_bins=5))
@@ -320,6 +401,10 @@ def test_a_run_saved_before_the_credit_options_reads_back_as_it_trained():
         ("agent.selector_target=best", "unknown selector_target 'best'; choose from mode, samples"),
         ("agent.credit=mixture agent.selector_target=mode", "selector_target=mode is a choice of component credit"),
         ("agent.credit=mixture", "set selector_target=samples with it"),
+        (
+            "agent.selector_target=samples agent.mpo.epsilon_selector_target=0.1",
+            "mpo.epsilon_selector_target bounds the selector's mode target",
+        ),
     ],
 )
 def test_a_selector_target_that_cannot_apply_is_refused_in_one_line(setting, message, capsys):

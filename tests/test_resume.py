@@ -377,6 +377,44 @@ def test_a_version_4_checkpoint_with_flat_adam_moments_resumes_bit_exact(referen
     assert_same_run(reference, run)
 
 
+def without_selector_temperature(node):
+    """A learner state dict as checkpoints were before the learner had Duals.selector_temperature:
+    the key absent from the duals and from the dual optimiser's moments over them."""
+    if not isinstance(node, dict):
+        return node
+    return {k: without_selector_temperature(v) for k, v in node.items() if k != "selector_temperature"}
+
+
+def test_a_checkpoint_from_before_the_selectors_own_temperature_resumes_bit_exact(reference, tmp_path, monkeypatch):
+    """A checkpoint whose duals lack selector_temperature (taken before the option existed, where
+    no config could use one) resumes as the uninterrupted run."""
+    run = tmp_path / "B5"
+    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
+    assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGTERM
+    monkeypatch.undo()
+    tree = checkpoint.decode((run / "checkpoint.msgpack").read_bytes())
+    assert "selector_temperature" in tree["learner"]["duals"]
+    tree["learner"] = without_selector_temperature(tree["learner"])
+    (run / "checkpoint.msgpack").write_bytes(checkpoint.FRAMING.encode(tree))
+
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert_same_run(reference, run)
+
+
+def test_resume_with_the_selectors_own_temperature_is_bit_exact(tmp_path, monkeypatch):
+    """With mpo.epsilon_selector_target the learner keeps one more dual; a run stopped by SIGTERM
+    and resumed ends as the uninterrupted one, that dual and its Adam moments included."""
+    args = ARGS[:3] + ["hmp-nkcd"] + ARGS[4:] + ["--set", "mpo.epsilon_selector_target=0.1"]
+    assert main(["train", "--out", str(tmp_path / "A")] + args) == 0
+    run = tmp_path / "B"
+    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
+    assert main(["train", "--out", str(run)] + args) == 128 + signal.SIGTERM
+    monkeypatch.undo()
+    assert np.ndim(checkpoint.load(run).learner["duals"]["selector_temperature"]) == 0
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert_same_run(tmp_path / "A", run)
+
+
 def test_a_flat_moment_of_the_wrong_size_is_refused_in_one_line(reference, tmp_path, capsys):
     run = tmp_path / "bad4"
     run.mkdir()
