@@ -6,8 +6,9 @@
 # E-step samples per component (and MPO alone with hmp-nkcd's 5, and with 10), with the selector's
 # mode target at a temperature of its own (on cheetah-run and cartpole-swingup), and on the other
 # Figure 4 tasks, where each of its components alone follows (the Gaussian alone on finger-spin is
-# the guard's mpo); 3 seeds x 100k env steps per trial, two lanes side by side (one trial each at a
-# time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
+# the guard's mpo); hmp-nkcd on finger-spin and ANYmal walk again (-rerun), whose final
+# parameters the evaluation rules are measured on; 3 seeds x 100k env steps per trial, two lanes
+# side by side (one trial each at a time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
 #
 #   RUNS=DIR CODE=WORKTREE docs/results/scripts/credit.sh
@@ -65,7 +66,8 @@ former_figure4
   sweep credit-metaworld credit metaworld:push-v3 hmp-nkcd
   sweep components-finger nkcd dmc:finger-spin categorical kumaraswamy discrete_gaussian
   sweep components-metaworld nkcd metaworld:push-v3 categorical kumaraswamy gaussian discrete_gaussian
-  sweep credit-cartpole-sel01 credit dmc:cartpole-swingup hmp-nkcd-sel01; } &
+  sweep credit-cartpole-sel01 credit dmc:cartpole-swingup hmp-nkcd-sel01
+  sweep credit-finger-rerun credit dmc:finger-spin hmp-nkcd; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
@@ -79,6 +81,7 @@ former_figure4
   sweep credit-anymal credit anymal:walk hmp-nkcd
   sweep credit-cheetah-n80 credit dmc:cheetah-run hmp-nkcd-n80
   sweep components-anymal nkcd anymal:walk categorical kumaraswamy gaussian discrete_gaussian
-  sweep credit-cheetah-sel01 credit dmc:cheetah-run hmp-nkcd-sel01; } &
+  sweep credit-cheetah-sel01 credit dmc:cheetah-run hmp-nkcd-sel01
+  sweep credit-anymal-rerun credit anymal:walk hmp-nkcd; } &
 wait
 log "all done"
