@@ -10,11 +10,21 @@ import jax.numpy as jnp
 
 from hmp.mixture import Mixture
 
+# The deterministic rules of an evaluation (RunConfig.eval_action; Actor.make_policy says what each does).
+EVAL_ACTIONS = ("mode", "median", "mean", "critic")
+
+
+def acting_params(rule: str, policy, critic):
+    """What a policy of ``Actor.make_policy(rule)`` takes as its params: the policy's parameters,
+    with the critic's beside them, ``(policy, critic)``, for the rule "critic"."""
+    return (policy, critic) if rule == "critic" else policy
+
 
 @dataclasses.dataclass(frozen=True)
 class Actor:
     mixture: Mixture
     policy_net: nn.Module
+    critic_net: nn.Module | None = None  # for the rule "critic"
 
     def make_act(self):
         """Jitted ``(params, obs [O], key) -> (action [D], behaviour log-density, component)``."""
@@ -35,17 +45,23 @@ class Actor:
         per-dimension median of the most probable component (inside the range where a bounded
         head's mode sits at an end). "sample": a
         component drawn from the selector, then an action from it, with the key folded with the
-        evaluation step t.
+        evaluation step t. "critic": the mode of the component whose mode the critic values
+        highest, argmax_i Q(s, mode_i(s)), which is the component returned; its params are
+        ``(policy, critic)`` (``acting_params``). Like "mode" it is a member of the policy class.
 
         ``component``: component i acts on every step by the same rule applied to its head alone
         (its mode, median, mean or a sample), whatever the selector says: what that component
         learned inside the mixture.
         """
-        if rule not in ("mode", "median", "mean", "sample"):
-            raise ValueError(f"unknown evaluation action {rule!r}; choose from mode, median, mean, sample")
+        if rule not in EVAL_ACTIONS + ("sample",):
+            raise ValueError(f"unknown evaluation action {rule!r}; choose from {', '.join(EVAL_ACTIONS)}, sample")
         M = self.mixture.num_components
         if component is not None and not 0 <= component < M:
             raise ValueError(f"component must be in [0, {M - 1}] for this {M}-component mixture, got {component}")
+        if rule == "critic" and (component is not None or self.critic_net is None):
+            raise ValueError(
+                "the rule critic chooses the component by the critic: it needs the critic, and no component"
+            )
 
         def alone(params, obs, key, t):
             head = self.mixture.heads[component]
@@ -56,6 +72,16 @@ class Actor:
 
         if component is not None:
             return jax.jit(alone)
+
+        def by_critic(params, obs, key, t):
+            policy, critic = params
+            dist = self.policy_net.apply(policy, obs)
+            modes = jnp.stack([head.mode(p) for head, p in zip(self.mixture.heads, dist["components"])])  # [M, ..., D]
+            best = jnp.argmax(self.critic_net.apply(critic, obs, modes), axis=0)  # Q [M, ...] -> [...]
+            return jnp.take_along_axis(modes, best[None, ..., None], axis=0)[0], best
+
+        if rule == "critic":
+            return jax.jit(by_critic)
 
         def policy(params, obs, key, t):
             dist = self.policy_net.apply(params, obs)

@@ -31,8 +31,10 @@ EVAL_RULES = {
     "mode": "the mode of the most probable component",
     "median": "the per-dimension median of the most probable component",
     "mean": "the mixture's expected action",
+    "critic": "the mode of the component whose mode the critic values highest",
     "sample": "a component drawn from the selector, then an action from it",
 }
+USAGE_VERB = {"sample": "acted", "critic": "chosen by the critic"}  # how `hmp eval` names each component's share
 
 
 class _Parser(argparse.ArgumentParser):
@@ -119,8 +121,9 @@ def _build_parser() -> argparse.ArgumentParser:
         "--action",
         choices=tuple(EVAL_RULES),
         help="how the policy acts: mode (of the most probable "
-        "component), median (of the same component), mean (the mixture's expected action) or sample; "
-        "default: the run's eval_action",
+        "component), median (of the same component), mean (the mixture's expected action), critic (the "
+        "mode of the component whose mode the run's critic values highest) or sample; default: the run's "
+        "eval_action",
     )
     ev.add_argument(
         "--video",
@@ -146,7 +149,9 @@ def _build_parser() -> argparse.ArgumentParser:
     ex.add_argument("run", help="run folder written by `hmp train` (finished: it has params.msgpack)")
     ex.add_argument("--out", required=True, help="file to write, e.g. policy.jaxexport (and a .json beside it)")
     ex.add_argument(
-        "--action", choices=("mode", "median", "mean"), help="deterministic rule (default: the run's eval_action)"
+        "--action",
+        choices=tuple(r for r in EVAL_RULES if r != "sample"),
+        help="deterministic rule (default: the run's eval_action)",
     )
     ex.add_argument("--overwrite", action="store_true", help="replace an existing --out file (never a run's own files)")
 
@@ -286,7 +291,10 @@ def _eval(args) -> int:
     rule = args.action or config.eval_action
     if args.component is not None and args.zero_action:
         raise ValueError("--component and --zero-action exclude each other")
+    if rule == "critic" and args.component is not None:
+        raise ValueError("--action critic lets the critic choose the component; it excludes --component")
     policy = saved.actor.make_policy(rule, args.component)
+    params = params if args.component is not None else saved.acting_params(rule)
     if args.zero_action:
         policy = lambda params, obs, key, t: (np.zeros(env.spec.action_dim, np.float32), 0)  # noqa: E731
     recorder = None
@@ -330,7 +338,7 @@ def _eval(args) -> int:
         return 0
     for i, (head, usage) in enumerate(zip(config.agent.components, result.usage)):
         print(
-            f"  component {i} ({head.kind}): {'acted' if rule == 'sample' else 'most probable'} on "
+            f"  component {i} ({head.kind}): {USAGE_VERB.get(rule, 'most probable')} on "
             f"{100 * usage:.1f}% of steps"
         )
     return 0

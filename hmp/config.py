@@ -38,9 +38,10 @@ CREDITS = ("component", "mixture")
 SELECTOR_TARGETS = ("mode", "samples")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
 # acts at a time, the paper's Figure 2 view), "median", that component's per-dimension median (inside
-# the range where a bounded head's mode is at an end), or "mean", the mixture's expected action
-# sum_i piH(i|s) E_i[a].
-EVAL_ACTIONS = ("mode", "median", "mean")
+# the range where a bounded head's mode is at an end), "mean", the mixture's expected action
+# sum_i piH(i|s) E_i[a], or "critic", the mode of the component whose mode the critic values highest
+# (hmp.actor.Actor.make_policy).
+EVAL_ACTIONS = ("mode", "median", "mean", "critic")
 # The largest run seed: JAX's PRNGKey and the environments take 32-bit seeds, and the evaluation
 # environments' seeds (loop.evaluation_seed) are drawn from [2^31, 2^32), above every run seed.
 MAX_SEED = 2**31 - 1

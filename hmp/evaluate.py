@@ -1,4 +1,5 @@
-"""Evaluation episodes, acting by one of the rules of ``Actor.make_policy`` (mode, mean, sample),
+"""Evaluation episodes, acting by one of the rules of ``Actor.make_policy`` (mode, median, mean,
+critic, sample),
 and a run folder's saved policy loaded to act (``load_saved``)."""
 
 from __future__ import annotations
@@ -10,12 +11,12 @@ import jax
 import numpy as np
 
 from hmp import run_dir
-from hmp.actor import Actor, component_usage
+from hmp.actor import Actor, acting_params, component_usage
 from hmp.config import RunConfig
 from hmp.envs import make_env
 from hmp.envs.base import Env
 from hmp.mixture import Mixture
-from hmp.networks import Policy, build_networks
+from hmp.networks import Critic, Policy, build_networks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,10 +29,16 @@ class SavedAgent:
     mixture: Mixture
     policy_net: Policy
     params: dict  # the saved target policy's parameters
+    critic_net: Critic
+    critic: dict  # the saved target critic's parameters
 
     @property
     def actor(self) -> Actor:
-        return Actor(self.mixture, self.policy_net)
+        return Actor(self.mixture, self.policy_net, self.critic_net)
+
+    def acting_params(self, rule: str):
+        """The params a policy of ``actor.make_policy(rule)`` acts with (``hmp.actor.acting_params``)."""
+        return acting_params(rule, self.params, self.critic)
 
 
 def load_saved(run: Path, seed: int) -> SavedAgent:
@@ -39,8 +46,17 @@ def load_saved(run: Path, seed: int) -> SavedAgent:
     (with the run's action repeat)."""
     config = run_dir.read_config(run).config
     env = make_env(config.env, seed, config.action_repeat)
-    mixture, policy_net, _ = build_networks(config.agent, env.spec.action_dim)
-    return SavedAgent(config, env, mixture, policy_net, run_dir.load_policy_params(run, policy_net, env.spec.obs_dim))
+    mixture, policy_net, critic_net = build_networks(config.agent, env.spec.action_dim)
+    obs_dim, action_dim = env.spec.obs_dim, env.spec.action_dim
+    return SavedAgent(
+        config,
+        env,
+        mixture,
+        policy_net,
+        run_dir.load_policy_params(run, policy_net, obs_dim),
+        critic_net,
+        run_dir.load_critic_params(run, critic_net, obs_dim, action_dim),
+    )
 
 
 @dataclasses.dataclass(frozen=True)

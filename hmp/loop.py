@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hmp import checkpoint, run_dir
-from hmp.actor import Actor
+from hmp.actor import Actor, acting_params
 from hmp.checkpoint import Counters, Progress
 from hmp.config import RunConfig
 from hmp.envs import EnvFault, make_env
@@ -239,7 +239,7 @@ class _Training:
         self.spec = spec = envs[0][0].spec
         self.mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
         learner = Learner(agent, self.mixture, policy_net, critic_net)
-        actor = Actor(self.mixture, policy_net)
+        actor = Actor(self.mixture, policy_net, critic_net)
         self.learner_step, act_one = learner.make_step(vectorised=True), actor.make_act()
         self.deterministic, self.sampled = actor.make_policy(self.first.eval_action), actor.make_policy("sample")
         # [S] params, [S, O] observations, [S] actor keys, the agent step -> [S, D] actions, [S] log-densities
@@ -397,8 +397,9 @@ class _Training:
         for i, seed in enumerate(self.seeds):
             params = seed_slice(self.state.target_policy, i)
             cap = episode_cap(first, self.spec)
+            acting = acting_params(first.eval_action, params, seed_slice(self.state.target_critic, i))
             result = run_episodes(
-                seed.eval_env, self.deterministic, params, first.eval_episodes, components, max_steps=cap
+                seed.eval_env, self.deterministic, acting, first.eval_episodes, components, max_steps=cap
             )
             # The stochastic return: its own key stream per seed and evaluation, so resumes repeat it.
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed.config.seed), 2), env_steps)

@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmp import __version__, run_dir
-from hmp.actor import Actor
-from hmp.config import RunConfig
+from hmp.actor import Actor, acting_params
+from hmp.config import EVAL_ACTIONS, RunConfig
 from hmp.networks import build_networks
 
 EXPORT_FORMAT = 1  # version of the .json description written next to an exported policy
@@ -37,8 +37,11 @@ class Policy:
     config: RunConfig
     obs_dim: int
     action_dim: int
-    rule: str  # the deterministic rule: "mode", "median" or "mean"
-    params: dict
+    rule: str  # the deterministic rule: one of hmp.config.EVAL_ACTIONS
+    params: dict  # the policy's parameters
+    acting: (
+        object  # what the deterministic rule acts with (hmp.actor.acting_params): params, and the critic's for "critic"
+    )
     _deterministic: object = dataclasses.field(repr=False)
     _sampled: object = dataclasses.field(repr=False)
 
@@ -51,7 +54,7 @@ class Policy:
         return obs
 
     def __call__(self, obs) -> np.ndarray:
-        action, _ = self._deterministic(self.params, self._check(obs), None, 0)
+        action, _ = self._deterministic(self.acting, self._check(obs), None, 0)
         return np.asarray(action)
 
     def sample(self, obs, rng: np.random.Generator | int) -> np.ndarray:
@@ -63,17 +66,29 @@ class Policy:
 
 def load_policy(run, action: str | None = None) -> Policy:
     """The final policy of a finished run folder (its params.msgpack), acting by ``action``
-    ("mode", "median" or "mean"; default the run's eval_action)."""
+    (one of hmp.config.EVAL_ACTIONS; default the run's eval_action)."""
     recorded = run_dir.read_config(run)
     config, spec = recorded.config, recorded.env_spec
     rule = action or config.eval_action
-    if rule not in ("mode", "median", "mean"):
-        raise ValueError(f"deterministic action rule must be mode, median or mean, got {rule!r}")
-    mixture, policy_net, _ = build_networks(config.agent, spec["action_dim"])
-    actor = Actor(mixture, policy_net)
+    if rule not in EVAL_ACTIONS:
+        raise ValueError(f"deterministic action rule must be one of {', '.join(EVAL_ACTIONS)}, got {rule!r}")
+    mixture, policy_net, critic_net = build_networks(config.agent, spec["action_dim"])
+    actor = Actor(mixture, policy_net, critic_net)
     params = jax.tree.map(jnp.asarray, run_dir.load_policy_params(run, policy_net, spec["obs_dim"]))
+    critic = None
+    if rule == "critic":
+        critic = jax.tree.map(
+            jnp.asarray, run_dir.load_critic_params(run, critic_net, spec["obs_dim"], spec["action_dim"])
+        )
     return Policy(
-        config, spec["obs_dim"], spec["action_dim"], rule, params, actor.make_policy(rule), actor.make_policy("sample")
+        config,
+        spec["obs_dim"],
+        spec["action_dim"],
+        rule,
+        params,
+        acting_params(rule, params, critic),
+        actor.make_policy(rule),
+        actor.make_policy("sample"),
     )
 
 
@@ -100,7 +115,7 @@ def export(run, out, action: str | None = None, overwrite: bool = False) -> dict
     policy = load_policy(run, action)
 
     def act(obs):  # [B, O] -> [B, D]
-        return policy._deterministic(policy.params, obs, None, 0)[0]
+        return policy._deterministic(policy.acting, obs, None, 0)[0]
 
     batch = jax.export.symbolic_shape("b")[0]
     exported = jax.export.export(jax.jit(act))(jax.ShapeDtypeStruct((batch, policy.obs_dim), jnp.float32))

@@ -394,10 +394,25 @@ def load_policy_params(run: Path, policy_net, obs_dim: int):
     import jax
     import numpy as np
 
-    saved = load_params(run)["policy"]
-    template = flax.serialization.to_state_dict(
-        policy_net.init(jax.random.PRNGKey(0), np.zeros((1, obs_dim), np.float32))
-    )
+    return _checked(run, "policy", policy_net.init(jax.random.PRNGKey(0), np.zeros((1, obs_dim), np.float32)))
+
+
+def load_critic_params(run: Path, critic_net, obs_dim: int, action_dim: int):
+    """The saved (target) critic's parameters, checked as ``load_policy_params`` checks the policy's."""
+    import jax
+    import numpy as np
+
+    zeros = np.zeros((1, obs_dim), np.float32), np.zeros((1, action_dim), np.float32)
+    return _checked(run, "critic", critic_net.init(jax.random.PRNGKey(0), *zeros))
+
+
+def _checked(run: Path, part: str, built):
+    """params.msgpack's ``part`` as numpy arrays, if its structure, shapes and dtypes are those of
+    ``built`` (the config's freshly initialised network); FileFormatError naming the file if not."""
+    import jax
+    import numpy as np
+
+    saved, template = load_params(run)[part], flax.serialization.to_state_dict(built)
 
     def layout(tree):
         return [

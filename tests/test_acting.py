@@ -227,3 +227,70 @@ def test_a_component_outside_the_mixture_is_refused_in_one_line(tiny_run, capsys
     assert len(err) == 1 and "component must be in [0," in err[0], err
     assert main(["eval", str(tiny_run), "--episodes", "1", "--component", "0"]) == 0
     assert "component 0 (" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_critic_rule_acts_with_the_mode_the_critic_values_highest(seed):
+    """``critic``: per state, the mode of the component whose mode the critic values highest: each
+    component's own mode (the mode rule with that component alone, checked against numpy above),
+    the critic applied to each one apart, the argmax taken in numpy. One observation without a
+    batch axis acts as the same row of a batch."""
+    mixture, policy_net, params, obs = random_policy(seed)
+    critic_net = Critic((32, 32))
+    critic = critic_net.init(jax.random.PRNGKey(seed + 5), obs, jnp.zeros((len(obs), 2)))
+    actor = Actor(mixture, policy_net, critic_net)
+    policy = actor.make_policy("critic")
+    action, component = policy((params, critic), obs, None, 0)
+    modes = np.stack([np.asarray(actor.make_policy("mode", component=i)(params, obs, None, 0)[0]) for i in range(4)], 1)
+    q = np.stack([np.asarray(critic_net.apply(critic, obs, modes[:, i]), np.float64) for i in range(4)], 1)  # [B, M]
+    best = np.argmax(q, 1)
+    assert len(set(best.tolist())) > 1  # the state decides
+    assert (best != np.argmax(numpy_dist(policy_net, params, obs)["selector"], -1)).mean() > 0.2  # not the selector
+    np.testing.assert_array_equal(component, best)
+    np.testing.assert_allclose(action, modes[np.arange(len(obs)), best], atol=1e-6)
+    one_action, one_component = policy((params, critic), obs[3], None, 0)
+    np.testing.assert_allclose(one_action, action[3], atol=1e-6)
+    assert int(one_component) == best[3]
+
+
+def test_critic_rule_needs_the_critic_and_no_component():
+    mixture, policy_net, _, _ = random_policy(0)
+    with pytest.raises(ValueError, match="needs the critic, and no component"):
+        Actor(mixture, policy_net).make_policy("critic")
+    with pytest.raises(ValueError, match="needs the critic, and no component"):
+        Actor(mixture, policy_net, Critic((8,))).make_policy("critic", component=0)
+
+
+def test_training_evaluates_the_critic_rule_with_the_target_critic(tmp_path, monkeypatch):
+    """eval_action=critic: every evaluation's deterministic episodes act with the target policy and
+    the target critic together (the last evaluation's: the parameters saved at the end), the
+    sampled episodes with the policy alone."""
+    from hmp import run_dir
+    from hmp.cli import main
+
+    calls, real = [], hmp.loop.run_episodes
+
+    def spy(env, policy, params, *args, **kwargs):
+        calls.append(params)
+        return real(env, policy, params, *args, **kwargs)
+
+    monkeypatch.setattr(hmp.loop, "run_episodes", spy)
+    run = tmp_path / "run"
+    args = ["train", "--env", "dmc:cartpole-swingup", "--steps", "1200", "--out", str(run), "--no-progress"]
+    for item in TINY + ["eval_every=1200", "eval_episodes=1", "eval_action=critic"]:
+        args += ["--set", item]
+    assert main(args) == 0
+    assert len(calls) == 4  # at 0 and 1200 env steps: deterministic, then sampled
+    (policy, critic), sampled = calls[-2], calls[-1]
+    saved = run_dir.load_params(run)
+    for got, want in ((policy, saved["policy"]), (critic, saved["critic"]), (sampled, saved["policy"])):
+        got, want = jax.tree.leaves(got), jax.tree.leaves(want)
+        assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want))
+    row = list(csv_rows(run))[-1]
+    assert abs(sum(float(row[f"eval_usage_{i}"]) for i in range(4)) - 1.0) < 1e-6
+
+
+def csv_rows(run):
+    import csv
+
+    return csv.DictReader(open(run / "metrics.csv"))

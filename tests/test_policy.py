@@ -46,6 +46,36 @@ def test_load_policy_acts_by_the_mode_of_the_most_probable_component(tiny_run):
     assert np.all(np.abs(mean) <= 1.0) and not np.allclose(mean, actions)
 
 
+def test_load_policy_by_the_critic_rule_and_its_export(tiny_run, tmp_path, capsys):
+    """action="critic": the mode of the component whose mode the run's saved critic values highest,
+    computed here from the saved parameters through the networks; `hmp export --action critic`
+    bakes the critic in and acts the same without hmp; `hmp eval --action critic --component 0`
+    is refused in one line."""
+    run = tiny_run
+    policy = hmp.load_policy(run, action="critic")
+    obs = observations(16)
+    actions = policy(obs)
+    config = run_dir.read_config(run).config
+    mixture, policy_net, critic_net = build_networks(config.agent, 1)
+    saved = run_dir.load_params(run)
+    dist = policy_net.apply(saved["policy"], obs)
+    modes = np.stack([np.asarray(h.mode(p)) for h, p in zip(mixture.heads, dist["components"])], 1)  # [B, M, 1]
+    q = np.stack(
+        [np.asarray(critic_net.apply(saved["critic"], obs, modes[:, i])) for i in range(len(mixture.heads))], 1
+    )
+    np.testing.assert_allclose(actions, modes[np.arange(16), np.argmax(q, 1)], atol=1e-6)
+    assert policy.rule == "critic"
+    out = tmp_path / "policy.jaxexport"
+    assert main(["export", str(run), "--out", str(out), "--action", "critic"]) == 0
+    assert "rule critic" in capsys.readouterr().out
+    np.save(tmp_path / "obs.npy", obs)
+    assert run_example(tmp_path, out, tmp_path / "obs.npy", tmp_path / "act.npy").returncode == 0
+    np.testing.assert_allclose(np.load(tmp_path / "act.npy"), actions, atol=1e-6)
+    assert main(["eval", str(run), "--episodes", "1", "--action", "critic", "--component", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--action critic lets the critic choose the component" in err[0], err
+
+
 def test_sample_is_seeded_and_random(tiny_run):
     run = tiny_run
     policy = hmp.load_policy(run)
@@ -69,7 +99,7 @@ def test_bad_policy_inputs(tiny_run, tmp_path):
     run = tiny_run
     with pytest.raises(ValueError, match="shape"):
         hmp.load_policy(run)(np.zeros(3))
-    with pytest.raises(ValueError, match="mode, median or mean"):
+    with pytest.raises(ValueError, match="must be one of mode, median, mean, critic"):
         hmp.load_policy(run, action="sample")
     (tmp_path / "unfinished").mkdir()
     run_dir.atomic_write(tmp_path / "unfinished" / run_dir.CONFIG, (run / run_dir.CONFIG).read_bytes())

@@ -43,8 +43,8 @@ def record_episodes(run, episodes: int = 1, seed: int = EVAL_SEED, max_steps: in
         raise ValueError(f"episodes and max_steps must be >= 1, got {episodes} and {max_steps}")
     saved = load_saved(run, seed)
     config, env, mixture, policy_net, params = saved.config, saved.env, saved.mixture, saved.policy_net, saved.params
-    act = saved.actor.make_policy(config.eval_action)
-    greedy = lambda params, obs: act(params, obs, None, 0)  # noqa: E731  (deterministic: no key)
+    act, acting = saved.actor.make_policy(config.eval_action), saved.acting_params(config.eval_action)
+    greedy = lambda params, obs: act(acting, obs, None, 0)  # noqa: E731  (deterministic: no key)
 
     @jax.jit
     def inspect(params, obs):

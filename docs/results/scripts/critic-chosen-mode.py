@@ -1,7 +1,8 @@
-"""A deterministic rule that lets the critic choose: per state, the mode of the component whose mode
-the run's critic values highest, argmax_i Q(s, mode_i) (the selector's own target under the default
-selector_target="mode" weighs the same values), against the default rule, the mode of the
-selector's most probable component. Both are members of the policy class: one component's mode acts.
+"""A deterministic rule that lets the critic choose (`hmp eval --action critic`): per state, the mode
+of the component whose mode the run's critic values highest, argmax_i Q(s, mode_i) (the selector's
+own target under the default selector_target="mode" weighs the same values), against the default
+rule, the mode of the selector's most probable component. Both are members of the policy class:
+one component's mode acts.
 
     python docs/results/scripts/critic-chosen-mode.py [--episodes 5] RUN_FOLDER...
 
@@ -18,26 +19,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmp import run_dir
 from hmp.evaluate import load_saved, run_episodes
-from hmp.networks import Critic
 
 
 def compare(run: Path, episodes: int) -> tuple[float, float, float]:
     """The two rules' mean returns on the same episodes, and the share of steps they pick differently."""
     saved = load_saved(run, 12345)
-    mixture, policy_net, params = saved.mixture, saved.policy_net, saved.params
-    critic_net, critic = Critic(saved.config.agent.critic.layers), run_dir.load_params(run)["critic"]
+    mixture, policy_net, actor = saved.mixture, saved.policy_net, saved.actor
+    chosen_by_critic = actor.make_policy("critic")  # `hmp eval --action critic`
 
     def by_critic(params, obs, key, t):  # the critic's pick; as "component", whether the selector's differs
-        dist = policy_net.apply(params, obs)
-        modes = jnp.stack([h.mode(p) for h, p in zip(mixture.heads, dist["components"])])  # [M, D]
-        q = critic_net.apply(critic, jnp.broadcast_to(obs, (len(mixture.heads),) + obs.shape), modes)  # [M]
-        best = jnp.argmax(q)
-        return modes[best], best != jnp.argmax(dist["selector"])
+        action, best = chosen_by_critic(params, obs, key, t)
+        return action, best != jnp.argmax(policy_net.apply(params[0], obs)["selector"])
 
-    default = run_episodes(saved.env, saved.actor.make_policy("mode"), params, episodes, mixture.num_components)
-    chosen = run_episodes(load_saved(run, 12345).env, jax.jit(by_critic), params, episodes, 2)  # the same episodes
+    default = run_episodes(saved.env, actor.make_policy("mode"), saved.params, episodes, mixture.num_components)
+    chosen = run_episodes(
+        load_saved(run, 12345).env, jax.jit(by_critic), saved.acting_params("critic"), episodes, 2
+    )  # the same episodes
     return float(np.mean(default.returns)), float(np.mean(chosen.returns)), chosen.usage[1]
 
 
