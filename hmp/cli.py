@@ -337,10 +337,7 @@ def _eval(args) -> int:
     if args.zero_action or args.component is not None:
         return 0
     for i, (head, usage) in enumerate(zip(config.agent.components, result.usage)):
-        print(
-            f"  component {i} ({head.kind}): {USAGE_VERB.get(rule, 'most probable')} on "
-            f"{100 * usage:.1f}% of steps"
-        )
+        print(f"  component {i} ({head.kind}): {USAGE_VERB.get(rule, 'most probable')} on {100 * usage:.1f}% of steps")
     return 0
 
 
