@@ -47,16 +47,8 @@ def load_saved(run: Path, seed: int) -> SavedAgent:
     config = run_dir.read_config(run).config
     env = make_env(config.env, seed, config.action_repeat)
     mixture, policy_net, critic_net = build_networks(config.agent, env.spec.action_dim)
-    obs_dim, action_dim = env.spec.obs_dim, env.spec.action_dim
-    return SavedAgent(
-        config,
-        env,
-        mixture,
-        policy_net,
-        run_dir.load_policy_params(run, policy_net, obs_dim),
-        critic_net,
-        run_dir.load_critic_params(run, critic_net, obs_dim, action_dim),
-    )
+    params, critic = run_dir.load_trained_params(run, policy_net, critic_net, env.spec.obs_dim, env.spec.action_dim)
+    return SavedAgent(config, env, mixture, policy_net, params, critic_net, critic)
 
 
 @dataclasses.dataclass(frozen=True)

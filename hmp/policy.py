@@ -39,9 +39,8 @@ class Policy:
     action_dim: int
     rule: str  # the deterministic rule: one of hmp.config.EVAL_ACTIONS
     params: dict  # the policy's parameters
-    acting: (
-        object  # what the deterministic rule acts with (hmp.actor.acting_params): params, and the critic's for "critic"
-    )
+    # What the deterministic rule acts with (hmp.actor.acting_params): params, with the critic's for "critic".
+    acting: object
     _deterministic: object = dataclasses.field(repr=False)
     _sampled: object = dataclasses.field(repr=False)
 
@@ -74,12 +73,9 @@ def load_policy(run, action: str | None = None) -> Policy:
         raise ValueError(f"deterministic action rule must be one of {', '.join(EVAL_ACTIONS)}, got {rule!r}")
     mixture, policy_net, critic_net = build_networks(config.agent, spec["action_dim"])
     actor = Actor(mixture, policy_net, critic_net)
-    params = jax.tree.map(jnp.asarray, run_dir.load_policy_params(run, policy_net, spec["obs_dim"]))
-    critic = None
-    if rule == "critic":
-        critic = jax.tree.map(
-            jnp.asarray, run_dir.load_critic_params(run, critic_net, spec["obs_dim"], spec["action_dim"])
-        )
+    params, critic = jax.tree.map(
+        jnp.asarray, run_dir.load_trained_params(run, policy_net, critic_net, spec["obs_dim"], spec["action_dim"])
+    )
     return Policy(
         config,
         spec["obs_dim"],

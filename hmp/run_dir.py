@@ -388,31 +388,28 @@ def load_params(run: Path) -> dict:
     return tree
 
 
-def load_policy_params(run: Path, policy_net, obs_dim: int):
-    """The saved policy parameters, checked against the networks ``policy_net`` builds (same
-    structure, shapes and dtypes); ValueError naming the file if they are another config's."""
+def load_trained_params(run: Path, policy_net, critic_net, obs_dim: int, action_dim: int) -> tuple:
+    """The saved (target) policy's and critic's parameters, from one read of params.msgpack, each
+    checked against the network the config builds (same structure, shapes and dtypes);
+    FileFormatError naming the file if they are another config's."""
     import jax
     import numpy as np
 
-    return _checked(run, "policy", policy_net.init(jax.random.PRNGKey(0), np.zeros((1, obs_dim), np.float32)))
+    saved, key = load_params(run), jax.random.PRNGKey(0)
+    obs, action = np.zeros((1, obs_dim), np.float32), np.zeros((1, action_dim), np.float32)
+    return _checked(run, saved["policy"], policy_net.init(key, obs)), _checked(
+        run, saved["critic"], critic_net.init(key, obs, action)
+    )
 
 
-def load_critic_params(run: Path, critic_net, obs_dim: int, action_dim: int):
-    """The saved (target) critic's parameters, checked as ``load_policy_params`` checks the policy's."""
+def _checked(run: Path, saved, built):
+    """``saved`` (a part of the run's params.msgpack) as numpy arrays, if its structure, shapes and
+    dtypes are those of ``built`` (the config's freshly initialised network); FileFormatError
+    naming the file if not."""
     import jax
     import numpy as np
 
-    zeros = np.zeros((1, obs_dim), np.float32), np.zeros((1, action_dim), np.float32)
-    return _checked(run, "critic", critic_net.init(jax.random.PRNGKey(0), *zeros))
-
-
-def _checked(run: Path, part: str, built):
-    """params.msgpack's ``part`` as numpy arrays, if its structure, shapes and dtypes are those of
-    ``built`` (the config's freshly initialised network); FileFormatError naming the file if not."""
-    import jax
-    import numpy as np
-
-    saved, template = load_params(run)[part], flax.serialization.to_state_dict(built)
+    template = flax.serialization.to_state_dict(built)
 
     def layout(tree):
         return [

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Each finished run's return under every action rule of `hmp eval` (mode, median, mean, sample),
+# Each finished run's return under the action rules mode, median, mean and sample of `hmp eval`,
 # the same episodes for each (evaluation seed 12345). Prints a tab-separated table (run, rule,
-# mean return over the episodes).
+# mean return over the episodes). The rule critic: critic-chosen-mode.py, which also counts the
+# steps on which the critic's pick differs from the selector's.
 #
 #   docs/results/scripts/action-rules.sh [--episodes 5] RUN_FOLDER...
 set -eu
