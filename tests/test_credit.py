@@ -99,11 +99,26 @@ def test_mode_selector_target_against_numpy(seed):
     assert all(np.all(np.asarray(g) == 0.0) for g in grads(args[0], args[2]))
 
 
+def mode_values(learner, state, batch):
+    """From the target networks directly, in float64: Q'(s', mode_i(s')) [M, T, B], log piH(i|s')
+    [M, T, B] and the valid-step mask [T, B] (what the mode target of one update is built from)."""
+    from hmp.retrace import valid_mask
+
+    target = learner.policy_net.apply(state.target_policy, batch["next_obs"])  # [T, B] params
+    q_mode = np.stack(
+        [
+            np.asarray(learner.critic_net.apply(state.target_critic, batch["next_obs"], head.mode(p)), np.float64)
+            for head, p in zip(learner.mixture.heads, target["components"])
+        ]
+    )
+    log_selector = np.moveaxis(np.asarray(target["selector"], np.float64), -1, 0)
+    return q_mode, log_selector, np.asarray(valid_mask(batch["end"]), np.float64)
+
+
 def test_the_learner_scores_each_component_at_its_mode():
     """With agent.selector_target=mode, the responsibilities one update reports are the masked mean
     over states of softmax_i(log piH(i|s') + Q'(s', mode_i(s')) / eta), computed here from the
     target networks directly (the default); scored over each component's samples they are not."""
-    from hmp.retrace import valid_mask
     from update_oracle import fixed_inputs
 
     overrides = ("agent.mpo.action_penalization=false",)
@@ -112,16 +127,9 @@ def test_the_learner_scores_each_component_at_its_mode():
     duals = state.duals._replace(temperature=jnp.float32(-4.0))
     trainable, key = (policy, state.critic, duals), jax.random.PRNGKey(1)
     _, metrics = learner._loss(trainable, state, batch, key)
-    target = learner.policy_net.apply(state.target_policy, batch["next_obs"])  # [T, B] params
-    q_mode = np.stack(
-        [
-            np.asarray(learner.critic_net.apply(state.target_critic, batch["next_obs"], head.mode(p)), np.float64)
-            for head, p in zip(learner.mixture.heads, target["components"])
-        ]
-    )  # [M, T, B]
+    q_mode, log_selector, mask = mode_values(learner, state, batch)
     eta = softplus(-4.0) + 1e-8
-    share = special.softmax(np.moveaxis(np.asarray(target["selector"], np.float64), -1, 0) + q_mode / eta, axis=0)
-    mask = np.asarray(valid_mask(batch["end"]), np.float64)
+    share = special.softmax(log_selector + q_mode / eta, axis=0)
     want = (share * mask).sum(axis=(1, 2)) / mask.sum()
     np.testing.assert_allclose(np.asarray(metrics.responsibility), want / want.sum(), rtol=1e-4, atol=1e-6)
     by_samples_learner, _, _, _ = fixed_inputs("hmp-nkcd", overrides + ("agent.selector_target=samples",))
@@ -169,7 +177,6 @@ def test_the_learner_gives_the_selectors_mode_target_its_own_temperature():
     (not the joint one), its dual's gradient is that of eta_H (eps + mean_s log sum_i piH exp(Q/eta_H))
     (numpy, from the target networks directly), and the joint temperature's gradient is as without
     the option. Without it the learner keeps no such temperature."""
-    from hmp.retrace import valid_mask
     from update_oracle import fixed_inputs
 
     overrides = ("agent.mpo.action_penalization=false",)
@@ -186,15 +193,8 @@ def test_the_learner_gives_the_selectors_mode_target_its_own_temperature():
         (policy, state.critic, duals._replace(selector_temperature=None)), plain_state, batch, key
     )
 
-    target = learner.policy_net.apply(state.target_policy, batch["next_obs"])
-    q_mode = np.stack(
-        [
-            np.asarray(learner.critic_net.apply(state.target_critic, batch["next_obs"], head.mode(p)), np.float64)
-            for head, p in zip(learner.mixture.heads, target["components"])
-        ]
-    ).reshape(4, -1)  # [M, T*B]
-    log_selector = np.moveaxis(np.asarray(target["selector"], np.float64), -1, 0).reshape(4, -1)
-    mask = np.asarray(valid_mask(batch["end"]), np.float64).reshape(-1)
+    q_mode, log_selector, mask = mode_values(learner, state, batch)
+    q_mode, log_selector, mask = q_mode.reshape(4, -1), log_selector.reshape(4, -1), mask.reshape(-1)  # [M, T*B]
 
     def dual(raw):
         eta = softplus(raw) + 1e-8
