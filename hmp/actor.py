@@ -8,10 +8,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hmp.config import EVAL_ACTIONS  # the deterministic rules; Actor.make_policy says what each does
 from hmp.mixture import Mixture
-
-# The deterministic rules of an evaluation (RunConfig.eval_action; Actor.make_policy says what each does).
-EVAL_ACTIONS = ("mode", "median", "mean", "critic")
 
 
 def acting_params(rule: str, policy, critic):
@@ -40,14 +38,15 @@ class Actor:
         """Jitted ``(params, obs [O], key, t) -> (action [D], component)``: how an evaluation acts.
 
         "mode": the mode of the most probable component, which is the component returned (one
-        component acts at a time, the paper's Figure 2 view; the default). "mean": the mixture's
+        component acts at a time, the paper's Figure 2 view). "mean": the mixture's
         expected action sum_i piH(i|s) E_i[a], with the most probable component. "median": the
         per-dimension median of the most probable component (inside the range where a bounded
         head's mode sits at an end). "sample": a
         component drawn from the selector, then an action from it, with the key folded with the
         evaluation step t. "critic": the mode of the component whose mode the critic values
         highest, argmax_i Q(s, mode_i(s)), which is the component returned; its params are
-        ``(policy, critic)`` (``acting_params``). Like "mode" it is a member of the policy class.
+        ``(policy, critic)`` (``acting_params``). Like "mode" it is a member of the policy class;
+        it is RunConfig's default.
 
         ``component``: component i acts on every step by the same rule applied to its head alone
         (its mode, median, mean or a sample), whatever the selector says: what that component

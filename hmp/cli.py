@@ -123,7 +123,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="how the policy acts: mode (of the most probable "
         "component), median (of the same component), mean (the mixture's expected action), critic (the "
         "mode of the component whose mode the run's critic values highest) or sample; default: the run's "
-        "eval_action",
+        "eval_action (with --component: mode where that is critic)",
     )
     ev.add_argument(
         "--video",
@@ -289,6 +289,8 @@ def _eval(args) -> int:
     saved = load_saved(Path(args.run), args.seed)
     config, env, mixture, params = saved.config, saved.env, saved.mixture, saved.params
     rule = args.action or config.eval_action
+    if args.component is not None and args.action is None and rule == "critic":
+        rule = "mode"  # one component acting alone leaves the critic nothing to choose: its mode
     if args.component is not None and args.zero_action:
         raise ValueError("--component and --zero-action exclude each other")
     if rule == "critic" and args.component is not None:

@@ -257,7 +257,9 @@ class RunConfig:
     eval_every: int = ranged(10_000, COUNT)  # environment steps between evaluations
     # Episodes per rule: deterministic (eval_return) and sampled (eval_return_sample).
     eval_episodes: int = ranged(5, Range(1, 10_000))
-    eval_action: str = "mode"  # EVAL_ACTIONS: the deterministic action of every evaluation
+    # EVAL_ACTIONS: the deterministic action of every evaluation. "critic": the mode of the component
+    # whose mode the critic values highest (docs/ALGORITHM.md, "Evaluation action").
+    eval_action: str = "critic"
     # Agent steps after which an evaluation episode ends, on an environment without a time limit
     # of its own (its episodes end only when it says so); a note says when it applies.
     eval_max_steps: int = ranged(1000, Range(1, 10**7))
@@ -339,12 +341,17 @@ def from_dict(cls, data: dict):
 # Agent fields added after runs were first saved, with the value that reproduces how a run saved
 # without them trained: such a run resumes (and reads back) as it ran, not under today's defaults.
 _SAVED_BEFORE = {"credit": "mixture", "bounded_support": "clip", "selector_target": "samples"}
+# The same for the run's own fields: a run saved before eval_action acted by the mixture's mean.
+_RUN_SAVED_BEFORE = {"eval_action": "mean"}
 
 
 def from_saved(data: dict) -> RunConfig:
     """A RunConfig from a run's saved config (config.json's "run", a checkpoint's config), the
     fields it predates set as that run trained (_SAVED_BEFORE)."""
-    agent = data.get("agent") if isinstance(data, dict) else None
+    if not isinstance(data, dict):
+        return from_dict(RunConfig, data)
+    data = {**_RUN_SAVED_BEFORE, **data}
+    agent = data.get("agent")
     if isinstance(agent, dict):
         data = dict(data, agent={**{k: v for k, v in _SAVED_BEFORE.items() if k not in agent}, **agent})
     return from_dict(RunConfig, data)

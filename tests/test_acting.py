@@ -225,8 +225,20 @@ def test_a_component_outside_the_mixture_is_refused_in_one_line(tiny_run, capsys
     assert main(["eval", str(tiny_run), "--episodes", "1", "--component", "7"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "component must be in [0," in err[0], err
+    # Under the default rule (critic) a component alone acts by its mode: there is nothing to choose.
     assert main(["eval", str(tiny_run), "--episodes", "1", "--component", "0"]) == 0
-    assert "component 0 (" in capsys.readouterr().out
+    assert "component 0 (gaussian) alone, by its mode" in capsys.readouterr().out
+
+
+def test_a_run_saved_before_eval_action_reads_back_by_the_mean():
+    """Runs saved before the field were evaluated by the mixture's mean; today's default is critic."""
+    from hmp.config import from_saved, to_dict
+
+    data = to_dict(RunConfig())
+    assert data.pop("eval_action") == "critic"
+    assert from_saved(data).eval_action == "mean"
+    data["eval_action"] = "mode"
+    assert from_saved(data).eval_action == "mode"
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -322,20 +322,23 @@ def test_episode_arrays_are_the_mixture_on_the_visited_states(sweep):
     M, D, O = 2, SPEC["action_dim"], SPEC["obs_dim"]
     assert first.labels == ("0 gaussian", "1 categorical")
     assert (first.obs.shape, first.probs.shape, first.component_means.shape) == ((T, O), (T, M), (T, M, D))
-    assert (first.action.shape, first.top.shape, first.reward.shape) == ((T, D), (T,), (T,))
+    assert (first.action.shape, first.acted.shape, first.reward.shape) == ((T, D), (T,), (T,))
     np.testing.assert_allclose(first.probs.sum(axis=1), 1.0, atol=1e-6)
-    np.testing.assert_array_equal(first.top, first.probs.argmax(axis=1))
     assert first.probs.std(axis=0).max() > 1e-3  # the perturbed selector depends on the state
     assert not np.array_equal(first.obs, second.obs)  # the second episode starts from another reset
     # The selector probabilities are the saved policy's on the recorded states (batched here) ...
     config = run_dir.read_config(run).config
-    mixture, policy_net, _ = build_networks(config.agent, D)
-    dist = policy_net.apply(run_dir.load_params(run)["policy"], first.obs)
+    mixture, policy_net, critic_net = build_networks(config.agent, D)
+    saved = run_dir.load_params(run)
+    dist = policy_net.apply(saved["policy"], first.obs)
     np.testing.assert_allclose(first.probs, np.exp(dist["selector"]), atol=1e-5)
-    # The executed action is the run's eval_action rule, by default the most probable component's mode.
-    assert config.eval_action == "mode"
+    # The executed action is the run's eval_action rule, by default the mode of the component whose
+    # mode the saved critic values highest, and that component is the one recorded as acting.
+    assert config.eval_action == "critic"
     modes = np.stack([np.asarray(h.mode(p)) for h, p in zip(mixture.heads, dist["components"])], 1)  # [T, M, D]
-    np.testing.assert_allclose(first.action, modes[np.arange(T), first.top], atol=1e-6)
+    q = np.stack([np.asarray(critic_net.apply(saved["critic"], first.obs, modes[:, i])) for i in range(M)], 1)
+    np.testing.assert_array_equal(first.acted, q.argmax(axis=1))
+    np.testing.assert_allclose(first.action, modes[np.arange(T), first.acted], atol=1e-6)
     means = np.stack([np.asarray(h.mean(p)) for h, p in zip(mixture.heads, dist["components"])], 1)
     np.testing.assert_allclose(first.component_means, means, atol=1e-6)
     # ... and replaying the recorded actions from the same seed revisits those states and rewards.

@@ -30,7 +30,7 @@ def observations(n: int, seed: int = 0) -> np.ndarray:
 
 def test_load_policy_acts_by_the_mode_of_the_most_probable_component(tiny_run):
     run = tiny_run
-    policy = hmp.load_policy(run)
+    policy = hmp.load_policy(run, action="mode")
     obs = observations(16)
     actions = policy(obs)
     assert actions.shape == (16, 1) and actions.dtype == np.float32 and policy.rule == "mode"
@@ -47,12 +47,12 @@ def test_load_policy_acts_by_the_mode_of_the_most_probable_component(tiny_run):
 
 
 def test_load_policy_by_the_critic_rule_and_its_export(tiny_run, tmp_path, capsys):
-    """action="critic": the mode of the component whose mode the run's saved critic values highest,
-    computed here from the saved parameters through the networks; `hmp export --action critic`
+    """The default rule, "critic": the mode of the component whose mode the run's saved critic
+    values highest, computed here from the saved parameters through the networks; `hmp export`
     bakes the critic in and acts the same without hmp; `hmp eval --action critic --component 0`
     is refused in one line."""
     run = tiny_run
-    policy = hmp.load_policy(run, action="critic")
+    policy = hmp.load_policy(run)
     obs = observations(16)
     actions = policy(obs)
     config = run_dir.read_config(run).config
@@ -66,7 +66,7 @@ def test_load_policy_by_the_critic_rule_and_its_export(tiny_run, tmp_path, capsy
     np.testing.assert_allclose(actions, modes[np.arange(16), np.argmax(q, 1)], atol=1e-6)
     assert policy.rule == "critic"
     out = tmp_path / "policy.jaxexport"
-    assert main(["export", str(run), "--out", str(out), "--action", "critic"]) == 0
+    assert main(["export", str(run), "--out", str(out)]) == 0
     assert "rule critic" in capsys.readouterr().out
     np.save(tmp_path / "obs.npy", obs)
     assert run_example(tmp_path, out, tmp_path / "obs.npy", tmp_path / "act.npy").returncode == 0
@@ -112,7 +112,7 @@ def test_exported_policy_runs_without_hmp(tiny_run, tmp_path, capsys):
     run = tiny_run
     out = tmp_path / "policy.jaxexport"
     assert main(["export", str(run), "--out", str(out)]) == 0
-    assert "rule mode" in capsys.readouterr().out
+    assert "rule critic" in capsys.readouterr().out
     obs = observations(7, seed=2)
     np.save(tmp_path / "obs.npy", obs)
     # The example script, in a process where importing hmp fails.

@@ -109,7 +109,8 @@ def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
     assert abs(sum(float(last[f"train_resp_{i}"]) for i in range(4)) - 1.0) < 1e-5
 
     for rule, words in (
-        (None, "action rule mode: the mode of the most probable component"),
+        (None, "action rule critic: the mode of the component whose mode the critic values highest"),
+        ("mode", "action rule mode: the mode of the most probable component"),
         ("mean", "action rule mean: the mixture's expected action"),
         ("sample", "action rule sample: a component drawn"),
     ):

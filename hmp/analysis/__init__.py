@@ -7,7 +7,7 @@ Read top to bottom:
     curves.py     learning curves, mean +- std over seeds
     usage.py      selector usage over training per component
     episode.py    one deterministic episode: selector probabilities and actions (paper Figure 2)
-    embedding.py  t-SNE of the visited states, coloured by the most probable component
+    embedding.py  t-SNE of the visited states, coloured by the component that acted
     aggregate.py  IQM / median / mean across tasks with stratified-bootstrap CIs (arch, seeded)
     report.py     everything above into SWEEP/report/ (``hmp report``)
     study.py      several sweeps as the paper's figures, from a study file (``hmp report STUDY.toml``)

@@ -1,4 +1,4 @@
-"""t-SNE of the states visited in a few episodes, coloured by the most probable component:
+"""t-SNE of the states visited in a few episodes, coloured by the component that acted:
 specialisation that is consistent across states shows as single-coloured clusters (paper Figure 2).
 
 Observations are standardised per dimension first (t-SNE distances would otherwise follow the
@@ -35,13 +35,13 @@ def embed_states(episodes: list[Episode], seed: int = 0) -> np.ndarray:
 
 def plot_embedding(episodes: list[Episode], path: Path, title: str, seed: int = 0) -> Path:
     points = embed_states(episodes, seed)
-    top = np.concatenate([e.top for e in episodes])
+    acted = np.concatenate([e.acted for e in episodes])
     labels = episodes[0].labels
     fig, ax = plt.subplots(figsize=(5, 5))
     for i, (label, color) in enumerate(zip(labels, component_colors(len(labels)))):
-        chosen = top == i
+        chosen = acted == i
         if chosen.any():
             ax.scatter(points[chosen, 0], points[chosen, 1], s=4, color=color, label=label)
     ax.set(xticks=[], yticks=[], title=f"{title}\nt-SNE of {len(points)} states, {len(episodes)} episodes")
-    ax.legend(fontsize=8, markerscale=3, title="most probable")
+    ax.legend(fontsize=8, markerscale=3, title="acting component")
     return save(fig, path)

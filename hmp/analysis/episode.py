@@ -2,9 +2,9 @@
 
 Each agent step records the selector probabilities piH(i|s), every component's mean action
 E_i[a|s], the executed action (by the run's ``eval_action`` rule, ``Actor.make_policy``: by
-default the mode of the most probable component), the most probable component and the reward. The figure
-stacks the selector probabilities over time above one panel per action dimension, where the
-executed action is coloured by the most probable component.
+default the mode of the component whose mode the critic values highest), the component that acted
+and the reward. The figure stacks the selector probabilities over time above one panel per action
+dimension, where the executed action is coloured by the component that acted.
 
 Shape legend: T agent steps, M components, D action dims, O observation dims.
 """
@@ -32,7 +32,7 @@ class Episode:
     probs: np.ndarray  # [T, M] selector probabilities
     component_means: np.ndarray  # [T, M, D] each component's mean action
     action: np.ndarray  # [T, D] executed action (the run's eval_action rule)
-    top: np.ndarray  # [T] int, the most probable component
+    acted: np.ndarray  # [T] int, the component that acted (the most probable one, the critic's pick under "critic")
     reward: np.ndarray  # [T] per agent step (summed over the action repeat)
 
 
@@ -64,19 +64,19 @@ def record_episodes(run, episodes: int = 1, seed: int = EVAL_SEED, max_steps: in
 def _episode(env, greedy, inspect, params, labels, max_steps) -> Episode:
     obs, done, steps = env.reset(), False, []
     while not done and (max_steps is None or len(steps) < max_steps):
-        action, top = greedy(params, obs)
+        action, acted = greedy(params, obs)
         probs, means = inspect(params, obs)
         step = env.step(np.asarray(action))
-        steps.append((obs, probs, means, action, top, step.reward))
+        steps.append((obs, probs, means, action, acted, step.reward))
         obs, done = step.obs, step.terminated or step.truncated
-    obs, probs, means, action, top, reward = (np.stack([np.asarray(x) for x in column]) for column in zip(*steps))
-    return Episode(labels, obs, probs, means, action, top.astype(np.int64), reward.astype(np.float64))
+    obs, probs, means, action, acted, reward = (np.stack([np.asarray(x) for x in column]) for column in zip(*steps))
+    return Episode(labels, obs, probs, means, action, acted.astype(np.int64), reward.astype(np.float64))
 
 
 def plot_episode(episode: Episode, path: Path, title: str) -> Path:
     """Selector probabilities (stacked) over time on top; below, per action dimension, each
-    component's mean action (thin lines) and the executed action (dots in the colour of the most
-    probable component)."""
+    component's mean action (thin lines) and the executed action (dots in the colour of the
+    component that acted)."""
     M, D = episode.probs.shape[1], episode.action.shape[1]
     colors = np.array(component_colors(M))
     t = np.arange(len(episode.action))
@@ -88,7 +88,7 @@ def plot_episode(episode: Episode, path: Path, title: str) -> Path:
     for d, ax in enumerate(axes[1:]):
         for i in range(M):
             ax.plot(t, episode.component_means[:, i, d], color=colors[i], lw=0.7, alpha=0.5)
-        ax.scatter(t, episode.action[:, d], c=colors[episode.top], s=4)
+        ax.scatter(t, episode.action[:, d], c=colors[episode.acted], s=4)
         ax.set(ylabel=f"a[{d}]", ylim=(-1.05, 1.05))
     axes[-1].set_xlabel("agent step")
     return save(fig, path)

@@ -1,7 +1,8 @@
 """Selector usage and responsibilities over training, per component, mean over seeds.
 
 Four measures from metrics.csv: ``eval_usage_i``, the share of evaluation steps on which
-component i was the most probable; ``train_usage_i``, the mean selector probability of component
+component i acted (by the run's ``eval_action`` rule: the most probable component, or the critic's
+pick); ``train_usage_i``, the mean selector probability of component
 i in the learner's batch; ``train_resp_i``, its responsibility, the share of the E-step weight
 that the M-step attributes to it; and ``train_self_i``, the share of its own samples it is
 credited with (drawn as lines: the shares do not add up). A variant gets one panel per measure
@@ -20,7 +21,7 @@ from hmp.analysis.runs import Run, by_variant
 from hmp.run_dir import slug
 
 MEASURES = {
-    "eval_usage": "most probable in evaluation",
+    "eval_usage": "acting in evaluation (the eval_action rule's pick)",
     "train_usage": "mean selector probability (training)",
     "train_resp": "responsibility: share of the M-step's weight (training)",
     "train_self": "own-sample share: credit for its own samples (training)",
