@@ -646,6 +646,32 @@ def test_study_tables_comparisons_and_provenance(sweep, tmp_path, capsys):
     assert f"| all | 12 (11) | {12 * STEPS[-1]:,} | {compute['trial_hours']:.2f} |" in markdown
 
 
+def test_a_variant_run_again_in_another_sweep_gets_its_own_usage_figure(sweep, tmp_path):
+    """Two sweeps that ran the same task and variant, drawn in two figures: neither usage figure
+    overwrites the other; a third figure drawing the first sweep again keeps its name."""
+    from hmp.sweep import SWEEP_FILE
+
+    spec = {"experiment": "x", "tasks": list(TASKS), "seeds": list(SEEDS), "steps": STEPS[-1], "overrides": []}
+    for name, variants in (("sweep-a", ["mix"]), ("sweep-b", ["mix", "single"])):
+        shutil.copytree(sweep, tmp_path / "runs" / name, ignore=shutil.ignore_patterns("report", "late"))
+        (tmp_path / "runs" / name / SWEEP_FILE).write_text(json.dumps(spec | {"variants": variants}))
+    figure = '[[figures]]\nname = "{}"\ntitle = "T"\nsweeps = ["{}"]\nmixture = "mix"\nagainst = []\n'
+    (tmp_path / "study.toml").write_text(
+        'title = "t"\nruns = "runs"\ncommit = "abc1234"\n'
+        + "".join(figure.format(*pair) for pair in (("fig-a", "sweep-a"), ("fig-b", "sweep-b"), ("fig-c", "sweep-a")))
+    )
+    write_study(tmp_path / "study.toml", tmp_path / "out", reps=50)
+    figures = json.loads((tmp_path / "out" / "study.json").read_text())["figures"]
+    usage = {f["name"]: {u["png"] for u in f["usage"] if u["task"] == "dmc:cartpole-swingup"} for f in figures}
+    assert usage == {
+        "fig-a": {"usage_dmc-cartpole-swingup_mix.png"},
+        "fig-b": {"usage_dmc-cartpole-swingup_mix_fig-b.png"},
+        "fig-c": {"usage_dmc-cartpole-swingup_mix.png"},
+    }
+    for name in ("usage_dmc-cartpole-swingup_mix.png", "usage_dmc-cartpole-swingup_mix_fig-b.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+
+
 def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
     from hmp.cli import main as hmp
 

@@ -29,6 +29,8 @@ which variants it is compared with, and the code version the sweeps ran on:
 
     <figure>.png                    one panel per task: every variant's mean +- std curve
     usage_<task>_<variant>.png      each mixture variant's selector usage and responsibilities
+                                    (..._<figure>.png where another figure drew the same task
+                                    and variant from other sweeps)
     episode_<task>_<variant>.png    the Figure 2 view of each [[episodes]] entry
     record.json                     the finished runs' config.json, metrics.csv and finished.json
                                     in one file (record.py), and beside it the [[episodes]] runs'
@@ -156,7 +158,7 @@ def write_study(
             runs = Path(staging) / "restored"
             restore(source, runs)
         study = read_study(study_file, runs)
-        sweeps = _Sweeps(study)
+        sweeps, drawn = _Sweeps(study), {}
         results = {
             "title": study.title,
             "runs": str(source or study.runs),
@@ -164,7 +166,7 @@ def write_study(
             "queue": study.queue,
             "last_k": last_k,
             "bootstrap_reps": reps,
-            "figures": [_figure(study, sweeps, figure, stage, last_k, reps) for figure in study.figures],
+            "figures": [_figure(study, sweeps, figure, stage, last_k, reps, drawn) for figure in study.figures],
             "episodes": _episodes(study, sweeps, stage, max_steps),
             "compute": _compute(study, sweeps),
         }
@@ -300,8 +302,13 @@ def _sweep_record(study: Study, sweeps: _Sweeps, name: str) -> dict:
     return record
 
 
-def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: int, reps: int) -> dict:
-    """One figure's panels, task tables, comparisons and sweep records."""
+def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: int, reps: int, drawn: dict) -> dict:
+    """One figure's panels, task tables, comparisons and sweep records.
+
+    ``drawn``, shared by the study's figures: usage figure name -> the sweeps it was drawn from.
+    A task and variant drawn again from the same sweeps keeps its name; drawn from other sweeps
+    (the same variant run again), its figure is named ``..._<figure>.png`` so neither overwrites
+    the other."""
     import pandas as pd
 
     from hmp import run_dir
@@ -309,7 +316,8 @@ def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: in
     from hmp.analysis.report import task_summaries
     from hmp.analysis.runs import by_variant
     from hmp.analysis.scores import final_returns, known_maxima, normalize
-    from hmp.analysis.usage import plot_usage
+    from hmp.analysis.usage import plot_usage, usage_stem
+    from hmp.run_dir import slug
 
     records = [_sweep_record(study, sweeps, name) for name in figure.sweeps]
     started = [s for s in records if s["started"]]
@@ -351,9 +359,18 @@ def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: in
             summary["target_steps"] = max(r.config.steps for r in runs if (r.task, r.variant) == (task, variant))
         entry["tasks"][task] = {"normalization": basis[task], "variants": variants}
     entry["png"] = plot_panels(metrics, out / f"{figure.name}.png", figure.title, order).name
+    sources: dict[tuple[str, str], set[str]] = {}
+    for s in started:
+        for run in sweeps.evaluated(s["sweep"]):
+            sources.setdefault((run.task, run.variant), set()).add(s["sweep"])
+    suffixes = {
+        key: f"_{slug(figure.name)}"
+        for key, names in sources.items()
+        if drawn.setdefault(usage_stem(*key), frozenset(names)) != frozenset(names)
+    }
     entry["usage"] = [
         {"task": task, "variant": variant, "png": path.name}
-        for (task, variant), path in plot_usage(metrics, runs, out).items()
+        for (task, variant), path in plot_usage(metrics, runs, out, suffixes).items()
     ]
     done = metrics[[key in finished for key in zip(metrics["task"], metrics["variant"], metrics["seed"])]]
     if not done.empty:

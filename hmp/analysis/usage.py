@@ -39,10 +39,18 @@ def mean_usage(metrics: pd.DataFrame, task: str, variant: str, measure: str, com
     return rows.groupby("env_steps", sort=True)[columns].mean().dropna(how="all")
 
 
-def plot_usage(metrics: pd.DataFrame, runs: list[Run], out: Path) -> dict[tuple[str, str], Path]:
-    """One PNG per task and variant with more than one component, ``usage_<task>_<variant>.png``:
-    stacked usage per measure, components labelled by index and kind. Returns (task, variant) -> path."""
-    paths = {}
+def usage_stem(task: str, variant: str) -> str:
+    """The file name, without ``.png``, of a task and variant's usage figure."""
+    return f"usage_{slug(task)}_{slug(variant)}"
+
+
+def plot_usage(
+    metrics: pd.DataFrame, runs: list[Run], out: Path, suffixes: dict[tuple[str, str], str] | None = None
+) -> dict[tuple[str, str], Path]:
+    """One PNG per task and variant with more than one component, ``usage_<task>_<variant>.png``
+    (``suffixes[task, variant]`` added before ``.png`` where given): stacked usage per measure,
+    components labelled by index and kind. Returns (task, variant) -> path."""
+    paths, suffixes = {}, suffixes or {}
     for (task, variant), group in by_variant(runs).items():
         labels = group[0].labels
         if len(labels) < 2:
@@ -62,5 +70,5 @@ def plot_usage(metrics: pd.DataFrame, runs: list[Run], out: Path) -> dict[tuple[
         axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
         axes[-1].set_xlabel("environment steps")
         fig.suptitle(f"{variant} on {task}: selector usage and responsibilities, mean over seeds")
-        paths[task, variant] = save(fig, out / f"usage_{slug(task)}_{slug(variant)}.png")
+        paths[task, variant] = save(fig, out / f"{usage_stem(task, variant)}{suffixes.get((task, variant), '')}.png")
     return paths
