@@ -8,8 +8,9 @@
 # Figure 4 tasks, where each of its components alone follows (the Gaussian alone on finger-spin is
 # the guard's mpo); hmp-nkcd on finger-spin and ANYmal walk again (-rerun), whose final
 # parameters the evaluation rules are measured on; and, acting by the critic's pick (the default
-# evaluation rule from 32484e6 on), hmp-nkcd on cartpole-swingup and cheetah-run, the guard on both
-# tasks and hmp-nc on cartpole-swingup (-critic); 3 seeds x 100k env steps per trial, two lanes
+# evaluation rule from 32484e6 on), hmp-nkcd on cartpole-swingup and cheetah-run, the guard beside a
+# frozen Kumaraswamy on cheetah-run and hmp-nc on cartpole-swingup (-critic);
+# 3 seeds x 100k env steps per trial, two lanes
 # side by side (one trial each at a time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
 #
@@ -71,7 +72,6 @@ former_figure4
   sweep credit-cartpole-sel01 credit dmc:cartpole-swingup hmp-nkcd-sel01
   sweep credit-finger-rerun credit dmc:finger-spin hmp-nkcd
   sweep credit-cartpole-critic credit dmc:cartpole-swingup hmp-nkcd
-  sweep guard-finger-critic guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole-nc-critic nc dmc:cartpole-swingup hmp-nc; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
@@ -89,7 +89,6 @@ former_figure4
   sweep credit-cheetah-sel01 credit dmc:cheetah-run hmp-nkcd-sel01
   sweep credit-anymal-rerun credit anymal:walk hmp-nkcd
   sweep credit-cheetah-critic credit dmc:cheetah-run hmp-nkcd
-  sweep guard-cheetah-critic guard dmc:cheetah-run guard-kumaraswamy
-  sweep guard-cheetah-cat-critic guard dmc:cheetah-run guard-categorical; } &
+  sweep guard-cheetah-critic guard dmc:cheetah-run guard-kumaraswamy; } &
 wait
 log "all done"
