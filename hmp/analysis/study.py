@@ -317,7 +317,6 @@ def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: in
     from hmp.analysis.runs import by_variant
     from hmp.analysis.scores import final_returns, known_maxima, normalize
     from hmp.analysis.usage import plot_usage, usage_stem
-    from hmp.run_dir import slug
 
     records = [_sweep_record(study, sweeps, name) for name in figure.sweeps]
     started = [s for s in records if s["started"]]
@@ -364,7 +363,7 @@ def _figure(study: Study, sweeps: _Sweeps, figure: Figure, out: Path, last_k: in
         for run in sweeps.evaluated(s["sweep"]):
             sources.setdefault((run.task, run.variant), set()).add(s["sweep"])
     suffixes = {
-        key: f"_{slug(figure.name)}"
+        key: f"_{run_dir.slug(figure.name)}"
         for key, names in sources.items()
         if drawn.setdefault(usage_stem(*key), frozenset(names)) != frozenset(names)
     }
