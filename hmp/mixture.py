@@ -44,8 +44,9 @@ class Mixture:
         return action, component
 
     def mode(self, params: MixtureParams) -> tuple[jax.Array, jax.Array]:
-        """The mode of the most probable component: the default deterministic action, a member of
-        the policy class (one component acts at a time, the paper's Figure 2 view).
+        """The mode of the most probable component (``eval_action=mode``; the critic's pick, the
+        default, chooses among the components' modes instead), a member of the policy class (one
+        component acts at a time, the paper's Figure 2 view).
 
         Returns action [..., D] and the component index [...].
         """

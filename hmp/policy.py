@@ -5,7 +5,7 @@ Actions are in hmp's action space [-1, 1]^D; an environment made by ``hmp.envs.m
 them as they are, any other needs them rescaled to its bounds (``hmp.envs.base.rescale``).
 Observations are the flat float32 vectors of ``make_env`` (a Dict observation flattened in key
 order). The deterministic action is the run's ``eval_action`` rule unless another is asked for
-(``Actor.make_policy``: the mode of the most probable component by default).
+(``Actor.make_policy``: by default the mode of the component whose mode the critic values highest).
 
 Shape legend: B states, O observation dims, D action dims.
 """

@@ -1,8 +1,9 @@
 """Videos of evaluation episodes (``hmp eval RUN --video out.mp4``), rendered offscreen.
 
 Each frame has a border in the colour of the component that acted at that step (the most probable
-one under the mode and mean rules, the drawn one when sampling), and a strip along the bottom
-with one swatch per component, the acting one full height: the paper's Figure 2 view, watched.
+one under the mode, median and mean rules, the critic's pick under the critic rule, the drawn one
+when sampling), and a strip along the bottom with one swatch per component, the acting one full
+height: the paper's Figure 2 view, watched.
 Rendering goes through MuJoCo's offscreen context, chosen the MuJoCo way by ``MUJOCO_GL``
 (``egl``, the default here, or ``osmesa``).
 """
