@@ -9,7 +9,8 @@
 # the guard's mpo); hmp-nkcd on finger-spin and ANYmal walk again (-rerun), whose final
 # parameters the evaluation rules are measured on; and, acting by the critic's pick (the default
 # evaluation rule from 32484e6 on), hmp-nkcd on cartpole-swingup and cheetah-run, the guard beside a
-# frozen Kumaraswamy on cheetah-run and hmp-nc on cartpole-swingup (-critic);
+# frozen Kumaraswamy on cheetah-run and finger-spin, beside a frozen Categorical on cheetah-run, and
+# hmp-nc on cartpole-swingup (-critic);
 # 3 seeds x 100k env steps per trial, two lanes
 # side by side (one trial each at a time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
@@ -72,7 +73,8 @@ former_figure4
   sweep credit-cartpole-sel01 credit dmc:cartpole-swingup hmp-nkcd-sel01
   sweep credit-finger-rerun credit dmc:finger-spin hmp-nkcd
   sweep credit-cartpole-critic credit dmc:cartpole-swingup hmp-nkcd
-  sweep cartpole-nc-critic nc dmc:cartpole-swingup hmp-nc; } &
+  sweep cartpole-nc-critic nc dmc:cartpole-swingup hmp-nc
+  sweep guard-cheetah-cat-critic guard dmc:cheetah-run guard-categorical; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
@@ -89,6 +91,7 @@ former_figure4
   sweep credit-cheetah-sel01 credit dmc:cheetah-run hmp-nkcd-sel01
   sweep credit-anymal-rerun credit anymal:walk hmp-nkcd
   sweep credit-cheetah-critic credit dmc:cheetah-run hmp-nkcd
-  sweep guard-cheetah-critic guard dmc:cheetah-run guard-kumaraswamy; } &
+  sweep guard-cheetah-critic guard dmc:cheetah-run guard-kumaraswamy
+  sweep guard-finger-critic guard dmc:finger-spin guard-kumaraswamy; } &
 wait
 log "all done"
