@@ -700,7 +700,7 @@ def test_bad_study_files_are_one_line_errors(tmp_path, capsys):
 # How each queue script writes a sweep line: (sweep folder, experiment, variants).
 _SWEEP_LINES = {
     "paper-figures.sh": r"sweep (\S+)\s+(\S+)\s+.*? -- (.+)$",
-    "credit.sh": r"^\s*(?:\{ )?sweep (\S+) (\S+) \S+ ([^;]+?)(?:; \} &)?$",
+    "credit.sh": r"^\s*(?:\{ )?(?:SEEDS=\S+ )?sweep (\S+) (\S+) \S+ ([^;]+?)(?:; \} &)?$",
 }
 
 

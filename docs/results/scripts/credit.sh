@@ -8,10 +8,10 @@
 # Figure 4 tasks, where each of its components alone follows (the Gaussian alone on finger-spin is
 # the guard's mpo); hmp-nkcd on finger-spin and ANYmal walk again (-rerun), whose final
 # parameters the evaluation rules are measured on; and, acting by the critic's pick (the default
-# evaluation rule from 32484e6 on), hmp-nkcd on cartpole-swingup and cheetah-run, the guard beside a
-# frozen Kumaraswamy on cheetah-run and finger-spin, beside a frozen Categorical on cheetah-run, and
-# hmp-nc on cartpole-swingup (-critic);
-# 3 seeds x 100k env steps per trial, two lanes
+# evaluation rule from 32484e6 on), hmp-nkcd on cartpole-swingup (seeds 0-5: -critic and -critic-s35)
+# and cheetah-run, the guard beside a frozen Kumaraswamy and beside a frozen Categorical on
+# cheetah-run, and hmp-nc on cartpole-swingup (-critic);
+# 3 seeds (0-2 unless SEEDS= says) x 100k env steps per trial, two lanes
 # side by side (one trial each at a time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
 #
@@ -29,8 +29,8 @@ mkdir -p "$RUNS" && cd "$RUNS"
 export MUJOCO_GL=${MUJOCO_GL:-egl} OMP_NUM_THREADS=1 PYTHONPATH=$CODE
 log() { echo "$(date -u +%FT%TZ) $*" >> driver.log; }
 sweep() {  # sweep OUT EXPERIMENT TASK VARIANT...
-  local out=$1 experiment=$2 task=$3; shift 3
-  python -m hmp.cli sweep "$experiment" --tasks "$task" --seeds 0-2 --steps 100000 --out "$out" \
+  local out=$1 seeds=${SEEDS:-0-2} experiment=$2 task=$3; shift 3
+  python -m hmp.cli sweep "$experiment" --tasks "$task" --seeds "$seeds" --steps 100000 --out "$out" \
       --variants "$@" --parallel 1 >> "$out.log" 2>&1
   log "$out $* exit $?"
 }
@@ -92,6 +92,6 @@ former_figure4
   sweep credit-anymal-rerun credit anymal:walk hmp-nkcd
   sweep credit-cheetah-critic credit dmc:cheetah-run hmp-nkcd
   sweep guard-cheetah-critic guard dmc:cheetah-run guard-kumaraswamy
-  sweep guard-finger-critic guard dmc:finger-spin guard-kumaraswamy; } &
+  SEEDS=3-5 sweep credit-cartpole-critic-s35 credit dmc:cartpole-swingup hmp-nkcd; } &
 wait
 log "all done"
