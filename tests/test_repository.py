@@ -40,5 +40,6 @@ def test_no_shipped_file_names_a_machine_folder():
         for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
             match = MACHINE_PATH.search(line)
             if match:
-                found.append(f"{path.relative_to(REPO)}:{number}: {line[max(0, match.start() - 30) : match.end() + 30]}")
+                excerpt = line[max(0, match.start() - 30) : match.end() + 30]
+                found.append(f"{path.relative_to(REPO)}:{number}: {excerpt}")
     assert not found, "machine paths in shipped files:\n" + "\n".join(found[:20])
