@@ -152,6 +152,21 @@ def test_unfinished_runs_get_no_episode_figure(sweep, tmp_path):
     assert not list((unfinished / "report").glob("episode_*"))
 
 
+def test_one_run_report_names_the_run_and_its_folder_inside_the_working_directory(sweep, tmp_path, monkeypatch):
+    run = tmp_path / "runs" / "main-job"
+    shutil.copytree(sweep / "dmc-cartpole-swingup" / "mix" / "seed_1", run)
+    monkeypatch.chdir(tmp_path)
+    markdown = write_report(run.absolute(), tmp_path / "out", tsne=False, max_steps=5, reps=10).read_text()
+    assert markdown.startswith("# Results: runs/main-job\n")  # not the machine's absolute path
+    assert "Episode of main-job (5 agent steps" in markdown  # the run itself, not "."
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["folder"] == "runs/main-job"
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # outside the working directory: the folder as given
+    markdown = write_report(run, tmp_path / "out2", tsne=False, max_steps=5, reps=10).read_text()
+    assert markdown.startswith(f"# Results: {run}\n")
+
+
 def test_curves_are_numpy_mean_and_std_over_seeds(sweep, tmp_path):
     metrics = read_metrics(find_runs(sweep))
     stats = curve_stats(metrics)

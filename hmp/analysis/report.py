@@ -75,7 +75,7 @@ def write_report(
     with tempfile.TemporaryDirectory(prefix="hmp-report-") as staging:  # removed, whatever happens
         out = Path(staging)
         results = {
-            "folder": str(folder),
+            "folder": shown_folder(folder),
             "last_k": last_k,
             "bootstrap_reps": reps,
             "tasks": {
@@ -163,6 +163,16 @@ def _episode_runs(groups, variant: str | None) -> dict:
     return chosen
 
 
+def shown_folder(folder) -> str:
+    """The reported folder as results.md names it: relative to the working directory when it lies
+    inside it (so a report committed to a repository names no folder of the machine it was made
+    on), otherwise as given."""
+    try:
+        return Path(folder).absolute().relative_to(Path.cwd()).as_posix()
+    except ValueError:
+        return str(folder)
+
+
 def episode_figures(
     episode_runs: dict, folder: Path, out: Path, tsne: bool, tsne_episodes: int, max_steps
 ) -> list[dict]:
@@ -173,7 +183,13 @@ def episode_figures(
 
     figures = []
     for (task, name), run in episode_runs.items():
-        entry = {"task": task, "variant": name, "run": None if run is None else str(run.path.relative_to(folder))}
+        # The run's path inside the reported folder; the run's own name when the folder is the run.
+        inside = None if run is None else run.path.relative_to(folder)
+        entry = {
+            "task": task,
+            "variant": name,
+            "run": None if run is None else (inside.as_posix() if inside.parts else run.path.name),
+        }
         if run is not None:
             episodes = record_episodes(run.path, tsne_episodes if tsne else 1, max_steps=max_steps)
             title, stem = f"{name} on {task}, seed {run.seed}", f"{slug(task)}_{slug(name)}"
