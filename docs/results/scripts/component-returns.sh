@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # What each component of a finished mixture learned inside it: `hmp eval RUN --component I` for
 # every seed folder and component of the trials given, acting by each component's mode alone, and
-# by the mixture's own rule for comparison. Prints a tab-separated table (trial, seed, who acted,
+# by the mode of the mixture's most probable component for comparison (whatever rule the run was
+# evaluated by in training). Prints a tab-separated table (trial, seed, who acted,
 # mean return over the episodes).
 #
 #   docs/results/scripts/component-returns.sh [--episodes 5] TRIAL_FOLDER...
@@ -17,7 +18,7 @@ for trial in "$@"; do
   for run in "$trial"/seed_*; do
     seed=${run##*seed_}
     m=$(python -c "import json,sys; print(len(json.load(open(sys.argv[1]))['run']['agent']['components']))" "$run/config.json")
-    line=$(python -m hmp.cli eval "$run" --episodes "$EPISODES" | grep ': return ')
+    line=$(python -m hmp.cli eval "$run" --episodes "$EPISODES" --action mode | grep ': return ')
     printf '%s\t%s\t%s\t%s\n' "$trial" "$seed" "mixture (mode of the most probable)" "$(echo "$line" | sed 's/.*return \([-0-9.]*\).*/\1/')"
     for ((i = 0; i < m; i++)); do
       line=$(python -m hmp.cli eval "$run" --episodes "$EPISODES" --component "$i" | grep ': return ')
