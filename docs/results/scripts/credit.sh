@@ -10,7 +10,8 @@
 # parameters the evaluation rules are measured on; and, acting by the critic's pick (the default
 # evaluation rule from 32484e6 on), hmp-nkcd on cartpole-swingup (seeds 0-5: -critic and -critic-s35)
 # and cheetah-run, the guard beside a frozen Kumaraswamy and beside a frozen Categorical on
-# cheetah-run, and hmp-nc on cartpole-swingup (-critic);
+# cheetah-run, hmp-nc on cartpole-swingup (-critic), and the Gaussian alone (mpo) on cheetah-run
+# at the same code, whose final parameters are kept to evaluate again;
 # 3 seeds (0-2 unless SEEDS= says) x 100k env steps per trial, two lanes
 # side by side (one trial each at a time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
@@ -74,7 +75,8 @@ former_figure4
   sweep credit-finger-rerun credit dmc:finger-spin hmp-nkcd
   sweep credit-cartpole-critic credit dmc:cartpole-swingup hmp-nkcd
   sweep cartpole-nc-critic nc dmc:cartpole-swingup hmp-nc
-  sweep guard-cheetah-cat-critic guard dmc:cheetah-run guard-categorical; } &
+  sweep guard-cheetah-cat-critic guard dmc:cheetah-run guard-categorical
+  sweep mpo-cheetah-critic guard dmc:cheetah-run mpo; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
