@@ -7,11 +7,13 @@ import re
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-# Everything shipped except the tests, whose fixtures build scratch folders of their own.
-SHIPPED = ["README.md", "pyproject.toml", ".ci", "hmp", "docs", "benchmarks", "examples"]
+# Everything shipped, the tests included (their scratch folders come from pytest's fixtures).
+SHIPPED = ["README.md", "pyproject.toml", ".ci", "hmp", "docs", "benchmarks", "examples", "tests"]
 TEXT = {".md", ".py", ".json", ".jsonl", ".csv", ".tsv", ".txt", ".toml", ".sh", ""}
-# An absolute path into a home, scratch or work folder: /home/x, /tmp/x, /work/x, /root/x, /Users/x.
-MACHINE_PATH = re.compile(r"(?<![\w.~-])/(?:home|tmp|work|root|Users|mnt)/[\w.+-]")
+# The top-level folders of a machine that hold homes, scratch space or work trees.
+MACHINE_FOLDERS = ("home", "tmp", "work", "root", "Users", "mnt")
+# An absolute path into one of them, e.g. the folder "runs/code" under the work tree's root.
+MACHINE_PATH = re.compile(rf"(?<![\w.~-])/(?:{'|'.join(MACHINE_FOLDERS)})/[\w.+-]")
 
 
 def shipped_text_files():
@@ -30,7 +32,8 @@ def test_the_scan_sees_the_results_and_the_benchmark_figures():
     seen = {p.relative_to(REPO).as_posix() for p in shipped_text_files()}
     assert "docs/results/credit/record.json" in seen
     assert any(name.startswith("benchmarks/results/") and name.endswith(".json") for name in seen)
-    assert MACHINE_PATH.search('"before": "/work/runs/code"') and MACHINE_PATH.search("see /tmp/x.json")
+    for folder in MACHINE_FOLDERS:  # what it must catch, built here so that this file holds none
+        assert MACHINE_PATH.search(f'"before": "/{folder}/runs/code"') and MACHINE_PATH.search(f"see /{folder}/x.json")
     assert not MACHINE_PATH.search("docs/results/credit/README.md and runs/credit/x and 1/tmp")
 
 
