@@ -75,7 +75,7 @@ def write_report(
     with tempfile.TemporaryDirectory(prefix="hmp-report-") as staging:  # removed, whatever happens
         out = Path(staging)
         results = {
-            "folder": shown_folder(folder),
+            "folder": _shown_folder(folder),
             "last_k": last_k,
             "bootstrap_reps": reps,
             "tasks": {
@@ -163,7 +163,7 @@ def _episode_runs(groups, variant: str | None) -> dict:
     return chosen
 
 
-def shown_folder(folder) -> str:
+def _shown_folder(folder) -> str:
     """The reported folder as results.md names it: relative to the working directory when it lies
     inside it (so a report committed to a repository names no folder of the machine it was made
     on), otherwise as given."""
@@ -183,14 +183,11 @@ def episode_figures(
 
     figures = []
     for (task, name), run in episode_runs.items():
-        # The run's path inside the reported folder; the run's own name when the folder is the run.
-        inside = None if run is None else run.path.relative_to(folder)
-        entry = {
-            "task": task,
-            "variant": name,
-            "run": None if run is None else (inside.as_posix() if inside.parts else run.path.name),
-        }
+        entry = {"task": task, "variant": name, "run": None}
         if run is not None:
+            # The run's path inside the reported folder; the run's own name when the folder is the run.
+            inside = run.path.relative_to(folder)
+            entry["run"] = inside.as_posix() if inside.parts else run.path.name
             episodes = record_episodes(run.path, tsne_episodes if tsne else 1, max_steps=max_steps)
             title, stem = f"{name} on {task}, seed {run.seed}", f"{slug(task)}_{slug(name)}"
             entry |= {
