@@ -268,7 +268,8 @@ _EXPERIMENTS = (
         "(hmp-nkcd-n80), as many as MPO alone draws; and MPO alone with the 5 E-step samples each "
         "hmp-nkcd component draws (mpo-n5), and with 10 (mpo-n10); and the default with the "
         "selector's target at a temperature of its own, its KL from the selector held to 0.1 "
-        "(hmp-nkcd-sel01)",
+        "(hmp-nkcd-sel01); and RHPO (four Gaussians) under the same credit, with 5 E-step samples per "
+        "component and with 20 (rhpo, rhpo-n80): the cost of a mixture with no difference of kind",
         {
             "hmp-nkcd": _NKCD,
             "hmp-nkcd-samples": _by_samples(_NKCD),
@@ -278,6 +279,8 @@ _EXPERIMENTS = (
             "mpo-n5": _with_samples(preset("mpo"), 5),
             "mpo-n10": _with_samples(preset("mpo"), 10),
             "hmp-nkcd-sel01": _with_selector_epsilon(_NKCD, 0.1),
+            "rhpo": preset("rhpo"),
+            "rhpo-n80": _with_samples(preset("rhpo"), 80),
         },
     ),
     Experiment(
