@@ -1,7 +1,10 @@
 """What the critic says of each component of a finished mixture: on states from the run's replay
 buffer, the target critic's mean value at the component's mode action, over its own samples
 (mean), and the soft value eta log mean exp(Q / eta) that the selector's default target uses, with
-the run's E-step temperature eta. Prints one JSON object per run folder.
+the run's E-step temperature eta; and how far the E-step's weights over the component's own samples
+move from uniform, KL(softmax_j(Q_j / eta) || 1/n) over n = the learner's samples per component
+(``estep_kl``; MPO's dual holds that KL to epsilon for one component). Prints one JSON object per
+run folder.
 
     python docs/results/scripts/component-values.py RUN_FOLDER... [--states 4000] [--samples 10]
 
@@ -36,12 +39,18 @@ def component_values(run: Path, states: int, samples: int) -> dict:
     params = policy_net.apply(state.target_policy, obs)
     duals = state.duals
     eta = float(losses.positive(jnp.asarray(duals["temperature"] if isinstance(duals, dict) else duals.temperature)))
-    out = {"run": str(run), "env_steps": saved.env_steps, "temperature": eta, "components": []}
+    n = learner.samples_per_component()
+    out = {"run": str(run), "env_steps": saved.env_steps, "temperature": eta, "samples_per_component": n}
+    out["components"] = []
     for i, (head, p) in enumerate(zip(mixture.heads, params["components"])):
         q_mode = critic_net.apply(state.target_critic, obs, head.mode(p))
         keys = jax.random.split(jax.random.PRNGKey(i), samples)
         q = jax.vmap(lambda k, head=head, p=p: critic_net.apply(state.target_critic, obs, head.sample(k, p)))(keys)
         soft = eta * (jax.nn.logsumexp(q / eta, axis=0) - np.log(samples))
+        keys = jax.random.split(jax.random.PRNGKey(1000 + i), n)
+        q_own = jax.vmap(lambda k, head=head, p=p: critic_net.apply(state.target_critic, obs, head.sample(k, p)))(keys)
+        log_w = jax.nn.log_softmax(q_own / eta, axis=0)  # [n, B]
+        estep_kl = jnp.sum(jnp.exp(log_w) * (log_w + np.log(n)), axis=0)  # [B]
         out["components"].append(
             {
                 "component": i,
@@ -50,6 +59,7 @@ def component_values(run: Path, states: int, samples: int) -> dict:
                 "q_mode": float(q_mode.mean()),
                 "q_samples_mean": float(q.mean()),
                 "q_samples_soft": float(soft.mean()),
+                "estep_kl": float(estep_kl.mean()),
             }
         )
     return out
