@@ -11,8 +11,9 @@
 # evaluation rule from 32484e6 on), hmp-nkcd on cartpole-swingup (seeds 0-5: -critic and -critic-s35)
 # and cheetah-run, the guard beside a frozen Kumaraswamy and beside a frozen Categorical on
 # cheetah-run, hmp-nc on cartpole-swingup (-critic), and the Gaussian alone (mpo) on cheetah-run
-# at the same code, whose final parameters are kept to evaluate again; and RHPO (four Gaussians)
-# under component credit on cheetah-run, with 5 and with 20 E-step samples per component;
+# at the same code, whose final parameters are kept to evaluate again (and both on seeds 3-5,
+# -s35); and RHPO (four Gaussians) under component credit on cheetah-run, with 5 and with 20
+# E-step samples per component;
 # 3 seeds (0-2 unless SEEDS= says) x 100k env steps per trial, two lanes
 # side by side (one trial each at a time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
@@ -78,7 +79,8 @@ former_figure4
   sweep cartpole-nc-critic nc dmc:cartpole-swingup hmp-nc
   sweep guard-cheetah-cat-critic guard dmc:cheetah-run guard-categorical
   sweep mpo-cheetah-critic guard dmc:cheetah-run mpo
-  sweep credit-cheetah-rhpo credit dmc:cheetah-run rhpo; } &
+  sweep credit-cheetah-rhpo credit dmc:cheetah-run rhpo
+  SEEDS=3-5 sweep credit-cheetah-critic-s35 credit dmc:cheetah-run hmp-nkcd; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
@@ -97,6 +99,7 @@ former_figure4
   sweep credit-cheetah-critic credit dmc:cheetah-run hmp-nkcd
   sweep guard-cheetah-critic guard dmc:cheetah-run guard-kumaraswamy
   SEEDS=3-5 sweep credit-cartpole-critic-s35 credit dmc:cartpole-swingup hmp-nkcd
-  sweep credit-cheetah-rhpo-n80 credit dmc:cheetah-run rhpo-n80; } &
+  sweep credit-cheetah-rhpo-n80 credit dmc:cheetah-run rhpo-n80
+  SEEDS=3-5 sweep mpo-cheetah-critic-s35 guard dmc:cheetah-run mpo; } &
 wait
 log "all done"
