@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmp import checkpoint, losses
+from hmp.heads.base import categorical_kl
 from hmp.learner import Learner
 from hmp.networks import build_networks
 
@@ -40,17 +41,24 @@ def component_values(run: Path, states: int, samples: int) -> dict:
     duals = state.duals
     eta = float(losses.positive(jnp.asarray(duals["temperature"] if isinstance(duals, dict) else duals.temperature)))
     n = learner.samples_per_component()
-    out = {"run": str(run), "env_steps": saved.env_steps, "temperature": eta, "samples_per_component": n}
-    out["components"] = []
+    out = {
+        "run": str(run),
+        "env_steps": saved.env_steps,
+        "temperature": eta,
+        "samples_per_component": n,
+        "components": [],
+    }
     for i, (head, p) in enumerate(zip(mixture.heads, params["components"])):
+
+        def sampled_q(seed: int, count: int, head=head, p=p):  # critic at `count` samples of the head: [count, B]
+            keys = jax.random.split(jax.random.PRNGKey(seed), count)
+            return jax.vmap(lambda k: critic_net.apply(state.target_critic, obs, head.sample(k, p)))(keys)
+
         q_mode = critic_net.apply(state.target_critic, obs, head.mode(p))
-        keys = jax.random.split(jax.random.PRNGKey(i), samples)
-        q = jax.vmap(lambda k, head=head, p=p: critic_net.apply(state.target_critic, obs, head.sample(k, p)))(keys)
+        q = sampled_q(i, samples)
         soft = eta * (jax.nn.logsumexp(q / eta, axis=0) - np.log(samples))
-        keys = jax.random.split(jax.random.PRNGKey(1000 + i), n)
-        q_own = jax.vmap(lambda k, head=head, p=p: critic_net.apply(state.target_critic, obs, head.sample(k, p)))(keys)
-        log_w = jax.nn.log_softmax(q_own / eta, axis=0)  # [n, B]
-        estep_kl = jnp.sum(jnp.exp(log_w) * (log_w + np.log(n)), axis=0)  # [B]
+        log_w = jax.nn.log_softmax(sampled_q(1000 + i, n).T / eta, axis=-1)  # [B, n]
+        estep_kl = categorical_kl(log_w, jnp.full_like(log_w, -np.log(n)))  # [B]
         out["components"].append(
             {
                 "component": i,
