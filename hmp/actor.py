@@ -8,13 +8,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from hmp.config import EVAL_ACTIONS  # the deterministic rules; Actor.make_policy says what each does
+from hmp.config import BEHAVIOURS, EVAL_ACTIONS  # Actor.make_act and Actor.make_policy say what each does
 from hmp.mixture import Mixture
 
 
 def acting_params(rule: str, policy, critic):
     """What a policy of ``Actor.make_policy(rule)`` takes as its params: the policy's parameters,
-    with the critic's beside them, ``(policy, critic)``, for the rule "critic"."""
+    with the critic's beside them, ``(policy, critic)``, for the rule "critic". The same for
+    ``Actor.make_act`` under a behaviour (hmp.config.BEHAVIOURS: "critic" takes both)."""
     return (policy, critic) if rule == "critic" else policy
 
 
@@ -24,15 +25,42 @@ class Actor:
     policy_net: nn.Module
     critic_net: nn.Module | None = None  # for the rule "critic"
 
-    def make_act(self):
-        """Jitted ``(params, obs [O], key) -> (action [D], behaviour log-density, component)``."""
+    def make_act(self, behaviour: str = "selector"):
+        """Jitted ``(params, obs [O], key) -> (action [D], behaviour log-density, component)``: a
+        training step's action and the log-density of the policy that drew it, for Retrace.
 
-        def act(params, obs, key):
+        ``behaviour`` (hmp.config.BEHAVIOURS): "selector", component i ~ piH(i|s), then a ~
+        piL(.|s, i), whose density is the mixture's; "critic", the component whose mode the critic
+        values highest, i = argmax_i Q(s, mode_i(s)), then a ~ piL(.|s, i): the choice of i is a
+        function of s, so the behaviour density is that component's own, piL(a|s, i). Its params
+        are ``(policy, critic)`` (``acting_params``).
+        """
+        if behaviour not in BEHAVIOURS:
+            raise ValueError(f"unknown behaviour {behaviour!r}; choose from {', '.join(BEHAVIOURS)}")
+        if behaviour == "critic" and self.critic_net is None:
+            raise ValueError("the behaviour critic chooses the component by the critic: it needs the critic")
+
+        def by_selector(params, obs, key):
             dist = self.policy_net.apply(params, obs)
             action, component = self.mixture.sample(key, dist)
             return action, self.mixture.log_prob(dist, action), component
 
-        return jax.jit(act)
+        def by_critic(params, obs, key):
+            policy, critic = params
+            dist = self.policy_net.apply(policy, obs)
+            component = self._critics_pick(critic, obs, dist)[1]
+            keys = jax.random.split(key, self.mixture.num_components)
+            samples = jnp.stack([h.sample(k, p) for h, k, p in zip(self.mixture.heads, keys, dist["components"])])
+            action = samples[component]  # [D] of the [M, D] samples
+            return action, self.mixture.component_log_probs(dist, action)[component], component
+
+        return jax.jit(by_critic if behaviour == "critic" else by_selector)
+
+    def _critics_pick(self, critic, obs, dist):
+        """The modes of every component [M, ..., D] and the index [...] of the one whose mode the
+        critic values highest, argmax_i Q(s, mode_i(s))."""
+        modes = jnp.stack([head.mode(p) for head, p in zip(self.mixture.heads, dist["components"])])  # [M, ..., D]
+        return modes, jnp.argmax(self.critic_net.apply(critic, obs, modes), axis=0)  # Q [M, ...] -> [...]
 
     def make_policy(self, rule: str, component: int | None = None):
         """Jitted ``(params, obs [O], key, t) -> (action [D], component)``: how an evaluation acts.
@@ -74,9 +102,7 @@ class Actor:
 
         def by_critic(params, obs, key, t):
             policy, critic = params
-            dist = self.policy_net.apply(policy, obs)
-            modes = jnp.stack([head.mode(p) for head, p in zip(self.mixture.heads, dist["components"])])  # [M, ..., D]
-            best = jnp.argmax(self.critic_net.apply(critic, obs, modes), axis=0)  # Q [M, ...] -> [...]
+            modes, best = self._critics_pick(critic, obs, self.policy_net.apply(policy, obs))
             return jnp.take_along_axis(modes, best[None, ..., None], axis=0)[0], best
 
         if rule == "critic":

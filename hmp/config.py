@@ -36,6 +36,10 @@ CREDITS = ("component", "mixture")
 # (AgentConfig.selector_target, docs/ALGORITHM.md): "mode", the critic at its mode action; "samples",
 # the critic over its own stochastic samples (the joint E-step's marginal).
 SELECTOR_TARGETS = ("mode", "samples")
+# How the behaviour policy chooses the component that acts on a training step (AgentConfig.behaviour,
+# docs/ALGORITHM.md): "selector", i ~ piH(i|s) (the paper's); "critic", the component whose mode the
+# critic values highest, as the default evaluation rule chooses it, then a sample of that component.
+BEHAVIOURS = ("selector", "critic")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
 # acts at a time, the paper's Figure 2 view), "median", that component's per-dimension median (inside
 # the range where a bounded head's mode is at an end), "mean", the mixture's expected action
@@ -213,6 +217,11 @@ class AgentConfig:
     # E-step's marginal). Credit "mixture" fits the selector to Eq. 8's posterior over samples and
     # takes "samples" only. docs/ALGORITHM.md, "Credit assignment".
     selector_target: str = "mode"
+    # How the training episodes choose the component that acts: "selector", a component drawn from
+    # piH(i|s), as the paper's mixture acts; "critic", the component whose mode the target critic
+    # values highest (the default evaluation rule's choice), then a sample of that component.
+    # docs/ALGORITHM.md, "Behaviour".
+    behaviour: str = "selector"
 
     def validate(self) -> None:
         check_support(self.bounded_support)  # the heads' own checks (hmp/heads/base.py)
@@ -233,6 +242,8 @@ class AgentConfig:
                 f"selector_target={self.selector_target} is a choice of component credit; credit={self.credit} "
                 "fits the selector to the posterior of the mixture's samples: set selector_target=samples with it"
             )
+        if self.behaviour not in BEHAVIOURS:
+            raise ValueError(f"unknown behaviour {self.behaviour!r}; choose from {', '.join(BEHAVIOURS)}")
         check_density(self.discrete_density)
         if not self.components:
             raise ValueError("the mixture is empty: give at least one component")

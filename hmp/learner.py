@@ -98,6 +98,9 @@ class LearnerState(NamedTuple):
     dual_opt: optax.OptState
     updates: jax.Array  # int32 scalar, updates done
     key: jax.Array
+    # The critic the actors choose components by (agent.behaviour = "critic"), the target critic
+    # taken at the same moment as actor_policy; None under behaviour "selector", which needs none.
+    actor_critic: dict | None = None
 
 
 class LearnerMetrics(NamedTuple):
@@ -190,6 +193,7 @@ class Learner:
             self._dual_optimizer().init(duals),
             jnp.int32(0),
             key,
+            copy(critic) if self.config.behaviour == "critic" else None,
         )
 
     # ----- one update ---------------------------------------------------------------------
@@ -327,23 +331,28 @@ class Learner:
             dual_opt,
             updates,
             key,
+            state.actor_critic,
         )
         return new_state, metrics
 
     def make_step(self, vectorised: bool = False):
         """Jitted ``(state, batches [K, T, B, ...]) -> (state, metrics averaged over K)``. The new
         state's ``actor_policy`` is the target policy the call began with (``actor_lag`` 1) or ended
-        with (0).
+        with (0), and its ``actor_critic`` (behaviour "critic") the target critic of the same moment.
 
         ``vectorised``: the same over a leading seed axis S of the state and batches
         ([S, K, T, B, ...]), one vmapped call training several seeds at once.
         """
 
         def run(state, batches):
-            start = state.target_policy
+            start = state.target_policy, state.target_critic
             state, metrics = jax.lax.scan(self.update, state, batches)
-            actor_policy = start if self.config.learner.actor_lag else state.target_policy
-            return state._replace(actor_policy=actor_policy), jax.tree.map(lambda m: m.mean(axis=0), metrics)
+            end = state.target_policy, state.target_critic
+            actor_policy, actor_critic = start if self.config.learner.actor_lag else end
+            if state.actor_critic is None:  # behaviour "selector": the actors need no critic
+                actor_critic = None
+            state = state._replace(actor_policy=actor_policy, actor_critic=actor_critic)
+            return state, jax.tree.map(lambda m: m.mean(axis=0), metrics)
 
         step = jax.vmap(run) if vectorised else run
         return jax.jit(step, donate_argnums=0, compiler_options=compiler_options(vectorised))

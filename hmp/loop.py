@@ -240,7 +240,7 @@ class _Training:
         self.mixture, policy_net, critic_net = build_networks(agent, spec.action_dim)
         learner = Learner(agent, self.mixture, policy_net, critic_net)
         actor = Actor(self.mixture, policy_net, critic_net)
-        self.learner_step, act_one = learner.make_step(vectorised=True), actor.make_act()
+        self.learner_step, act_one = learner.make_step(vectorised=True), actor.make_act(agent.behaviour)
         self.deterministic, self.sampled = actor.make_policy(self.first.eval_action), actor.make_policy("sample")
         # [S] params, [S, O] observations, [S] actor keys, the agent step -> [S, D] actions, [S] log-densities
         self.act_call = jax.jit(
@@ -283,12 +283,13 @@ class _Training:
         self.state = stack_seeds(states, jax.numpy)  # every leaf [S, ...]
         # The step counters, one set for all seeds: the first seed's checkpoint's when resuming.
         self.counters = saved[0] if saved else Counters(next_checkpoint=self.first.checkpoint_every)
-        # The actor's parameters [S, ...]: a copy of the state's actor_policy (every learner call
-        # donates the state) on the actor's device. With learner.actor_lag 1 the actor steps the
-        # environments with them while the next call runs, and that call's metrics are fetched (and
-        # checked) only when needed (``pending``).
+        # The actor's parameters [S, ...]: a copy of the state's actor_policy, with its actor_critic
+        # under behaviour "critic" (every learner call donates the state), on the actor's device.
+        # With learner.actor_lag 1 the actor steps the environments with them while the next call
+        # runs, and that call's metrics are fetched (and checked) only when needed (``pending``).
         self.to_actor = actor_copier()
-        self.acting, self.pending = self.to_actor(self.state.actor_policy), None
+        self.behaviour = agent.behaviour
+        self.acting, self.pending = self.actor_params(self.state.actor_policy, self.state.actor_critic), None
         self.act_keys = self.to_actor(stack_seeds([seed.act_key for seed in self.seeds], jax.numpy))  # [S, 2]
         self.group_run = self.seeds[0].run if len(self.seeds) == 1 else self.seeds[0].run.parent
         self.call_period = self.lp.steps_per_update * self.lp.updates_per_call  # agent steps between learner calls
@@ -474,11 +475,11 @@ class _Training:
         with self.timer("learner"):  # waiting for the previous call, then starting this one
             self.fetch_metrics()
             if lp.actor_lag:  # the actor runs this call's starting point while the call runs
-                self.acting = self.to_actor(self.state.target_policy)
+                self.acting = self.actor_params(self.state.target_policy, self.state.target_critic)
             self.state, self.pending = self.learner_step(self.state, batches)
             if not lp.actor_lag:  # wait for it and act with its result
                 self.fetch_metrics()
-                self.acting = self.to_actor(self.state.actor_policy)
+                self.acting = self.actor_params(self.state.actor_policy, self.state.actor_critic)
 
     def finish(self):
         self.fetch_metrics()
@@ -492,6 +493,11 @@ class _Training:
             run_dir.mark_finished(seed.run, self.counters.env_steps)
 
     # What the phases share.
+
+    def actor_params(self, policy, critic):
+        """A copy on the actor's device of what the behaviour acts with (hmp.actor.acting_params):
+        the policy's parameters [S, ...], with the critic's under behaviour "critic"."""
+        return self.to_actor(acting_params(self.behaviour, policy, critic))
 
     def fetch_metrics(self):
         """Wait for the learner call in flight, if any, and check its metrics before its parameters act."""
