@@ -265,6 +265,80 @@ def test_critic_rule_acts_with_the_mode_the_critic_values_highest(seed):
     assert int(one_component) == best[3]
 
 
+def critics_pick(actor, critic_net, params, critic, obs):
+    """[B] index of the component whose mode the critic values highest, and the modes [B, M, D]:
+    each component's mode by the mode rule with that component alone, the critic applied to each
+    apart, the argmax taken in numpy."""
+    M = actor.mixture.num_components
+    modes = np.stack([np.asarray(actor.make_policy("mode", component=i)(params, obs, None, 0)[0]) for i in range(M)], 1)
+    q = np.stack([np.asarray(critic_net.apply(critic, obs, modes[:, i]), np.float64) for i in range(M)], 1)
+    return np.argmax(q, 1), modes
+
+
+@pytest.mark.parametrize("seed", [1, 2])  # seeds whose critic picks both the Gaussian and the Categorical
+def test_critic_behaviour_samples_the_component_the_critic_picks_and_records_its_own_density(seed):
+    """behaviour=critic: in every state the component that acts is argmax_i Q(s, mode_i) (numpy
+    argmax over the critic at each mode), never the selector's draw, and the log-density recorded
+    for Retrace is that component's own: for the Gaussian, scipy's normal log-density at the
+    unclipped sample; for the Categorical, the log-softmax of the bin drawn."""
+    mixture, policy_net, params, obs = random_policy(seed, scale=0.3)  # Gaussian scales far above float32's rounding
+    critic_net = Critic((32, 32))
+    critic = critic_net.init(jax.random.PRNGKey(seed + 5), obs, jnp.zeros((len(obs), 2)))
+    actor = Actor(mixture, policy_net, critic_net)
+    act = jax.vmap(actor.make_act("critic"), in_axes=(None, 0, 0))
+    best, _ = critics_pick(actor, critic_net, params, critic, obs)
+    assert len(set(best.tolist())) > 1  # the state decides
+    dist = numpy_dist(policy_net, params, obs)
+    gaussian, _, categorical, _ = dist["components"]
+    bins = np.linspace(-1, 1, 5)
+    for draw in range(3):
+        keys = jax.random.split(jax.random.PRNGKey(100 * seed + draw), len(obs))
+        action, log_prob, component = (np.asarray(x, np.float64) for x in act((params, critic), obs, keys))
+        np.testing.assert_array_equal(component, best)
+        g = best == 0
+        want = stats.norm.logpdf(action[g], gaussian["mean"][g], gaussian["scale"][g]).sum(-1)
+        np.testing.assert_allclose(log_prob[g], want, rtol=1e-4, atol=1e-3)
+        c = np.flatnonzero(best == 2)
+        index = np.argmin(np.abs(action[c][..., None] - bins), -1)  # [C, D] the bin drawn
+        np.testing.assert_allclose(action[c], bins[index], atol=1e-6)
+        logits = categorical["logits"][c] - np.log(np.exp(categorical["logits"][c]).sum(-1, keepdims=True))
+        want = np.take_along_axis(logits, index[..., None], -1)[..., 0].sum(-1)
+        np.testing.assert_allclose(log_prob[c], want, rtol=1e-4, atol=1e-4)
+        # Not the mixture's density, which the selector's draw would record.
+        mixture_log_prob = np.asarray(jax.vmap(mixture.log_prob)(policy_net.apply(params, obs), jnp.asarray(action)))
+        assert np.abs(mixture_log_prob - log_prob).max() > 0.1
+    assert g.any() and len(c)
+
+
+def test_critic_behaviour_draws_from_the_picked_component_as_its_head_does():
+    """Monte-Carlo: 4000 behaviour steps in one state where the critic picks the Gaussian have the
+    Gaussian's mean and scale (sampled unclipped); the component never changes with the key."""
+    mixture, policy_net, params, obs = random_policy(3, scale=0.3)
+    critic_net = Critic((32, 32))
+    critic = critic_net.init(jax.random.PRNGKey(8), obs, jnp.zeros((len(obs), 2)))
+    actor = Actor(mixture, policy_net, critic_net)
+    best, _ = critics_pick(actor, critic_net, params, critic, obs)
+    scale = numpy_dist(policy_net, params, obs)["components"][0]["scale"].min(-1)
+    states = np.flatnonzero((best == 0) & (scale > 0.01))
+    assert len(states), best
+    state = obs[states[0]]
+    act = jax.vmap(actor.make_act("critic"), in_axes=(None, None, 0))
+    action, _, component = act((params, critic), state, jax.random.split(jax.random.PRNGKey(1), 4000))
+    assert (np.asarray(component) == 0).all()
+    gaussian = numpy_dist(policy_net, params, state[None])["components"][0]
+    action = np.asarray(action, np.float64)
+    assert (np.abs(action.mean(0) - gaussian["mean"][0]) < 4 * gaussian["scale"][0] / np.sqrt(4000)).all()
+    np.testing.assert_allclose(action.std(0), gaussian["scale"][0], rtol=0.05)
+
+
+def test_behaviour_is_checked():
+    mixture, policy_net, _, _ = random_policy(0)
+    with pytest.raises(ValueError, match="needs the critic"):
+        Actor(mixture, policy_net).make_act("critic")
+    with pytest.raises(ValueError, match="unknown behaviour 'greedy'; choose from selector, critic"):
+        Actor(mixture, policy_net, Critic((8,))).make_act("greedy")
+
+
 def test_critic_rule_needs_the_critic_and_no_component():
     mixture, policy_net, _, _ = random_policy(0)
     with pytest.raises(ValueError, match="needs the critic, and no component"):

@@ -415,6 +415,36 @@ def test_resume_with_the_selectors_own_temperature_is_bit_exact(tmp_path, monkey
     assert_same_run(tmp_path / "A", run)
 
 
+def test_a_checkpoint_from_before_the_actors_critic_resumes_bit_exact(reference, tmp_path, monkeypatch):
+    """A checkpoint whose learner state lacks actor_critic (taken before agent.behaviour existed,
+    where every run acted by the selector) resumes as the uninterrupted run."""
+    run = tmp_path / "B6"
+    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
+    assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGTERM
+    monkeypatch.undo()
+    tree = checkpoint.decode((run / "checkpoint.msgpack").read_bytes())
+    assert "actor_critic" in tree["learner"]
+    del tree["learner"]["actor_critic"]
+    (run / "checkpoint.msgpack").write_bytes(checkpoint.FRAMING.encode(tree))
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert_same_run(reference, run)
+
+
+def test_resume_with_the_critic_behaviour_is_bit_exact(tmp_path, monkeypatch):
+    """With agent.behaviour=critic the actors choose components by a critic the learner keeps
+    beside their policy (LearnerState.actor_critic); a run stopped by SIGTERM and resumed ends as
+    the uninterrupted one."""
+    args = ARGS[:3] + ["hmp-nkcd"] + ARGS[4:] + ["--set", "agent.behaviour=critic"]
+    assert main(["train", "--out", str(tmp_path / "A")] + args) == 0
+    run = tmp_path / "B"
+    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
+    assert main(["train", "--out", str(run)] + args) == 128 + signal.SIGTERM
+    monkeypatch.undo()
+    assert checkpoint.load(run).learner["actor_critic"] is not None
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert_same_run(tmp_path / "A", run)
+
+
 def test_a_flat_moment_of_the_wrong_size_is_refused_in_one_line(reference, tmp_path, capsys):
     run = tmp_path / "bad4"
     run.mkdir()

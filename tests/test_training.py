@@ -44,21 +44,30 @@ def test_critic_loss_decreases_on_fixed_data():
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
 
 
+@pytest.mark.parametrize("behaviour", ["selector", "critic"])
 @pytest.mark.parametrize("lag", [0, 1])
-def test_actor_policy_is_the_target_a_call_began_with_or_ended_with(lag):
+def test_actor_policy_is_the_target_a_call_began_with_or_ended_with(lag, behaviour):
     """learner.actor_lag: after a call the actor's parameters are the target policy at the call's
-    start (1) or its end (0); with the target copied every update the two differ."""
+    start (1) or its end (0); with the target copied every update the two differ. Under behaviour
+    "critic" the actor's critic is the target critic of the same moment; under "selector" the
+    state holds none."""
     cfg, learner, state, replay, rng = learner_on_random_data(
-        "hmp-nkcd", ["learner.target_update_period=1", f"learner.actor_lag={lag}"], 1, 300
+        "hmp-nkcd",
+        ["learner.target_update_period=1", f"learner.actor_lag={lag}", f"agent.behaviour={behaviour}"],
+        1,
+        300,
     )
     step_fn = learner.make_step()
     for _ in range(2):
-        start = jax.tree.map(np.asarray, state.target_policy)
+        start = jax.tree.map(np.asarray, (state.target_policy, state.target_critic))
         state, _ = step_fn(state, replay.sample(rng, cfg.learner.batch_size, cfg.learner.updates_per_call))
-        end = jax.tree.map(np.asarray, state.target_policy)
+        end = jax.tree.map(np.asarray, (state.target_policy, state.target_critic))
         want, other = (start, end) if lag else (end, start)
-        jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, state.actor_policy), want)
-        assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(other)))
+        actor = (state.actor_policy, state.actor_critic if behaviour == "critic" else want[1])
+        jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, actor), want)
+        for part, part_other in zip(want, other):
+            assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(part), jax.tree.leaves(part_other)))
+        assert (state.actor_critic is None) == (behaviour == "selector")
 
 
 def test_short_run_writes_run_folder_and_evaluates(tmp_path, capsys):
