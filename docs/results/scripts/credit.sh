@@ -13,7 +13,9 @@
 # cheetah-run, hmp-nc on cartpole-swingup (-critic), and the Gaussian alone (mpo) on cheetah-run
 # at the same code, whose final parameters are kept to evaluate again (and both on seeds 3-5,
 # -s35); and RHPO (four Gaussians) under component credit on cheetah-run, with 5 and with 20
-# E-step samples per component;
+# E-step samples per component; and hmp-nkcd on cheetah-run and cartpole-swingup and both guards
+# on cheetah-run with the training episodes acting by the critic's pick of component
+# (agent.behaviour=critic, the -critic-acts sweeps);
 # 3 seeds (0-2 unless SEEDS= says) x 100k env steps per trial, two lanes
 # side by side (one trial each at a time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
@@ -80,7 +82,9 @@ former_figure4
   sweep guard-cheetah-cat-critic guard dmc:cheetah-run guard-categorical
   sweep mpo-cheetah-critic guard dmc:cheetah-run mpo
   sweep credit-cheetah-rhpo credit dmc:cheetah-run rhpo
-  SEEDS=3-5 sweep credit-cheetah-critic-s35 credit dmc:cheetah-run hmp-nkcd; } &
+  SEEDS=3-5 sweep credit-cheetah-critic-s35 credit dmc:cheetah-run hmp-nkcd
+  sweep credit-cheetah-critic-acts credit dmc:cheetah-run hmp-nkcd-critic-acts
+  sweep guard-cheetah-critic-acts guard dmc:cheetah-run guard-kumaraswamy-critic-acts; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
@@ -100,6 +104,8 @@ former_figure4
   sweep guard-cheetah-critic guard dmc:cheetah-run guard-kumaraswamy
   SEEDS=3-5 sweep credit-cartpole-critic-s35 credit dmc:cartpole-swingup hmp-nkcd
   sweep credit-cheetah-rhpo-n80 credit dmc:cheetah-run rhpo-n80
-  SEEDS=3-5 sweep mpo-cheetah-critic-s35 guard dmc:cheetah-run mpo; } &
+  SEEDS=3-5 sweep mpo-cheetah-critic-s35 guard dmc:cheetah-run mpo
+  sweep credit-cartpole-critic-acts credit dmc:cartpole-swingup hmp-nkcd-critic-acts
+  sweep guard-cheetah-cat-critic-acts guard dmc:cheetah-run guard-categorical-critic-acts; } &
 wait
 log "all done"
