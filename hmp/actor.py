@@ -54,7 +54,14 @@ class Actor:
             action = samples[component]  # [D] of the [M, D] samples
             return action, self.mixture.component_log_probs(dist, action)[component], component
 
-        return jax.jit(by_critic if behaviour == "critic" else by_selector)
+        def one_component(params, obs, key):
+            # The critic's pick is the one component: act as the selector does, the same actions
+            # from the same keys, so a one-component run is the same under either behaviour.
+            return by_selector(params[0], obs, key)
+
+        if behaviour == "selector":
+            return jax.jit(by_selector)
+        return jax.jit(by_critic if self.mixture.num_components > 1 else one_component)
 
     def _critics_pick(self, critic, obs, dist):
         """The modes of every component [M, ..., D] and the index [...] of the one whose mode the

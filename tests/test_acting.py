@@ -331,6 +331,22 @@ def test_critic_behaviour_draws_from_the_picked_component_as_its_head_does():
     np.testing.assert_allclose(action.std(0), gaussian["scale"][0], rtol=0.05)
 
 
+def test_critic_behaviour_of_one_component_acts_as_the_selector_does():
+    """With one component the critic's pick is that component: the same actions, densities and
+    component from the same keys as behaviour "selector" (so mpo and ddpg runs do not change)."""
+    config = preset("mpo")
+    mixture, policy_net, critic_net = build_networks(config, 3)
+    obs = np.random.default_rng(0).normal(size=(16, 5)).astype(np.float32)
+    params = policy_net.init(jax.random.PRNGKey(0), obs)
+    critic = critic_net.init(jax.random.PRNGKey(1), obs, jnp.zeros((16, 3)))
+    actor = Actor(mixture, policy_net, critic_net)
+    keys = jax.random.split(jax.random.PRNGKey(2), 16)
+    by_critic = jax.vmap(actor.make_act("critic"), in_axes=(None, 0, 0))((params, critic), obs, keys)
+    by_selector = jax.vmap(actor.make_act("selector"), in_axes=(None, 0, 0))(params, obs, keys)
+    for a, b in zip(by_critic, by_selector):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_behaviour_is_checked():
     mixture, policy_net, _, _ = random_policy(0)
     with pytest.raises(ValueError, match="needs the critic"):
