@@ -75,6 +75,42 @@ def test_wide_gaussian_samples_enter_replay_unclipped_and_are_scored_unclipped(t
     assert np.abs(replay["behaviour_log_prob"][:n] - clipped)[outside[:n].any(-1)].min() > 1e-3
 
 
+def test_training_under_the_critic_behaviour_replays_the_picked_components_density(tmp_path, monkeypatch):
+    """hmp-nc (a sigma-0.3 Gaussian and bang-bang) training under agent.behaviour=critic: before
+    learning starts the actors act with the initial target policy and target critic, so every
+    replayed step can be checked. The component that acted is the one whose mode the critic values
+    highest (its action a bin value exactly when it is bang-bang), and the behaviour log-density
+    is that component's own: scipy's normal density for the Gaussian, the log-softmax of the bin
+    drawn for bang-bang, never the mixture's."""
+    config = apply_overrides(
+        RunConfig(env="dmc:cartpole-swingup", preset="hmp-nc", steps=600, agent=preset("hmp-nc")),
+        TINY + ["agent.behaviour=critic", "eval_every=100000", "eval_episodes=1"],
+    )
+    train_seed(config, tmp_path / "run", progress=False)
+    replay = checkpoint.load(tmp_path / "run").replay
+    n = 150  # all before learning starts (min_replay 200)
+    obs, stored = jnp.asarray(replay["obs"][:n]), np.float64(replay["action"][:n])
+    env = make_env(config.env, 0, config.action_repeat)
+    mixture, policy_net, critic_net = build_networks(config.agent, env.spec.action_dim)
+    state = Learner(config.agent, mixture, policy_net, critic_net).init(
+        jax.random.PRNGKey(config.seed), env.spec.obs_dim
+    )
+    actor = Actor(mixture, policy_net, critic_net)
+    best, _ = critics_pick(actor, critic_net, state.target_policy, state.target_critic, obs)
+    assert 0 < best.mean() < 1  # the critic picks either component, by state
+    bang_bang = np.isclose(np.abs(stored), 1.0, atol=1e-6).all(-1)
+    np.testing.assert_array_equal(bang_bang, best == 1)
+    gaussian, categorical = policy_net.apply(state.target_policy, obs)["components"]
+    mean, scale = (np.asarray(gaussian[k], np.float64) for k in ("mean", "scale"))
+    logits = np.asarray(categorical["logits"], np.float64)  # [n, D, 2] over the bins -1, +1
+    log_softmax = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+    drawn = np.take_along_axis(log_softmax, (stored > 0).astype(int)[..., None], -1)[..., 0].sum(-1)
+    want = np.where(best == 0, stats.norm.logpdf(stored, mean, scale).sum(-1), drawn)
+    np.testing.assert_allclose(replay["behaviour_log_prob"][:n], want, rtol=1e-5, atol=1e-4)
+    mixture_log_prob = np.asarray(mixture.log_prob(policy_net.apply(state.target_policy, obs), jnp.asarray(stored)))
+    assert np.abs(mixture_log_prob - want).min() > 1e-3
+
+
 def test_environment_and_critic_see_the_clipped_action():
     env_a, env_b = make_env("dmc:cheetah-run", 3, 2), make_env("dmc:cheetah-run", 3, 2)
     env_a.reset(), env_b.reset()
