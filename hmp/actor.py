@@ -25,7 +25,7 @@ class Actor:
     policy_net: nn.Module
     critic_net: nn.Module | None = None  # for the rule "critic"
 
-    def make_act(self, behaviour: str = "selector"):
+    def make_act(self, behaviour: str):
         """Jitted ``(params, obs [O], key) -> (action [D], behaviour log-density, component)``: a
         training step's action and the log-density of the policy that drew it, for Retrace.
 

@@ -37,8 +37,8 @@ CREDITS = ("component", "mixture")
 # the critic over its own stochastic samples (the joint E-step's marginal).
 SELECTOR_TARGETS = ("mode", "samples")
 # How the behaviour policy chooses the component that acts on a training step (AgentConfig.behaviour,
-# docs/ALGORITHM.md): "selector", i ~ piH(i|s) (the paper's); "critic", the component whose mode the
-# critic values highest, as the default evaluation rule chooses it, then a sample of that component.
+# docs/ALGORITHM.md): "selector", i ~ piH(i|s) (the paper's); "critic" (the default), the component
+# whose mode the critic values highest, as the default evaluation rule chooses it, then a sample of it.
 BEHAVIOURS = ("selector", "critic")
 # The deterministic evaluation action: "mode", the mode of the most probable component (one component
 # acts at a time, the paper's Figure 2 view), "median", that component's per-dimension median (inside
@@ -217,11 +217,11 @@ class AgentConfig:
     # E-step's marginal). Credit "mixture" fits the selector to Eq. 8's posterior over samples and
     # takes "samples" only. docs/ALGORITHM.md, "Credit assignment".
     selector_target: str = "mode"
-    # How the training episodes choose the component that acts: "selector", a component drawn from
-    # piH(i|s), as the paper's mixture acts; "critic", the component whose mode the target critic
-    # values highest (the default evaluation rule's choice), then a sample of that component.
+    # How the training episodes choose the component that acts: "critic", the component whose mode
+    # the target critic values highest (the default evaluation rule's choice), then a sample of that
+    # component; "selector", a component drawn from piH(i|s), as the paper's mixture acts.
     # docs/ALGORITHM.md, "Behaviour".
-    behaviour: str = "selector"
+    behaviour: str = "critic"
 
     def validate(self) -> None:
         check_support(self.bounded_support)  # the heads' own checks (hmp/heads/base.py)
@@ -351,7 +351,7 @@ def from_dict(cls, data: dict):
 
 # Agent fields added after runs were first saved, with the value that reproduces how a run saved
 # without them trained: such a run resumes (and reads back) as it ran, not under today's defaults.
-_SAVED_BEFORE = {"credit": "mixture", "bounded_support": "clip", "selector_target": "samples"}
+_SAVED_BEFORE = {"credit": "mixture", "bounded_support": "clip", "selector_target": "samples", "behaviour": "selector"}
 # The same for the run's own fields: a run saved before eval_action acted by the mixture's mean.
 _RUN_SAVED_BEFORE = {"eval_action": "mean"}
 

@@ -169,9 +169,10 @@ def _by_samples(agent: AgentConfig) -> AgentConfig:
     return dataclasses.replace(agent, selector_target="samples")
 
 
-def _acting_by_critic(agent: AgentConfig) -> AgentConfig:
-    """Training episodes act by the critic's pick of component, not by the selector (AgentConfig.behaviour)."""
-    return dataclasses.replace(agent, behaviour="critic")
+def _acting_by(behaviour: str, agent: AgentConfig) -> AgentConfig:
+    """Training episodes choose the component that acts by ``behaviour`` (AgentConfig.behaviour):
+    "critic", the critic's pick (the default), or "selector", a draw from the selector."""
+    return dataclasses.replace(agent, behaviour=behaviour)
 
 
 _EXPERIMENTS = (
@@ -252,7 +253,8 @@ _EXPERIMENTS = (
         "uniform distribution): the mixture should learn as the Gaussian alone (mpo) does; "
         "under each credit assignment, with the selector scored over the components' samples "
         "(-samples), and so with 20 E-step samples per component (-samples-n40), and with the "
-        "training episodes acting by the critic's pick of component (-critic-acts) (docs/ALGORITHM.md)",
+        "training episodes acting by the critic's pick of component (-critic-acts, the default named) or by "
+        "a draw from the selector (-selector-acts, the paper's) (docs/ALGORITHM.md)",
         {
             "guard-kumaraswamy": _agent(HeadConfig(), _FROZEN_KUMARASWAMY),
             "guard-categorical": _agent(HeadConfig(), _FROZEN_CATEGORICAL),
@@ -262,9 +264,12 @@ _EXPERIMENTS = (
             # samples per component (20) as MPO alone takes (docs/results/credit/).
             "guard-kumaraswamy-samples": _by_samples(_agent(HeadConfig(), _FROZEN_KUMARASWAMY)),
             "guard-kumaraswamy-samples-n40": _with_samples(_by_samples(_agent(HeadConfig(), _FROZEN_KUMARASWAMY)), 40),
-            # The training episodes act by the critic's pick of component (-critic-acts).
-            "guard-kumaraswamy-critic-acts": _acting_by_critic(_agent(HeadConfig(), _FROZEN_KUMARASWAMY)),
-            "guard-categorical-critic-acts": _acting_by_critic(_agent(HeadConfig(), _FROZEN_CATEGORICAL)),
+            # The training episodes act by the critic's pick of component (-critic-acts, the
+            # default named), or by a draw from the selector (-selector-acts, the paper's).
+            "guard-kumaraswamy-critic-acts": _acting_by("critic", _agent(HeadConfig(), _FROZEN_KUMARASWAMY)),
+            "guard-categorical-critic-acts": _acting_by("critic", _agent(HeadConfig(), _FROZEN_CATEGORICAL)),
+            "guard-kumaraswamy-selector-acts": _acting_by("selector", _agent(HeadConfig(), _FROZEN_KUMARASWAMY)),
+            "guard-categorical-selector-acts": _acting_by("selector", _agent(HeadConfig(), _FROZEN_CATEGORICAL)),
             "mpo": preset("mpo"),
         },
     ),
@@ -279,8 +284,8 @@ _EXPERIMENTS = (
         "selector's target at a temperature of its own, its KL from the selector held to 0.1 "
         "(hmp-nkcd-sel01); and RHPO (four Gaussians) under the same credit, with 5 E-step samples per "
         "component and with 20 (rhpo, rhpo-n80): the cost of a mixture with no difference of kind; and "
-        "the default with its training episodes acting by the critic's pick of component, not by the "
-        "selector (hmp-nkcd-critic-acts)",
+        "the default with its training episodes acting by the critic's pick of component (hmp-nkcd-critic-acts, "
+        "the default named) or by a draw from the selector (hmp-nkcd-selector-acts, the paper's)",
         {
             "hmp-nkcd": _NKCD,
             "hmp-nkcd-samples": _by_samples(_NKCD),
@@ -292,7 +297,8 @@ _EXPERIMENTS = (
             "hmp-nkcd-sel01": _with_selector_epsilon(_NKCD, 0.1),
             "rhpo": preset("rhpo"),
             "rhpo-n80": _with_samples(preset("rhpo"), 80),
-            "hmp-nkcd-critic-acts": _acting_by_critic(_NKCD),
+            "hmp-nkcd-critic-acts": _acting_by("critic", _NKCD),
+            "hmp-nkcd-selector-acts": _acting_by("selector", _NKCD),
         },
     ),
     Experiment(

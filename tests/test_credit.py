@@ -389,7 +389,7 @@ def test_a_run_saved_before_the_credit_options_reads_back_as_it_trained():
     )
     assert "credit" not in saved["run"]["agent"]
     old = from_saved(saved["run"])
-    assert (old.agent.credit, old.agent.bounded_support) == ("mixture", "clip")
+    assert (old.agent.credit, old.agent.bounded_support, old.agent.behaviour) == ("mixture", "clip", "selector")
     assert old.agent.components == preset("hmp-nkcd").components  # the rest as saved
     new = RunConfig(agent=dataclasses.replace(RunConfig().agent, credit="mixture", selector_target="samples"))
     assert from_saved(to_dict(new)) == new and from_saved(to_dict(RunConfig())) == RunConfig()

@@ -84,8 +84,8 @@ def test_a_full_disk_while_training_names_the_file_what_is_kept_and_how_to_resum
 def test_a_non_finite_action_stops_the_run_with_exit_3(tmp_path, monkeypatch, capsys):
     make_act = hmp.loop.Actor.make_act
 
-    def nan_actions(actor):
-        act = make_act(actor)
+    def nan_actions(actor, behaviour):
+        act = make_act(actor, behaviour)
         return lambda params, obs, key: (act(params, obs, key)[0] * jnp.nan, *act(params, obs, key)[1:])
 
     monkeypatch.setattr(hmp.loop.Actor, "make_act", nan_actions)
