@@ -40,8 +40,10 @@ def test_load_policy_acts_by_the_mode_of_the_most_probable_component(tiny_run):
     dist = policy_net.apply(run_dir.load_params(run)["policy"], obs)
     top = np.argmax(np.asarray(dist["selector"]), -1)
     modes = np.stack([np.asarray(h.mode(p)) for h, p in zip(mixture.heads, dist["components"])], 1)
-    np.testing.assert_allclose(actions, modes[np.arange(16), top], atol=1e-6)
-    np.testing.assert_allclose(policy(obs[3]), actions[3], atol=1e-6)  # one observation, no batch axis
+    # float32: the Kumaraswamy's mode ((a - 1) / (ab - 1))^(1/a) jitted and fused against eager
+    # differs by a few 1e-6 where that head is the most probable.
+    np.testing.assert_allclose(actions, modes[np.arange(16), top], atol=2e-5)
+    np.testing.assert_allclose(policy(obs[3]), actions[3], atol=2e-5)  # one observation, no batch axis
     mean = hmp.load_policy(run, action="mean")(obs)
     assert np.all(np.abs(mean) <= 1.0) and not np.allclose(mean, actions)
 

@@ -415,19 +415,29 @@ def test_resume_with_the_selectors_own_temperature_is_bit_exact(tmp_path, monkey
     assert_same_run(tmp_path / "A", run)
 
 
-def test_a_checkpoint_from_before_the_actors_critic_resumes_bit_exact(reference, tmp_path, monkeypatch):
-    """A checkpoint whose learner state lacks actor_critic (taken before agent.behaviour existed,
-    where every run acted by the selector) resumes as the uninterrupted run."""
-    run = tmp_path / "B6"
+def test_a_checkpoint_from_before_the_actors_critic_resumes_bit_exact(tmp_path, monkeypatch):
+    """A checkpoint whose learner state lacks actor_critic and whose config lacks agent.behaviour
+    (taken before the field existed, when every run acted by the selector) resumes acting by the
+    selector, as the uninterrupted run that acted so."""
+    args = ARGS[:3] + ["hmp-nkcd"] + ARGS[4:] + ["--set", "agent.behaviour=selector"]
+    assert main(["train", "--out", str(tmp_path / "A")] + args) == 0
+    run = tmp_path / "B"
     wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
-    assert main(["train", "--out", str(run)] + ARGS) == 128 + signal.SIGTERM
+    assert main(["train", "--out", str(run)] + args) == 128 + signal.SIGTERM
     monkeypatch.undo()
     tree = checkpoint.decode((run / "checkpoint.msgpack").read_bytes())
     assert "actor_critic" in tree["learner"]
     del tree["learner"]["actor_critic"]
+    meta = json.loads(tree["meta"])  # and its config, which predates the field too, as config.json's does
+    del meta["config"]["agent"]["behaviour"]
+    tree["meta"] = json.dumps(meta)
     (run / "checkpoint.msgpack").write_bytes(checkpoint.FRAMING.encode(tree))
+    saved = json.loads((run / "config.json").read_text())
+    del saved["run"]["agent"]["behaviour"]
+    (run / "config.json").write_text(json.dumps(saved))
+    assert checkpoint.load(run).config.agent.behaviour == "selector"
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
-    assert_same_run(reference, run)
+    assert_same_run(tmp_path / "A", run)
 
 
 def test_resume_with_the_critic_behaviour_is_bit_exact(tmp_path, monkeypatch):
