@@ -82,6 +82,15 @@ def pause_trials() -> list[int]:
     return pids
 
 
+def resume_trials(pids: list[int]) -> None:
+    """SIGCONT the processes ``pause_trials`` stopped (one that ended meanwhile is skipped)."""
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("versions", nargs="*", help="FOLDER or FOLDER:VAR=VALUE[,VAR=VALUE]; the first is the baseline")
@@ -109,11 +118,7 @@ def main() -> None:
             for _ in range(args.rounds)
         ]
     finally:
-        for pid in pids:
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:  # it ended meanwhile
-                pass
+        resume_trials(pids)
     keys = list(rounds[0]["before"])
 
     # The median over rounds: on a shared virtual machine one process in several runs far slower.

@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import platform
-import signal
 import statistics
 import sys
 import time
@@ -29,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ab_learner import pause_trials  # noqa: E402
+from ab_learner import pause_trials, resume_trials  # noqa: E402
 
 from hmp.actor import Actor, acting_params  # noqa: E402
 from hmp.config import BEHAVIOURS  # noqa: E402
@@ -86,11 +85,7 @@ def main() -> None:
     try:
         rounds = [{b: time_calls(call, args.steps) for b, call in calls.items()} for _ in range(args.rounds)]
     finally:
-        for pid in pids:
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:  # it ended meanwhile
-                pass
+        resume_trials(pids)
     median = {b: statistics.median(r[b] for r in rounds) for b in calls}
     print(
         f"{args.preset} on {args.env} (O={spec.obs_dim}, D={spec.action_dim}), {args.seeds} seeds, "

@@ -401,15 +401,22 @@ def test_a_checkpoint_from_before_the_selectors_own_temperature_resumes_bit_exac
     assert_same_run(reference, run)
 
 
-def test_resume_with_the_selectors_own_temperature_is_bit_exact(tmp_path, monkeypatch):
-    """With mpo.epsilon_selector_target the learner keeps one more dual; a run stopped by SIGTERM
-    and resumed ends as the uninterrupted one, that dual and its Adam moments included."""
-    args = ARGS[:3] + ["hmp-nkcd"] + ARGS[4:] + ["--set", "mpo.epsilon_selector_target=0.1"]
+def uninterrupted_and_stopped(tmp_path: Path, monkeypatch, args: list[str]) -> Path:
+    """``hmp train args`` run to the end in tmp_path/A, and again in tmp_path/B stopped by SIGTERM
+    after 150 environment steps (checkpointed there); returns B."""
     assert main(["train", "--out", str(tmp_path / "A")] + args) == 0
     run = tmp_path / "B"
     wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
     assert main(["train", "--out", str(run)] + args) == 128 + signal.SIGTERM
     monkeypatch.undo()
+    return run
+
+
+def test_resume_with_the_selectors_own_temperature_is_bit_exact(tmp_path, monkeypatch):
+    """With mpo.epsilon_selector_target the learner keeps one more dual; a run stopped by SIGTERM
+    and resumed ends as the uninterrupted one, that dual and its Adam moments included."""
+    args = ARGS[:3] + ["hmp-nkcd"] + ARGS[4:] + ["--set", "mpo.epsilon_selector_target=0.1"]
+    run = uninterrupted_and_stopped(tmp_path, monkeypatch, args)
     assert np.ndim(checkpoint.load(run).learner["duals"]["selector_temperature"]) == 0
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
     assert_same_run(tmp_path / "A", run)
@@ -420,11 +427,7 @@ def test_a_checkpoint_from_before_the_actors_critic_resumes_bit_exact(tmp_path, 
     (taken before the field existed, when every run acted by the selector) resumes acting by the
     selector, as the uninterrupted run that acted so."""
     args = ARGS[:3] + ["hmp-nkcd"] + ARGS[4:] + ["--set", "agent.behaviour=selector"]
-    assert main(["train", "--out", str(tmp_path / "A")] + args) == 0
-    run = tmp_path / "B"
-    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
-    assert main(["train", "--out", str(run)] + args) == 128 + signal.SIGTERM
-    monkeypatch.undo()
+    run = uninterrupted_and_stopped(tmp_path, monkeypatch, args)
     tree = checkpoint.decode((run / "checkpoint.msgpack").read_bytes())
     assert "actor_critic" in tree["learner"]
     del tree["learner"]["actor_critic"]
@@ -445,11 +448,7 @@ def test_resume_with_the_critic_behaviour_is_bit_exact(tmp_path, monkeypatch):
     beside their policy (LearnerState.actor_critic); a run stopped by SIGTERM and resumed ends as
     the uninterrupted one."""
     args = ARGS[:3] + ["hmp-nkcd"] + ARGS[4:] + ["--set", "agent.behaviour=critic"]
-    assert main(["train", "--out", str(tmp_path / "A")] + args) == 0
-    run = tmp_path / "B"
-    wrap_training_env(monkeypatch, lambda env: SendSignals(env, {150: signal.SIGTERM}))
-    assert main(["train", "--out", str(run)] + args) == 128 + signal.SIGTERM
-    monkeypatch.undo()
+    run = uninterrupted_and_stopped(tmp_path, monkeypatch, args)
     assert checkpoint.load(run).learner["actor_critic"] is not None
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
     assert_same_run(tmp_path / "A", run)
