@@ -15,7 +15,9 @@
 # -s35); and RHPO (four Gaussians) under component credit on cheetah-run, with 5 and with 20
 # E-step samples per component; and hmp-nkcd on cheetah-run and cartpole-swingup and both guards
 # on cheetah-run with the training episodes acting by the critic's pick of component
-# (agent.behaviour=critic, the -critic-acts sweeps);
+# (agent.behaviour=critic, the -critic-acts sweeps), and, with that the default (cbb4467 on), hmp-nc
+# on cartpole-swingup, hmp-nkcd on finger-spin, ANYmal walk and Meta-World push, and both guards
+# on finger-spin;
 # 3 seeds (0-2 unless SEEDS= says) x 100k env steps per trial, two lanes
 # side by side (one trial each at a time). Resumable: run it again and finished trials are skipped, a trial cut short resumes from
 # its last checkpoint.
@@ -84,7 +86,10 @@ former_figure4
   sweep credit-cheetah-rhpo credit dmc:cheetah-run rhpo
   SEEDS=3-5 sweep credit-cheetah-critic-s35 credit dmc:cheetah-run hmp-nkcd
   sweep credit-cheetah-critic-acts credit dmc:cheetah-run hmp-nkcd-critic-acts
-  sweep guard-cheetah-critic-acts guard dmc:cheetah-run guard-kumaraswamy-critic-acts; } &
+  sweep guard-cheetah-critic-acts guard dmc:cheetah-run guard-kumaraswamy-critic-acts
+  sweep cartpole-nc-critic-acts nc dmc:cartpole-swingup hmp-nc
+  sweep credit-finger-critic-acts credit dmc:finger-spin hmp-nkcd
+  sweep guard-finger-critic-acts guard dmc:finger-spin guard-kumaraswamy; } &
 { sweep guard-finger-mode guard dmc:finger-spin guard-kumaraswamy
   sweep cartpole credit dmc:cartpole-swingup hmp-nkcd-samples
   sweep cartpole-mode credit dmc:cartpole-swingup hmp-nkcd
@@ -106,6 +111,9 @@ former_figure4
   sweep credit-cheetah-rhpo-n80 credit dmc:cheetah-run rhpo-n80
   SEEDS=3-5 sweep mpo-cheetah-critic-s35 guard dmc:cheetah-run mpo
   sweep credit-cartpole-critic-acts credit dmc:cartpole-swingup hmp-nkcd-critic-acts
-  sweep guard-cheetah-cat-critic-acts guard dmc:cheetah-run guard-categorical-critic-acts; } &
+  sweep guard-cheetah-cat-critic-acts guard dmc:cheetah-run guard-categorical-critic-acts
+  sweep credit-anymal-critic-acts credit anymal:walk hmp-nkcd
+  sweep credit-metaworld-critic-acts credit metaworld:push-v3 hmp-nkcd
+  sweep guard-finger-cat-critic-acts guard dmc:finger-spin guard-categorical; } &
 wait
 log "all done"
