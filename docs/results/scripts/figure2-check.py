@@ -25,6 +25,12 @@ from hmp.analysis.episode import record_episodes
 
 UP = 0.9  # cos(angle) above which the pole counts as up
 
+
+def spread(actions: np.ndarray) -> str:
+    """The 5th-95th percentile of the executed actions, as the output prints it; "" for none."""
+    return f" (actions {np.percentile(actions, 5):+.2f} to {np.percentile(actions, 95):+.2f})" if actions.size else ""
+
+
 if len(sys.argv) < 2:
     sys.exit(__doc__)
 for folder in sys.argv[1:]:
@@ -37,14 +43,9 @@ for folder in sys.argv[1:]:
         print(f"{run}: return {episode.reward.sum():.1f} over {len(cos)} agent steps; pole up first at step {first_up}")
         for i, label in enumerate(episode.labels):
             line = f"  {label}: {np.mean(swing == i) if swing.size else 0:.2f} of the swing-up"
-            acted = episode.action[:first_up][swing == i, 0]
-            if acted.size:
-                line += f" (actions {np.percentile(acted, 5):+.2f} to {np.percentile(acted, 95):+.2f})"
+            line += spread(episode.action[:first_up][swing == i, 0])
             if hold.size:
-                line += f", {np.mean(hold == i):.2f} of the hold"
-                acted = episode.action[first_up:][hold == i, 0]
-                if acted.size:
-                    line += f" (actions {np.percentile(acted, 5):+.2f} to {np.percentile(acted, 95):+.2f})"
+                line += f", {np.mean(hold == i):.2f} of the hold" + spread(episode.action[first_up:][hold == i, 0])
             print(line)
         if hold.size:
             print(f"  pole up on {np.mean(cos[first_up:] > UP):.2f} of the hold")
